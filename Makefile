@@ -1,0 +1,14 @@
+# The README's commands. `make install` sets everything up; `make test` runs the whole suite.
+.PHONY: install test demo bench
+
+install:
+	./install.sh
+
+test:
+	.venv/bin/python -m pytest -q test
+
+demo:
+	.venv/bin/wing-inspect demo
+
+bench:
+	.venv/bin/python bench/bench_io.py

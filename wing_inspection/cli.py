@@ -1,0 +1,137 @@
+"""``wing-inspect``: the command line of wing_inspection.
+
+Each subcommand is one stage of the pipeline (or a tool around it); ``wing-inspect SUBCOMMAND --help``
+tells more. ROS is imported only by the subcommands that start nodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from wing_inspection import __version__
+from wing_inspection.errors import WingInspectionError
+
+DESCRIPTION = """\
+wing_inspection turns drone camera images of an aircraft into a measured 3D surface and a
+damage report (the six-module framework of Kuang, Rana and Zhao, AEC 2020, as ROS 2 nodes).
+
+Start here:
+  wing-inspect demo                       simulate a 2-drone flight and inspect it
+  wing-inspect simulate --preset demo OUT write a simulated flight bag + ground truth
+  wing-inspect info BAG                   what is in a bag (topics, rates, image sizes)
+"""
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from wing_inspection.io.bag import BagReader
+    from wing_inspection.io.info import bag_summary, format_summary
+
+    with BagReader(args.bag) as reader:
+        summary = bag_summary(reader)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def _cmd_play(args: argparse.Namespace) -> int:
+    from wing_inspection.nodes import bag_player
+
+    ros_args = ["--ros-args", "-p", f"bag:={args.bag}", "-p", f"rate:={float(args.rate)}",
+                "-p", f"wait_for_subscribers:={args.wait_for_subscribers}",
+                "-p", f"reliable:={'false' if args.best_effort else 'true'}"]
+    if args.namespace:
+        ros_args += ["-p", f"namespace:={args.namespace}"]
+    return bag_player.main(["bag_player", *ros_args])
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from wing_inspection.sim.flight import SimConfig, simulate_to_folder
+
+    config = SimConfig.preset(args.preset, seed=args.seed, drones=args.drones, images_per_drone=args.images,
+                              bag_format=args.format)
+    result = simulate_to_folder(config, Path(args.out), progress=not args.quiet)
+    print(f"bag:   {result['bag']}")
+    print(f"truth: {result['truth']}")
+    print(f"sheet: {result['contact_sheet']}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from wing_inspection.demo import run_demo
+
+    return run_demo(Path(args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wing-inspect", description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"wing_inspection {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+
+    p = sub.add_parser("info", help="list a bag's topics, types, counts, rates, image sizes, camera_info",
+                       description="Print what a bag holds: every topic with its type, message count and rate; "
+                                   "image sizes and encodings; whether each camera has camera_info beside it. "
+                                   "Reads ROS 1 .bag, ROS 2 bag folders, .mcap and .db3 files.")
+    p.add_argument("bag", help="bag file or ROS 2 bag folder")
+    p.add_argument("--json", action="store_true", help="print one JSON object (with a 'topics' list)")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("play", help="publish a bag's images and camera_info over ROS 2 (bag_player node)",
+                       description="Start the bag_player node on BAG. Topics keep their names unless "
+                                   "--namespace is given.")
+    p.add_argument("bag")
+    p.add_argument("--rate", type=float, default=1.0, help="1 recorded rate (default), 0 as fast as subscribers keep up")
+    p.add_argument("--namespace", default="", help="publish under this namespace, e.g. /drone2")
+    p.add_argument("--best-effort", action="store_true", help="BEST_EFFORT instead of RELIABLE QoS")
+    p.add_argument("--wait-for-subscribers", type=int, default=1, help="subscribers per topic to wait for (0: none)")
+    p.set_defaults(func=_cmd_play)
+
+    p = sub.add_parser("simulate", help="render a simulated inspection flight into a bag with ground truth",
+                       description="Procedural aircraft with dents and paint damage on a cluttered floor under a "
+                                   "lamp, orbited by drones at three depression angles. Writes OUT/flight "
+                                   "(bag), OUT/truth/ (meshes, damage, poses, calibration, depth, masks), "
+                                   "OUT/calibration/ (chessboard images per drone) and OUT/contact_sheet.png.")
+    p.add_argument("out", help="output folder (created; must not hold a previous bag)")
+    p.add_argument("--preset", default="demo", choices=["demo", "tiny", "paper", "airliner"],
+                   help="demo: 2 drones x 36 images; tiny: for tests; paper: 201 images; airliner: 35 m span")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--drones", type=int, default=None, help="number of drones (default of the preset)")
+    p.add_argument("--images", type=int, default=None, help="images per drone (default of the preset)")
+    p.add_argument("--format", default="mcap", choices=["mcap", "db3", "bag"], help="bag format")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("demo", help="simulate a 2-drone flight with dents and run the pipeline on it",
+                       description="The main job with no arguments: simulate, then run every stage that is "
+                                   "available, writing everything under --out.")
+    p.add_argument("--out", default="demo_run", help="run folder (default ./demo_run)")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except WingInspectionError as err:
+        print(f"wing-inspect {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as err:
+        print(f"wing-inspect {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,85 @@
+"""Pinhole camera with plumb_bob (Brown-Conrady) distortion, the model of sensor_msgs/CameraInfo."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Intrinsics of one camera.
+
+    ``K`` is the 3x3 matrix in pixels; ``dist`` the distortion coefficients in the order of
+    ``distortion_model`` (plumb_bob: k1 k2 p1 p2 k3; rational_polynomial: k1 k2 p1 p2 k3 k4 k5 k6;
+    equidistant: k1 k2 k3 k4).
+    """
+
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    distortion_model: str = "plumb_bob"
+    name: str = "camera"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "K", np.asarray(self.K, dtype=np.float64).reshape(3, 3))
+        object.__setattr__(self, "dist", np.asarray(self.dist, dtype=np.float64).ravel())
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    def projection_matrix(self) -> np.ndarray:
+        """3x4 P of an unrectified monocular camera: ``[K | 0]``."""
+        return np.hstack([self.K, np.zeros((3, 1))])
+
+    def project(self, points_cam: np.ndarray) -> np.ndarray:
+        """Project points in the camera optical frame [N x 3] (m) to distorted pixels [N x 2].
+
+        Points behind the camera come back as NaN.
+        """
+        p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = p[:, 0] / z
+            yn = p[:, 1] / z
+        xd, yd = distort_normalized(xn, yn, self.dist, self.distortion_model)
+        uv = np.stack([self.fx * xd + self.K[0, 1] * yd + self.cx, self.fy * yd + self.cy], axis=1)
+        uv[z <= 0] = np.nan
+        return uv
+
+
+def distort_normalized(
+    x: np.ndarray, y: np.ndarray, dist: np.ndarray, model: str = "plumb_bob"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Apply lens distortion to normalised image coordinates (x = X/Z, y = Y/Z), as OpenCV does."""
+    d = np.zeros(8)
+    d[: min(8, len(dist))] = np.asarray(dist, dtype=np.float64)[:8]
+    if model == "equidistant":
+        r = np.hypot(x, y)
+        theta = np.arctan(r)
+        k1, k2, k3, k4 = d[:4]
+        theta_d = theta * (1 + k1 * theta**2 + k2 * theta**4 + k3 * theta**6 + k4 * theta**8)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(r > 1e-12, theta_d / r, 1.0)
+        return x * scale, y * scale
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return xd, yd

@@ -1,0 +1,94 @@
+"""What every node shares: the Fast DDS environment, parameters from config dataclasses, QoS, main()."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from wing_inspection.paths import config_file
+
+C = TypeVar("C")
+
+
+def configure_ros_environment() -> None:
+    """Point Fast DDS at our big-segment profile unless the user chose one; call before ``rclpy.init``.
+
+    Without it best-effort images above ~512 KiB are silently dropped (shared/design/ROS_WHEELS.md).
+    Discovery stays on this machine unless the user set a range.
+    """
+    if not os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"):
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(config_file("fastdds.xml"))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def declare_config(node: Any, cls: type[C]) -> C:
+    """Declare one ROS parameter per field of the config dataclass ``cls`` and return the values."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.parameter import Parameter
+
+    values = {}
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        descriptor = ParameterDescriptor(description=f.metadata.get("help", ""))
+        if isinstance(default, tuple):
+            kind = Parameter.Type.STRING_ARRAY if not default or isinstance(default[0], str) else (
+                Parameter.Type.DOUBLE_ARRAY if isinstance(default[0], float) else Parameter.Type.INTEGER_ARRAY)
+            param = node.declare_parameter(f.name, list(default) if default else kind, descriptor)
+            value = param.value
+            values[f.name] = tuple(value) if value is not None else ()
+        else:
+            values[f.name] = node.declare_parameter(f.name, default, descriptor).value
+    return cls(**values)
+
+
+def reliable_qos(depth: int = 10, transient_local: bool = False) -> Any:
+    """RELIABLE, KEEP_LAST ``depth``; TRANSIENT_LOCAL for latched topics (camera_info, clouds)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient_local else DurabilityPolicy.VOLATILE)
+
+
+def best_effort_qos(depth: int = 5) -> Any:
+    """BEST_EFFORT, KEEP_LAST ``depth`` (the sensor-data profile)."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def run_node(factory: Callable[[], Any], args: list[str] | None = None,
+             after_spin: Callable[[Any], int] | None = None) -> int:
+    """Standard node main: init, spin until shutdown or Ctrl-C, destroy, shutdown. Returns an exit code.
+
+    ``factory`` builds the node; a :class:`~wing_inspection.errors.WingInspectionError` raised there
+    (bad bag, bad parameter) is reported in one line and gives exit code 2.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    from wing_inspection.errors import WingInspectionError
+
+    configure_ros_environment()
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = factory()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except WingInspectionError as err:
+        print(f"error: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            if after_spin is not None:
+                code = code or after_spin(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
