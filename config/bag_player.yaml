@@ -1,0 +1,14 @@
+# ROS 2 parameters of bag_player (PlayerConfig in wing_inspection/io/playback.py).
+bag_player:
+  ros__parameters:
+    bag: ""
+    topics: []
+    namespace: ""
+    remap: []
+    rate: 1.0
+    reliable: true
+    depth: 50
+    wait_for_subscribers: 1
+    wait_timeout_s: 30.0
+    ack_timeout_s: 10.0
+    exit_when_done: true

@@ -1,0 +1,211 @@
+"""Evaluators against ground truth, used by tests and benchmarks: poses, point clouds, masks, findings."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from wing_inspection.core.mesh import LabelledMesh
+from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity ``dst ~ s * R @ src + t`` minimising squared error (Umeyama 1991); src, dst ``[N x 3]``."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    if len(src) < 3:
+        raise ValueError(f"need at least 3 point pairs for a similarity, got {len(src)}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var = (a**2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var) if with_scale else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
+    """Centre of a camera in the world frame (m)."""
+    T = np.asarray(cam_from_world, float)
+    return -T[:3, :3].T @ T[:3, 3]
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+@dataclass
+class PoseErrors:
+    """Estimated poses against truth after a similarity alignment of the camera centres."""
+
+    registered: int
+    total: int
+    scale: float
+    center_median_m: float
+    center_max_m: float
+    rotation_median_deg: float
+    rotation_max_deg: float
+    center_median_frac: float  # of the scene span
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate_poses(estimated: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray], span_m: float,
+                   with_scale: bool = True) -> PoseErrors:
+    """``estimated``/``truth``: image id -> 4x4 ``cam_from_world``. Unregistered images count in ``total`` only."""
+    ids = sorted(set(estimated) & set(truth))
+    if len(ids) < 3:
+        return PoseErrors(len(ids), len(truth), float("nan"), float("inf"), float("inf"), float("inf"),
+                          float("inf"), float("inf"))
+    ce = np.array([camera_center(estimated[i]) for i in ids])
+    ct = np.array([camera_center(truth[i]) for i in ids])
+    s, R, t = umeyama(ce, ct, with_scale)
+    err = np.linalg.norm((s * (R @ ce.T)).T + t - ct, axis=1)
+    rot = [rotation_angle_deg(np.asarray(estimated[i])[:3, :3] @ R.T @ np.asarray(truth[i])[:3, :3].T) for i in ids]
+    return PoseErrors(len(ids), len(truth), s, float(np.median(err)), float(err.max()), float(np.median(rot)),
+                      float(np.max(rot)), float(np.median(err)) / span_m)
+
+
+def sample_surface(mesh: LabelledMesh, n: int, rng: np.random.Generator,
+                   face_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points uniformly by area on the faces in ``face_mask`` -> (points ``[n x 3]``, face ids ``[n]``)."""
+    faces = np.flatnonzero(face_mask) if face_mask is not None else np.arange(len(mesh.faces))
+    area = mesh.face_areas()[faces]
+    chosen = faces[rng.choice(len(faces), size=n, p=area / area.sum())]
+    r1, r2 = rng.random(n), rng.random(n)
+    s1 = np.sqrt(r1)
+    w = np.stack([1 - s1, s1 * (1 - r2), s1 * r2], 1)
+    v = mesh.vertices[mesh.faces[chosen]]
+    return np.einsum("nk,nkd->nd", w, v), chosen
+
+
+def distance_to_mesh(points: np.ndarray, mesh: LabelledMesh) -> np.ndarray:
+    """Unsigned distance ``[N]`` (m) of each point to the mesh surface (Open3D ray-casting scene)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy().astype(np.float64)
+
+
+def closest_face(points: np.ndarray, mesh: LabelledMesh) -> np.ndarray:
+    """Index ``[N]`` of the face nearest each point."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    out = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    return out["primitive_ids"].numpy().astype(np.int64)
+
+
+@dataclass
+class CloudErrors:
+    """Accuracy (cloud -> truth) and completeness (truth -> cloud) of a point cloud."""
+
+    n_points: int
+    accuracy_median_m: float
+    accuracy_p90_m: float
+    completeness: float
+    threshold_m: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate_cloud(points: np.ndarray, truth: LabelledMesh, threshold_m: float, *,
+                   truth_samples: np.ndarray | None = None, n_samples: int = 100_000,
+                   rng: np.random.Generator | None = None) -> CloudErrors:
+    """Median / 90th percentile distance of ``points`` to ``truth``; share of truth samples within ``threshold_m``.
+
+    ``truth_samples`` restricts completeness to a region (e.g. the surface seen by >= 3 views).
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, float).reshape(-1, 3)
+    if len(points) == 0:
+        return CloudErrors(0, float("inf"), float("inf"), 0.0, threshold_m)
+    d = distance_to_mesh(points, truth)
+    if truth_samples is None:
+        truth_samples, _ = sample_surface(truth, n_samples, rng or np.random.default_rng(0))
+    nn, _ = cKDTree(points).query(truth_samples, k=1, distance_upper_bound=threshold_m)
+    return CloudErrors(len(points), float(np.median(d)), float(np.percentile(d, 90)),
+                       float(np.mean(np.isfinite(nn))), threshold_m)
+
+
+def mask_iou(pred: np.ndarray | Iterable[np.ndarray], truth: np.ndarray | Iterable[np.ndarray]) -> dict[str, float]:
+    """IoU per part over one or many label masks, plus ``mean`` over the parts present in the truth."""
+    preds = [pred] if isinstance(pred, np.ndarray) else list(pred)
+    truths = [truth] if isinstance(truth, np.ndarray) else list(truth)
+    inter = {p: 0 for p in AIRCRAFT_PARTS}
+    union = {p: 0 for p in AIRCRAFT_PARTS}
+    for a, b in zip(preds, truths, strict=True):
+        if a.shape != b.shape:
+            raise ValueError(f"mask shapes differ: {a.shape} vs {b.shape}")
+        for p in AIRCRAFT_PARTS:
+            pa, pb = a == int(p), b == int(p)
+            inter[p] += int(np.count_nonzero(pa & pb))
+            union[p] += int(np.count_nonzero(pa | pb))
+    out = {p.label: inter[p] / union[p] for p in AIRCRAFT_PARTS if union[p]}
+    out["mean"] = float(np.mean(list(out.values()))) if out else float("nan")
+    return out
+
+
+@dataclass
+class FindingMatch:
+    """Findings against the truth damage list."""
+
+    matched: list[tuple[int, int]]          # (finding index, damage id)
+    missed: list[int]                       # damage ids
+    false: list[int]                        # finding indices
+    position_errors_m: list[float]
+    depth_errors_mm: list[float]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate_findings(findings: list[Mapping], damages: list[Mapping], match_radius_m: float,
+                      kinds: Iterable[str] = ("dent", "bump")) -> FindingMatch:
+    """Greedy nearest matching of findings (``center_m``, ``depth_mm``) to damages of ``kinds``.
+
+    A damage is matched by the closest unmatched finding within ``match_radius_m`` (plus its radius).
+    Depth error compares ``depth_mm`` with the truth's signed ``depth_m``.
+    """
+    wanted = [d for d in damages if d["kind"] in set(kinds)]
+    pairs = []
+    for fi, f in enumerate(findings):
+        for d in wanted:
+            dist = float(np.linalg.norm(np.asarray(f["center_m"]) - np.asarray(d["center_m"])))
+            if dist <= match_radius_m + d.get("radius_m", 0.0):
+                pairs.append((dist, fi, d["id"]))
+    pairs.sort()
+    used_f, used_d, matched, pos, depth = set(), set(), [], [], []
+    by_id = {d["id"]: d for d in wanted}
+    for dist, fi, did in pairs:
+        if fi in used_f or did in used_d:
+            continue
+        used_f.add(fi)
+        used_d.add(did)
+        matched.append((fi, did))
+        pos.append(dist)
+        if "depth_mm" in findings[fi]:
+            depth.append(float(findings[fi]["depth_mm"]) - 1000.0 * float(by_id[did]["depth_m"]))
+    return FindingMatch(matched, [d["id"] for d in wanted if d["id"] not in used_d],
+                        [i for i in range(len(findings)) if i not in used_f], pos, depth)
+
+
+def part_label_agreement(points: np.ndarray, labels: np.ndarray, truth: LabelledMesh) -> float:
+    """Share of points whose label equals the part of the nearest truth face."""
+    faces = closest_face(points, truth)
+    return float(np.mean(truth.face_part[faces] == np.asarray(labels)))
+
+
+__all__ = ["Part", "umeyama", "evaluate_poses", "evaluate_cloud", "mask_iou", "evaluate_findings",
+           "sample_surface", "distance_to_mesh", "part_label_agreement", "camera_center"]

@@ -1,0 +1,1 @@
+"""The simulator: procedural aircraft with damage, hangar scene, drone flights rendered into bags with truth."""

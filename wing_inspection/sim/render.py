@@ -1,0 +1,321 @@
+"""Headless CPU renderer: Open3D ray casting through a distorted pinhole camera, procedural textures,
+Blinn-Phong shading with a point lamp and ray-traced soft shadows, then a camera model (optical blur,
+shot/read noise, JPEG).
+
+Pixel (u, v) looks along the ray whose *distorted* projection is (u, v): distortion is applied
+exactly as OpenCV's ``projectPoints`` models it (the ray is found by inverting the model per pixel),
+so the truth intrinsics reproject truth 3D points onto the rendered image.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.parts import Part
+from wing_inspection.sim.scene import M_BOOK, M_COIN, M_FLOOR, M_SKIN, M_STAND, M_WOOD, Scene, part_of_faces
+
+
+@dataclass
+class Render:
+    """One rendered view. ``rgb [H x W x 3]`` uint8 as the camera delivers it (after JPEG when asked),
+    ``depth [H x W]`` float32 z in the optical frame (m, 0 where nothing is hit), ``part [H x W]`` uint8
+    (:class:`Part`), ``face [H x W]`` int64 face index (-1: no hit)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    part: np.ndarray
+    face: np.ndarray
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]),
+            roll_rad: float = 0.0) -> np.ndarray:
+    """4x4 ``cam_from_world`` of a camera at ``eye`` looking at ``target`` (optical frame: x right, y down)."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    if roll_rad:
+        c, s = math.cos(roll_rad), math.sin(roll_rad)
+        x, y = c * x + s * y, -s * x + c * y
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z])
+    T[:3, 3] = -T[:3, :3] @ eye
+    return T
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_rays_cached(key: tuple) -> np.ndarray:
+    width, height, K, dist, ss = key
+    K = np.array(K).reshape(3, 3)
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    u = (np.arange(width)[:, None] + offs[None]).ravel()
+    v = (np.arange(height)[:, None] + offs[None]).ravel()
+    uu, vv = np.meshgrid(u, v)
+    pts = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2).astype(np.float64)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+    xy = cv2.undistortPoints(pts, K, np.array(dist), criteria=crit).reshape(-1, 2)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], 1)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def pixel_rays(cam: CameraModel, supersample: int = 1) -> np.ndarray:
+    """Unit ray directions in the optical frame, ``[(H*ss) * (W*ss) x 3]`` row-major (sub-pixel rows)."""
+    key = (cam.width, cam.height, tuple(cam.K.ravel()), tuple(cam.dist.ravel()), supersample)
+    return _pixel_rays_cached(key)
+
+
+class _Noise2D:
+    """Smooth periodic value noise in [-1, 1] from a seeded lattice."""
+
+    def __init__(self, seed: int, size: int = 256) -> None:
+        self.size = size
+        grid = np.random.default_rng(seed).uniform(-1, 1, (size, size)).astype(np.float32)
+        # periodic blur: blur a 3x3 tiling and keep the middle
+        tiled = cv2.GaussianBlur(np.tile(grid, (3, 3)), (0, 0), 1.0)
+        self.grid = np.ascontiguousarray(tiled[size:2 * size, size:2 * size])
+        self.grid /= np.abs(self.grid).max()
+
+    def __call__(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        n = self.size
+        x, y = np.mod(u, n), np.mod(v, n)
+        x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+        fx, fy = x - x0, y - y0
+        fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+        x1, y1 = (x0 + 1) % n, (y0 + 1) % n
+        g = self.grid
+        top = g[y0, x0] * (1 - fx) + g[y0, x1] * fx
+        bot = g[y1, x0] * (1 - fx) + g[y1, x1] * fx
+        return top * (1 - fy) + bot * fy
+
+
+@functools.lru_cache(maxsize=4)
+def _noise(seed: int) -> _Noise2D:
+    return _Noise2D(seed)
+
+
+@functools.lru_cache(maxsize=4)
+def _marking(text: str) -> np.ndarray:
+    """A registration marking as a [0, 1] ink mask, 1 = ink."""
+    img = np.zeros((120, 120 * len(text) // 2 + 40), np.uint8)
+    cv2.putText(img, text, (10, 100), cv2.FONT_HERSHEY_DUPLEX, 3.6, 255, 9, cv2.LINE_AA)
+    return img.astype(np.float32) / 255.0
+
+
+def _sample_mask(mask: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Nearest sample of ``mask`` at normalised (u, v) in [0, 1]^2 (0 outside)."""
+    h, w = mask.shape
+    inside = (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
+    out = np.zeros(u.shape, np.float32)
+    out[inside] = mask[(v[inside] * h).astype(int), (u[inside] * w).astype(int)]
+    return out
+
+
+def skin_albedo(scene: Scene, part: np.ndarray, uv: np.ndarray, pos: np.ndarray, normal: np.ndarray,
+                fuselage_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear albedo ``[N x 3]`` and specular weight ``[N]`` of the painted skin (livery, panel lines,
+    rivets, registration marking, grime, and the texture-only damage)."""
+    b = scene.span_m
+    n = len(part)
+    noise = _noise(scene.texture_seed)
+    a_m, b_m = uv[:, 0], uv[:, 1]
+    alb = np.empty((n, 3))
+    fus = part == Part.FUSELAGE
+    wing = (part == Part.LEFT_WING) | (part == Part.RIGHT_WING)
+    tail = part == Part.TAIL
+    alb[fus] = [0.80, 0.81, 0.82]
+    alb[wing] = [0.60, 0.62, 0.64]
+    alb[tail] = [0.78, 0.79, 0.80]
+    spec = np.full(n, 0.30)
+    # fuselage livery: cheatline, grey belly, cabin windows, registration marking on both sides
+    if fus.any():
+        theta = b_m[fus] / fuselage_radius_m
+        side = np.sin(theta)
+        sub = alb[fus]
+        sub[(side > -0.28) & (side < -0.10)] = [0.04, 0.10, 0.35]
+        sub[side < -0.72] = [0.52, 0.53, 0.55]
+        a_f = a_m[fus]
+        length = b * 1.05
+        win = ((side > 0.12) & (side < 0.26) & (np.mod(a_f, 0.022 * b) < 0.009 * b)
+               & (a_f > 0.17 * length) & (a_f < 0.68 * length))
+        sub[win] = [0.03, 0.035, 0.05]
+        ink = _marking("WI-AEC")
+        cos_side = np.cos(theta)
+        for sgn in (1.0, -1.0):  # left side reads nose-to-tail, right side tail-to-nose
+            vv = (side - 0.32) / -0.33
+            uu = (a_f - 0.42 * length) / (0.30 * length)
+            uu = uu if sgn > 0 else 1 - uu
+            m = _sample_mask(ink, uu, vv) * ((cos_side * sgn) > 0)
+            sub = sub * (1 - m[:, None]) + m[:, None] * np.array([0.05, 0.06, 0.12])
+        alb[fus] = sub
+    if tail.any():  # a red logo band on the fin
+        t_pos = pos[tail]
+        fin = (np.abs(t_pos[:, 1]) < 0.02 * b) & (t_pos[:, 2] > (scene.aircraft_center[2] + 0.09 * b))
+        alb[np.flatnonzero(tail)[fin]] = [0.55, 0.04, 0.05]
+    # panel lines and rivet rows, in surface coordinates
+    pa, pb, lw = 0.085 * b, 0.055 * b, 0.0011 * b
+    ma, mb = np.mod(a_m, pa), np.mod(b_m, pb)
+    line = (ma < lw) | (mb < lw)
+    rivet_pitch, rivet_r = 0.0065 * b, 0.0007 * b
+    ra = np.minimum(np.abs(ma - 4 * lw), np.abs(mb - 4 * lw))
+    rb = np.where(np.abs(ma - 4 * lw) < np.abs(mb - 4 * lw), np.mod(b_m, rivet_pitch), np.mod(a_m, rivet_pitch))
+    rivet = np.hypot(ra, rb - rivet_pitch / 2) < rivet_r
+    shade = np.ones(n)
+    shade[line] *= 0.68
+    shade[rivet] *= 0.86
+    # grime: low-frequency blotches and streaks, a few percent
+    grime = 1 + 0.045 * noise(a_m / (0.05 * b), b_m / (0.05 * b)) + 0.02 * noise(a_m / (0.006 * b) + 77,
+                                                                                    b_m / (0.03 * b))
+    alb *= (shade * grime)[:, None]
+    # texture-only damage
+    for dmg in scene.damages:
+        if dmg.kind not in ("paint", "scratch"):
+            continue
+        rel = pos - dmg.center_m
+        dist = np.linalg.norm(rel, axis=1)
+        near = (dist < 1.3 * dmg.radius_m) & (part == int(dmg.part)) & (normal @ dmg.normal > 0.3)
+        if not near.any():
+            continue
+        t1 = np.cross(dmg.normal, [0.0, 0.0, 1.0] if abs(dmg.normal[2]) < 0.9 else [1.0, 0.0, 0.0])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(dmg.normal, t1)
+        x1, x2 = rel[near] @ t1, rel[near] @ t2
+        idx = np.flatnonzero(near)
+        if dmg.kind == "paint":
+            ang = np.arctan2(x2, x1)
+            edge = dmg.radius_m * (1 + 0.22 * noise(np.cos(ang) * 6 + 11, np.sin(ang) * 6 + 3))
+            inside = dist[near] < edge
+            primer = np.array([0.50, 0.52, 0.22]) * (1 + 0.08 * noise(x1[inside] / (0.003 * b), x2[inside] / (0.003 * b)))[:, None]
+            alb[idx[inside]] = primer
+            spec[idx[inside]] = 0.08
+        else:
+            hitline = np.zeros(len(idx), bool)
+            for k, off in enumerate((-0.35, -0.05, 0.2, 0.4)):
+                along = x1 * math.cos(0.3 * k) + x2 * math.sin(0.3 * k)
+                across = -x1 * math.sin(0.3 * k) + x2 * math.cos(0.3 * k)
+                hitline |= (np.abs(across - off * dmg.radius_m) < 0.0009 * b) & (np.abs(along) < dmg.radius_m)
+            alb[idx[hitline]] = [0.25, 0.25, 0.27]
+            spec[idx[hitline]] = 0.7
+    return np.clip(alb, 0, 1), spec
+
+
+def background_albedo(scene: Scene, material: np.ndarray, face: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear albedo and specular weight of floor, stand and clutter."""
+    b = scene.span_m
+    noise = _noise(scene.texture_seed + 1)
+    x, y, z = pos[:, 0], pos[:, 1], pos[:, 2]
+    alb = scene.face_color[face].copy()
+    spec = np.zeros(len(face))
+    fl = material == M_FLOOR
+    if fl.any():
+        fx, fy = x[fl], y[fl]
+        concrete = (1 + 0.22 * noise(fx / (0.09 * b), fy / (0.09 * b)) + 0.12 * noise(fx / (0.012 * b) + 40, fy / (0.012 * b))
+                    + 0.08 * noise(fx / (0.002 * b) + 90, fy / (0.002 * b)))
+        joint = (np.mod(fx, 0.6 * b) < 0.004 * b) | (np.mod(fy, 0.6 * b) < 0.004 * b)
+        sub = alb[fl] * concrete[:, None] * scene.floor_tint
+        sub[joint] *= 0.45
+        safety = np.abs(fy - 0.95 * b) < 0.02 * b
+        sub[safety] = [0.65, 0.5, 0.02]
+        alb[fl] = sub
+        spec[fl] = 0.04
+    wd = material == M_WOOD
+    if wd.any():
+        grain = 0.82 + 0.18 * np.sin(2 * np.pi * ((x[wd] + 0.5 * y[wd]) / (0.004 * b) + 3 * noise(x[wd] / (0.02 * b), z[wd] / (0.02 * b))))
+        alb[wd] *= grain[:, None]
+    bk = material == M_BOOK
+    if bk.any():
+        print_ = 1 + 0.25 * noise(x[bk] / (0.004 * b) + 5, y[bk] / (0.004 * b) + z[bk] / (0.004 * b))
+        alb[bk] *= print_[:, None]
+        spec[bk] = 0.1
+    cn = material == M_COIN
+    spec[cn] = 0.8
+    st = material == M_STAND
+    spec[st] = 0.2
+    return np.clip(alb, 0, 1), spec
+
+
+def render(scene: Scene, cam: CameraModel, cam_from_world: np.ndarray, rng: np.random.Generator, *,
+           fuselage_radius_m: float, sensor_noise: bool = True, jpeg_quality: int | None = 92,
+           blur_sigma_px: float = 0.6, exposure: float = 1.0) -> Render:
+    """Render ``scene`` seen by ``cam`` at ``cam_from_world`` (4x4)."""
+    H, W = cam.height, cam.width
+    dirs_cam = pixel_rays(cam)
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    center = -R.T @ t
+    dirs = dirs_cam @ R
+    rays = np.concatenate([np.broadcast_to(center, dirs.shape), dirs], 1).astype(np.float32)
+    hit = scene.raycaster.cast_rays(o3d.core.Tensor(rays))
+    t_hit = hit["t_hit"].numpy()
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    ok = np.isfinite(t_hit)
+    prim[~ok] = -1
+    idx = np.flatnonzero(ok)
+    face = prim[idx]
+    bary = hit["primitive_uvs"].numpy()[idx].astype(np.float64)
+    w = np.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], 1)
+    tri = scene.mesh.faces[face]
+    pos = center + dirs[idx] * t_hit[idx, None].astype(np.float64)
+    normal = np.einsum("nk,nkd->nd", w, scene.vertex_normals[tri])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    view = dirs[idx]
+    flip = np.einsum("nd,nd->n", normal, view) > 0
+    normal[flip] *= -1
+    material = scene.face_material[face]
+    albedo = np.zeros((len(idx), 3))
+    spec_w = np.zeros(len(idx))
+    skin = material == M_SKIN
+    if skin.any():
+        uv = np.einsum("nk,nkd->nd", w[skin], scene.mesh.surface_uv[tri[skin]])
+        a, s = skin_albedo(scene, scene.mesh.face_part[face[skin]], uv, pos[skin], normal[skin], fuselage_radius_m)
+        albedo[skin], spec_w[skin] = a, s
+    if (~skin).any():
+        a, s = background_albedo(scene, material[~skin], face[~skin], pos[~skin])
+        albedo[~skin], spec_w[~skin] = a, s
+    # lamp: inverse-square falloff normalised at the aircraft, soft shadows from a jittered point
+    light = scene.light
+    lpos = light.position + (rng.normal(0, light.radius_m / 2, (len(idx), 3)) if light.radius_m else 0)
+    to_l = lpos - pos
+    dist_l = np.linalg.norm(to_l, axis=1)
+    ldir = to_l / dist_l[:, None]
+    eps = 1e-4 * scene.span_m
+    srays = np.concatenate([pos + normal * eps, ldir], 1).astype(np.float32)
+    th = scene.raycaster.cast_rays(o3d.core.Tensor(srays))["t_hit"].numpy()
+    occluded = th < dist_l - eps  # blockers beyond the lamp do not count
+    vis = (~occluded).astype(np.float64)
+    ref = np.linalg.norm(light.position - scene.aircraft_center)
+    atten = light.intensity * (ref / dist_l) ** 2
+    ndl = np.clip(np.einsum("nd,nd->n", normal, ldir), 0, None)
+    half = ldir - view
+    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
+    ndh = np.clip(np.einsum("nd,nd->n", normal, half), 0, None)
+    direct = vis * atten
+    color = albedo * (light.ambient + 0.85 * ndl * direct)[:, None] + (spec_w * ndh**60 * direct * 0.9)[:, None]
+    img = np.zeros((H * W, 3))
+    img[:] = [0.05, 0.055, 0.06]  # hangar walls far away
+    wall = np.flatnonzero(~ok)
+    if len(wall):
+        img[wall] *= (1 + 0.6 * np.clip(dirs[wall, 2], 0, 1))[:, None]
+    img[idx] = color * exposure
+    srgb = np.clip(img, 0, 1) ** (1 / 2.2)
+    srgb = srgb.reshape(H, W, 3).astype(np.float32)
+    if blur_sigma_px > 0:
+        srgb = cv2.GaussianBlur(srgb, (0, 0), blur_sigma_px)
+    dn = srgb * 255.0
+    if sensor_noise:
+        dn = dn + rng.normal(0, 1, dn.shape) * np.sqrt(0.8 + 0.03 * dn)
+    rgb = np.clip(np.round(dn), 0, 255).astype(np.uint8)
+    if jpeg_quality:
+        ok_enc, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        rgb = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    depth = np.zeros(H * W, np.float32)
+    depth[idx] = (t_hit[idx] * dirs_cam[idx, 2]).astype(np.float32)
+    part = part_of_faces(scene, prim).reshape(H, W)
+    part[~ok.reshape(H, W)] = 0
+    return Render(rgb=rgb, depth=depth.reshape(H, W), part=part, face=prim.reshape(H, W))
