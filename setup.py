@@ -24,6 +24,7 @@ setup(
         "console_scripts": [
             "wing-inspect = wing_inspection.cli:main",
             "bag_player = wing_inspection.nodes.bag_player:main",
+            "calibration_node = wing_inspection.nodes.calibration_node:main",
         ],
     },
 )

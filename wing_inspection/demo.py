@@ -18,6 +18,32 @@ from wing_inspection.sim.flight import SimConfig, bag_path_for, simulate_to_fold
 log = logging.getLogger(__name__)
 
 
+def _calibrate_drones(bag: Path, sim_dir: Path, out: Path, drones: int) -> None:
+    from wing_inspection.core.calibration import (
+        CalibrationConfig, calibrate_from_chessboard, check_quality, max_distortion_difference_px, select_views)
+    from wing_inspection.core.calibration_output import write_calibration
+    from wing_inspection.sim.flight import camera_from_json, drone_name, load_truth
+
+    truth = load_truth(sim_dir)
+    board = truth["calibration"]["board"]
+    for k in range(drones):
+        name = drone_name(k)
+        cfg = CalibrationConfig(board_cols=board["cols"], board_rows=board["rows"], square_size_m=board["square_m"],
+                                camera_name=name)
+        with BagReader(bag) as reader:
+            frames = ((f"{name}@{stamp}", rgb) for stamp, rgb in reader.images(f"/{name}/calibration/image_raw"))
+            views = select_views(frames, cfg, min_distance=0.0)
+        result = calibrate_from_chessboard(views, cfg)
+        check_quality(result)
+        write_calibration(result, out / name)
+        true_cam = camera_from_json(truth["poses"]["cameras"][name])
+        est = result.camera
+        print(f"  {name}: {len(result.used_views)} views, RMS {result.rms_px:.3f} px; vs truth: fx "
+              f"{100 * (est.fx / true_cam.fx - 1):+.3f} %, cx {est.cx - true_cam.cx:+.2f} px, cy "
+              f"{est.cy - true_cam.cy:+.2f} px, distortion field {max_distortion_difference_px(est, true_cam):.2f} px "
+              f"-> {out / name / 'camera_info.yaml'}")
+
+
 def run_demo(out: Path, seed: int = 0) -> int:
     """Run the demo into ``out``; returns an exit code."""
     out = Path(out)
@@ -29,11 +55,13 @@ def run_demo(out: Path, seed: int = 0) -> int:
         simulate_to_folder(cfg, sim_dir, progress=True)
     else:
         print(f"[1/3] simulation found in {sim_dir} (delete it to simulate again)")
-    print(f"[2/3] bag summary of {bag}")
+    print(f"[2/4] bag summary of {bag}")
     with BagReader(bag) as reader:
         summary = bag_summary(reader)
     print(format_summary(summary))
     (out / "bag_info.json").write_text(json.dumps(summary, indent=2))
-    print(f"[3/3] contact sheet: {sim_dir / 'contact_sheet.png'}; ground truth: {sim_dir / 'truth'}")
-    print("later stages (calibration, features, poses, segmentation, dense, report) join the demo as they land")
+    print("[3/4] module 1: calibrating each drone's camera from its chessboard views")
+    _calibrate_drones(bag, sim_dir, out / "calibration", cfg.drones)
+    print(f"[4/4] contact sheet: {sim_dir / 'contact_sheet.png'}; ground truth: {sim_dir / 'truth'}")
+    print("later stages (features, poses, segmentation, dense, report) join the demo as they land")
     return 0

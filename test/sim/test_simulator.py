@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from wing_inspection.cli import main as cli_main
+from wing_inspection.core.calibration import detect_corners
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.evaluation import distance_to_mesh
 from wing_inspection.core.mesh import read_ply, write_ply
@@ -166,19 +167,18 @@ def test_chessboard_corners_reproject_onto_the_rendering():
     errors, obj, img_pts = [], [], []
     for T in poses:
         img = render_board(cam, board, T, rng, noise=False)
-        ok, corners = cv2.findChessboardCornersSB(img, (9, 6), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)
-        assert ok
-        corners = corners.reshape(-1, 2)
+        corners, _ = detect_corners(img, 9, 6)  # sector-based detector + sub-pixel refinement
+        assert corners is not None
         truth = project_corners(cam, board, T)
         if np.linalg.norm(corners[0] - truth[0]) > np.linalg.norm(corners[-1] - truth[0]):
             corners = corners[::-1]
         err = np.linalg.norm(corners - truth, axis=1)
         if angle_deg(T) < 20:  # detectors are unbiased only on near-fronto-parallel boards
             errors.append(err.mean())
-        assert err.mean() < 0.25
+        assert err.mean() < 0.1
         obj.append(board.corners().astype(np.float32))
         img_pts.append(corners.astype(np.float32))
-    assert len(errors) >= 2 and max(errors) < 0.05
+    assert len(errors) >= 2 and np.mean(errors) < 0.05 and max(errors) < 0.08
     rms, K, dist, _, _ = cv2.calibrateCamera(obj, img_pts, (cam.width, cam.height), None, None)
     assert rms < 0.1
     assert np.allclose(K[[0, 1, 0, 1], [0, 1, 2, 2]], cam.K[[0, 1, 0, 1], [0, 1, 2, 2]], rtol=2e-3)

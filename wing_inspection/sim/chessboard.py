@@ -36,32 +36,49 @@ def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
 
 
 def board_poses(cam: CameraModel, board: Board, n: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """``n`` 4x4 ``cam_from_board`` poses spread over the image, tilted up to ~40 degrees."""
-    poses = []
-    w_m = (board.cols + 1) * board.square_m
-    grid = [(gx, gy) for gy in (0.28, 0.5, 0.72) for gx in (0.25, 0.42, 0.58, 0.75)]
+    """``n`` 4x4 ``cam_from_board`` poses of a careful capture: the board pushed into every corner and
+    against every edge of the image (where distortion is strongest), tilted up to ~35 degrees."""
     sq = board.square_m
-    outline = np.array([[-1.8 * sq, -1.8 * sq, 0], [(board.cols + 0.8) * sq, -1.8 * sq, 0],
-                        [(board.cols + 0.8) * sq, (board.rows + 0.8) * sq, 0], [-1.8 * sq, (board.rows + 0.8) * sq, 0]])
-    k = 0
-    while len(poses) < n:
-        gx, gy = grid[k % len(grid)]
-        k += 1
-        target = np.array([gx * cam.width, gy * cam.height]) + rng.normal(0, 0.03, 2) * [cam.width, cam.height]
-        fill = rng.uniform(0.35, 0.55)  # board width / image width
-        z = cam.fx * w_m / (fill * cam.width)
-        R = _rotation(rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3))
-        centre_board = np.array([(board.cols - 1) * sq / 2, (board.rows - 1) * sq / 2, 0])
-        ray = np.array([(target[0] - cam.cx) / cam.fx, (target[1] - cam.cy) / cam.fy, 1.0])
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = ray * z - R @ centre_board
-        # the whole sheet must be in view, with a margin
-        uv = cam.project(outline @ R.T + T[:3, 3])
-        margin = 0.02 * cam.width
-        if np.all(np.isfinite(uv)) and uv[:, 0].min() > margin and uv[:, 1].min() > margin \
-                and uv[:, 0].max() < cam.width - margin and uv[:, 1].max() < cam.height - margin:
-            poses.append(T)
+    outline = np.array([[-1.5 * sq, -1.5 * sq, 0], [(board.cols + 0.5) * sq, -1.5 * sq, 0],
+                        [(board.cols + 0.5) * sq, (board.rows + 0.5) * sq, 0], [-1.5 * sq, (board.rows + 0.5) * sq, 0]])
+    centre_board = np.array([(board.cols - 1) * sq / 2, (board.rows - 1) * sq / 2, 0])
+    w_m = (board.cols + 2) * sq
+    corners = [(-1, -1), (1, -1), (-1, 1), (1, 1)]
+    places = corners + [(0, -1), (0, 1), (-1, 0), (1, 0)] + corners + [(0, 0)]
+    margin = 0.006 * cam.width
+    poses = []
+    for k in range(n):
+        sx, sy = places[k % len(places)]
+        for attempt in range(200):
+            big = sx == 0 or sy == 0
+            fill = (rng.uniform(0.45, 0.6) if big else rng.uniform(0.3, 0.42)) * 0.99**attempt
+            z = cam.fx * w_m / (fill * cam.width)
+            tilt = 0.6 * 0.99**attempt
+            R = _rotation(rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.uniform(-0.3, 0.3))
+            t = np.array([0.0, 0.0, z]) - R @ centre_board
+            # slide the board in its depth plane until its sheet touches the chosen corner/edge
+            for _ in range(3):
+                uv = cam.project(outline @ R.T + t)
+                if not np.all(np.isfinite(uv)):
+                    break
+                shift = np.zeros(2)
+                for axis, side, size in ((0, sx, cam.width), (1, sy, cam.height)):
+                    if side < 0:
+                        shift[axis] = margin + 1 - uv[:, axis].min()
+                    elif side > 0:
+                        shift[axis] = size - margin - 1 - uv[:, axis].max()
+                    else:
+                        shift[axis] = size / 2 - uv[:, axis].mean() + rng.normal(0, 0.03) * size
+                t[:2] += shift / np.array([cam.fx, cam.fy]) * t[2]
+            uv = cam.project(outline @ R.T + t)
+            if np.all(np.isfinite(uv)) and uv[:, 0].min() > margin and uv[:, 1].min() > margin \
+                    and uv[:, 0].max() < cam.width - margin and uv[:, 1].max() < cam.height - margin:
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, t
+                poses.append(T)
+                break
+        else:
+            raise ValueError(f"cannot fit a {board.cols}x{board.rows} board into a {cam.width}x{cam.height} view")
     return poses
 
 
@@ -105,8 +122,8 @@ def render_board(cam: CameraModel, board: Board, cam_from_board: np.ndarray, rng
     dark = 0.5 * (1 + sx * sy)
     in_sq = (_filtered_step(fx + 1, wx) * _filtered_step(board.cols - fx, wx)
              * _filtered_step(fy + 1, wy) * _filtered_step(board.rows - fy, wy))
-    on_paper = (_filtered_step(fx + 1.8, wx) * _filtered_step(board.cols + 0.8 - fx, wx)
-                * _filtered_step(fy + 1.8, wy) * _filtered_step(board.rows + 0.8 - fy, wy))
+    on_paper = (_filtered_step(fx + 1.5, wx) * _filtered_step(board.cols + 0.5 - fx, wx)
+                * _filtered_step(fy + 1.5, wy) * _filtered_step(board.rows + 0.5 - fy, wy))
     on_paper = np.where(s.reshape(H, W) > 0, np.nan_to_num(on_paper), 0.0)
     d3 = dirs.reshape(H, W, 3)
     wall = 0.35 + 0.05 * np.sin(d3[..., 0] * 40) * np.cos(d3[..., 1] * 33)
@@ -118,7 +135,7 @@ def render_board(cam: CameraModel, board: Board, cam_from_board: np.ndarray, rng
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
     dn = img * 255
     if noise:
-        dn = dn + rng.normal(0, 1, dn.shape) * np.sqrt(0.5 + 0.02 * dn)
+        dn = dn + rng.normal(0, 1, dn.shape) * np.sqrt(0.3 + 0.006 * dn)  # calibration: good light, low ISO
     return np.clip(np.round(dn), 0, 255).astype(np.uint8)
 
 

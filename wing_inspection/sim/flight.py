@@ -75,7 +75,8 @@ class SimConfig:
         "help": "depression angles of the high, middle and low orbits"})
     orbit_fill: float = field(default=0.9, metadata={"help": "aircraft half-span / half image width at the aim"})
     image_period_s: float = field(default=0.5, metadata={"help": "time between images of one drone"})
-    calib_views: int = field(default=12, metadata={"help": "chessboard views per drone"})
+    calib_views: int = field(default=20, metadata={
+        "help": "chessboard views per drone (a careful capture; the paper used 12)"})
     board_cols: int = field(default=9, metadata={"help": "chessboard inner corners across"})
     board_rows: int = field(default=6, metadata={"help": "chessboard inner corners down"})
     board_square_m: float = field(default=0.022, metadata={"help": "chessboard square size (paper: 22 mm)"})
@@ -93,11 +94,11 @@ class SimConfig:
     def preset(cls, name: str, **overrides: Any) -> "SimConfig":
         """``tiny`` (tests), ``demo`` (2 drones x 36), ``paper`` (1 drone x 201, 6x6 board), ``airliner`` (35.8 m)."""
         presets = {
-            "tiny": dict(drones=2, images_per_drone=6, width=320, height=240, seg_images=6, seg_width=256,
+            "tiny": dict(drones=2, images_per_drone=6, width=320, height=240, calib_views=12, seg_images=6, seg_width=256,
                          seg_height=192, n_clutter=8, aircraft=AircraftParams(edge_length=1 / 120)),
             "demo": dict(),
             "paper": dict(drones=1, images_per_drone=201, width=1024, height=768, board_cols=6, board_rows=6,
-                          seg_images=209),
+                          calib_views=12, seg_images=209),
             "airliner": dict(aircraft=AircraftParams.airliner(), width=1280, height=960, n_clutter=10),
         }
         if name not in presets:
