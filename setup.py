@@ -25,6 +25,7 @@ setup(
             "wing-inspect = wing_inspection.cli:main",
             "bag_player = wing_inspection.nodes.bag_player:main",
             "calibration_node = wing_inspection.nodes.calibration_node:main",
+            "feature_node = wing_inspection.nodes.feature_node:main",
         ],
     },
 )

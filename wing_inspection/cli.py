@@ -131,6 +131,53 @@ def _print_calibration(result) -> None:
           + (f"; few corners in: {', '.join(cov.missing_regions)}" if cov.missing_regions else ""))
 
 
+def _load_images(source: str, topic: str | None, limit: int) -> list[tuple[str, "np.ndarray"]]:
+    """RGB images of a folder (sorted by name) or of an image topic of a bag (time order)."""
+    import cv2
+
+    from wing_inspection.errors import WingInspectionError
+
+    src = Path(source)
+    if src.is_dir() and not (src / "metadata.yaml").exists() and not list(src.glob("*.mcap")) and not list(src.glob("*.db3")):
+        files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:limit]
+        if not files:
+            raise WingInspectionError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {src}")
+        out = []
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if img is None:
+                raise WingInspectionError(f"{f} is not a readable image")
+            out.append((f.name, cv2.cvtColor(img, cv2.COLOR_BGR2RGB)))
+        return out
+    from wing_inspection.io.bag import BagReader
+
+    with BagReader(src) as reader:
+        name = topic or next((t for t in reader.image_topics() if "calibration" not in t), None)
+        if name is None:
+            raise WingInspectionError(f"{src} has no image topic")
+        out = []
+        for stamp, rgb in reader.images(name):
+            out.append((f"{name}@{stamp}", rgb))
+            if len(out) >= limit:
+                break
+        return out
+
+
+def _cmd_study_features(args: argparse.Namespace) -> int:
+    from wing_inspection.core.feature_study import study_features, write_study
+    from wing_inspection.core.features import FeatureConfig
+
+    cfg = FeatureConfig(extractor=args.extractor, matcher="mutual_nn", superpoint_weights=args.superpoint_weights or "",
+                        resize_long_edge=args.resize)
+    images = _load_images(args.source, args.topic, args.max_images)
+    print(f"studying {len(images)} images with {cfg.extractor}")
+    study = study_features(images, cfg)
+    paths = write_study(study, images, Path(args.out))
+    print(paths["table"].read_text())
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 
@@ -198,6 +245,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="write even when the quality gate fails")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("study-features", help="the paper's feature study: Table 1, Fig. 13, Fig. 11c",
+                       description="Keypoint count for confidence thresholds v1 in {0.01..0.04}, the cumulative "
+                                   "share of mutual nearest-neighbour matches under distance v2 in 0.1..1.0 "
+                                   "(adjacent images), and the trace figure of one pair.")
+    p.add_argument("source", help="bag (first non-calibration image topic, or --topic) or folder of images")
+    p.add_argument("--topic", help="image topic of the bag")
+    p.add_argument("--extractor", default="aliked", choices=["aliked", "superpoint", "sift"])
+    p.add_argument("--superpoint-weights", help="official SuperPoint weights (for --extractor superpoint)")
+    p.add_argument("--resize", type=int, default=1024, help="long edge the network sees (0: full size)")
+    p.add_argument("--max-images", type=int, default=12)
+    p.add_argument("--out", default="feature_study", help="output folder")
+    p.set_defaults(func=_cmd_study_features)
 
     p = sub.add_parser("demo", help="simulate a 2-drone flight with dents and run the pipeline on it",
                        description="The main job with no arguments: simulate, then run every stage that is "

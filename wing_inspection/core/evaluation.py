@@ -201,6 +201,57 @@ def evaluate_findings(findings: list[Mapping], damages: list[Mapping], match_rad
                         [i for i in range(len(findings)) if i not in used_f], pos, depth)
 
 
+def correspondence_errors(kp0: np.ndarray, kp1: np.ndarray, indices: np.ndarray, cam0, T0: np.ndarray,
+                          depth0: np.ndarray, cam1, T1: np.ndarray, depth1: np.ndarray | None = None,
+                          edge_rel: float = 0.02, occlusion_rel: float = 0.01) -> np.ndarray:
+    """Pixel error ``[M]`` of matches against the truth: keypoint 0 lifted with its true depth (z, m) and
+    pose, reprojected into image 1 with the true camera.
+
+    NaN marks matches the truth cannot judge: no depth at keypoint 0, a depth discontinuity within
+    2 px of it (silhouettes and object edges, where the 3D point is not fixed to one surface), or, with
+    ``depth1``, a point hidden in image 1.
+    """
+    import cv2
+
+    p0 = kp0[indices[:, 0]].astype(np.float64)
+    p1 = kp1[indices[:, 1]].astype(np.float64)
+    h, w = depth0.shape
+    u = np.clip(np.round(p0[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(p0[:, 1]).astype(int), 0, h - 1)
+    # inverse depth is linear across the image of a plane: interpolate it at the sub-pixel keypoint
+    x0 = np.clip(np.floor(p0[:, 0]).astype(int), 0, w - 2)
+    y0 = np.clip(np.floor(p0[:, 1]).astype(int), 0, h - 2)
+    fx = np.clip(p0[:, 0] - x0, 0, 1)
+    fy = np.clip(p0[:, 1] - y0, 0, 1)
+    with np.errstate(divide="ignore"):
+        inv = np.where(depth0 > 0, 1.0 / depth0.astype(np.float64), 0.0)
+    inv_z = ((1 - fy) * ((1 - fx) * inv[y0, x0] + fx * inv[y0, x0 + 1])
+             + fy * ((1 - fx) * inv[y0 + 1, x0] + fx * inv[y0 + 1, x0 + 1]))
+    with np.errstate(divide="ignore"):
+        z = np.where(inv_z > 0, 1.0 / np.maximum(inv_z, 1e-12), 0.0)
+    pad = np.pad(depth0, 2, mode="edge")
+    nb = np.stack([pad[v + 2 + dy, u + 2 + dx] for dy in range(-2, 3) for dx in range(-2, 3)], 1)
+    edge = (nb.min(1) <= 0) | (nb.max(1) - nb.min(1) > edge_rel * np.maximum(z, 1e-9))
+    xy = cv2.undistortPoints(p0.reshape(-1, 1, 2), cam0.K, cam0.dist,
+                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)).reshape(-1, 2)
+    X0 = np.concatenate([xy, np.ones((len(xy), 1))], 1) * z[:, None]
+    Xw = (X0 - T0[:3, 3]) @ T0[:3, :3]
+    X1 = Xw @ T1[:3, :3].T + T1[:3, 3]
+    proj = cam1.project(X1)
+    err = np.linalg.norm(proj - p1, axis=1)
+    bad = (z <= 0) | edge | ~np.isfinite(err)
+    if depth1 is not None:
+        h1, w1 = depth1.shape
+        ok = np.isfinite(proj).all(1)
+        ui = np.clip(np.round(np.nan_to_num(proj[:, 0])).astype(int), 0, w1 - 1)
+        vi = np.clip(np.round(np.nan_to_num(proj[:, 1])).astype(int), 0, h1 - 1)
+        inside = ok & (proj[:, 0] >= 0) & (proj[:, 0] < w1) & (proj[:, 1] >= 0) & (proj[:, 1] < h1)
+        seen = inside & (np.abs(depth1[vi, ui] - X1[:, 2]) < occlusion_rel * np.maximum(X1[:, 2], 1e-9))
+        bad |= ~seen
+    err[bad] = np.nan
+    return err
+
+
 def part_label_agreement(points: np.ndarray, labels: np.ndarray, truth: LabelledMesh) -> float:
     """Share of points whose label equals the part of the nearest truth face."""
     faces = closest_face(points, truth)

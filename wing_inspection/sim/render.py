@@ -118,10 +118,30 @@ def _sample_mask(mask: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _fade(scale_m: float, footprint_m: np.ndarray) -> np.ndarray:
+    """Weight of a texture detail of size ``scale_m`` seen through a pixel of ``footprint_m``: a camera
+    integrates over the pixel, so detail finer than ~2 px fades instead of aliasing."""
+    return np.clip((scale_m / footprint_m - 1.0) / 1.5, 0.0, 1.0)
+
+
+def _box_line(dist_m: np.ndarray, width_m: float, footprint_m: np.ndarray) -> np.ndarray:
+    """Share of a pixel footprint covered by a line of ``width_m`` whose centre is ``dist_m`` away (box filter)."""
+    lo = np.maximum(dist_m - footprint_m / 2, -width_m / 2)
+    hi = np.minimum(dist_m + footprint_m / 2, width_m / 2)
+    return np.clip((hi - lo) / footprint_m, 0.0, 1.0)
+
+
+def _periodic_dist(x: np.ndarray, period: float, offset: float = 0.0) -> np.ndarray:
+    m = np.mod(x - offset, period)
+    return np.minimum(m, period - m)
+
+
 def skin_albedo(scene: Scene, part: np.ndarray, uv: np.ndarray, pos: np.ndarray, normal: np.ndarray,
-                fuselage_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+                fuselage_radius_m: float, footprint_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Linear albedo ``[N x 3]`` and specular weight ``[N]`` of the painted skin (livery, panel lines,
-    rivets, registration marking, grime, and the texture-only damage)."""
+    rivets, registration marking, grime, and the texture-only damage), filtered over each pixel's
+    ``footprint_m`` on the surface."""
+    fp = np.full(len(part), 1e-6) if footprint_m is None else np.maximum(footprint_m, 1e-9)
     b = scene.span_m
     n = len(part)
     noise = _noise(scene.texture_seed)
@@ -143,9 +163,9 @@ def skin_albedo(scene: Scene, part: np.ndarray, uv: np.ndarray, pos: np.ndarray,
         sub[side < -0.72] = [0.52, 0.53, 0.55]
         a_f = a_m[fus]
         length = b * 1.05
-        win = ((side > 0.12) & (side < 0.26) & (np.mod(a_f, 0.022 * b) < 0.009 * b)
-               & (a_f > 0.17 * length) & (a_f < 0.68 * length))
-        sub[win] = [0.03, 0.035, 0.05]
+        win = (_box_line(_periodic_dist(a_f, 0.022 * b, 0.0045 * b), 0.009 * b, fp[fus])
+               * ((side > 0.12) & (side < 0.26) & (a_f > 0.17 * length) & (a_f < 0.68 * length)))
+        sub = sub * (1 - win[:, None]) + win[:, None] * np.array([0.03, 0.035, 0.05])
         ink = _marking("WI-AEC")
         cos_side = np.cos(theta)
         for sgn in (1.0, -1.0):  # left side reads nose-to-tail, right side tail-to-nose
@@ -161,18 +181,16 @@ def skin_albedo(scene: Scene, part: np.ndarray, uv: np.ndarray, pos: np.ndarray,
         alb[np.flatnonzero(tail)[fin]] = [0.55, 0.04, 0.05]
     # panel lines and rivet rows, in surface coordinates
     pa, pb, lw = 0.085 * b, 0.055 * b, 0.0011 * b
-    ma, mb = np.mod(a_m, pa), np.mod(b_m, pb)
-    line = (ma < lw) | (mb < lw)
+    da, db = _periodic_dist(a_m, pa), _periodic_dist(b_m, pb)
+    line = np.maximum(_box_line(da, lw, fp), _box_line(db, lw, fp))
     rivet_pitch, rivet_r = 0.0065 * b, 0.0007 * b
-    ra = np.minimum(np.abs(ma - 4 * lw), np.abs(mb - 4 * lw))
-    rb = np.where(np.abs(ma - 4 * lw) < np.abs(mb - 4 * lw), np.mod(b_m, rivet_pitch), np.mod(a_m, rivet_pitch))
-    rivet = np.hypot(ra, rb - rivet_pitch / 2) < rivet_r
-    shade = np.ones(n)
-    shade[line] *= 0.68
-    shade[rivet] *= 0.86
+    ra = np.minimum(np.abs(da - 4 * lw), np.abs(db - 4 * lw))
+    rb = np.where(np.abs(da - 4 * lw) < np.abs(db - 4 * lw), _periodic_dist(b_m, rivet_pitch), _periodic_dist(a_m, rivet_pitch))
+    rivet = _box_line(np.hypot(ra, rb), 2 * rivet_r, fp) * np.minimum(1.0, 2 * rivet_r / fp)
+    shade = (1 - 0.32 * line) * (1 - 0.14 * rivet)
     # grime: low-frequency blotches and streaks, a few percent
-    grime = 1 + 0.045 * noise(a_m / (0.05 * b), b_m / (0.05 * b)) + 0.02 * noise(a_m / (0.006 * b) + 77,
-                                                                                    b_m / (0.03 * b))
+    grime = (1 + 0.045 * noise(a_m / (0.05 * b), b_m / (0.05 * b))
+             + 0.02 * _fade(0.006 * b, fp) * noise(a_m / (0.006 * b) + 77, b_m / (0.03 * b)))
     alb *= (shade * grime)[:, None]
     # texture-only damage
     for dmg in scene.damages:
@@ -192,22 +210,26 @@ def skin_albedo(scene: Scene, part: np.ndarray, uv: np.ndarray, pos: np.ndarray,
             ang = np.arctan2(x2, x1)
             edge = dmg.radius_m * (1 + 0.22 * noise(np.cos(ang) * 6 + 11, np.sin(ang) * 6 + 3))
             inside = dist[near] < edge
-            primer = np.array([0.50, 0.52, 0.22]) * (1 + 0.08 * noise(x1[inside] / (0.003 * b), x2[inside] / (0.003 * b)))[:, None]
+            grain = 0.08 * _fade(0.003 * b, fp[idx[inside]])
+            primer = np.array([0.50, 0.52, 0.22]) * (1 + grain * noise(x1[inside] / (0.003 * b), x2[inside] / (0.003 * b)))[:, None]
             alb[idx[inside]] = primer
             spec[idx[inside]] = 0.08
         else:
-            hitline = np.zeros(len(idx), bool)
+            cover = np.zeros(len(idx))
             for k, off in enumerate((-0.35, -0.05, 0.2, 0.4)):
                 along = x1 * math.cos(0.3 * k) + x2 * math.sin(0.3 * k)
                 across = -x1 * math.sin(0.3 * k) + x2 * math.cos(0.3 * k)
-                hitline |= (np.abs(across - off * dmg.radius_m) < 0.0009 * b) & (np.abs(along) < dmg.radius_m)
-            alb[idx[hitline]] = [0.25, 0.25, 0.27]
-            spec[idx[hitline]] = 0.7
+                c = _box_line(np.abs(across - off * dmg.radius_m), 0.0018 * b, fp[idx]) * (np.abs(along) < dmg.radius_m)
+                cover = np.maximum(cover, c)
+            alb[idx] = alb[idx] * (1 - cover[:, None]) + cover[:, None] * np.array([0.25, 0.25, 0.27])
+            spec[idx] = spec[idx] * (1 - cover) + 0.7 * cover
     return np.clip(alb, 0, 1), spec
 
 
-def background_albedo(scene: Scene, material: np.ndarray, face: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear albedo and specular weight of floor, stand and clutter."""
+def background_albedo(scene: Scene, material: np.ndarray, face: np.ndarray, pos: np.ndarray,
+                      footprint_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Linear albedo and specular weight of floor, stand and clutter, filtered over ``footprint_m``."""
+    fp = np.full(len(face), 1e-6) if footprint_m is None else np.maximum(footprint_m, 1e-9)
     b = scene.span_m
     noise = _noise(scene.texture_seed + 1)
     x, y, z = pos[:, 0], pos[:, 1], pos[:, 2]
@@ -215,23 +237,26 @@ def background_albedo(scene: Scene, material: np.ndarray, face: np.ndarray, pos:
     spec = np.zeros(len(face))
     fl = material == M_FLOOR
     if fl.any():
-        fx, fy = x[fl], y[fl]
-        concrete = (1 + 0.22 * noise(fx / (0.09 * b), fy / (0.09 * b)) + 0.12 * noise(fx / (0.012 * b) + 40, fy / (0.012 * b))
-                    + 0.08 * noise(fx / (0.002 * b) + 90, fy / (0.002 * b)))
-        joint = (np.mod(fx, 0.6 * b) < 0.004 * b) | (np.mod(fy, 0.6 * b) < 0.004 * b)
+        fx, fy, f = x[fl], y[fl], fp[fl]
+        concrete = (1 + 0.22 * _fade(0.09 * b, f) * noise(fx / (0.09 * b), fy / (0.09 * b))
+                    + 0.12 * _fade(0.012 * b, f) * noise(fx / (0.012 * b) + 40, fy / (0.012 * b))
+                    + 0.08 * _fade(0.004 * b, f) * noise(fx / (0.004 * b) + 90, fy / (0.004 * b)))
+        joint = np.maximum(_box_line(_periodic_dist(fx, 0.6 * b), 0.004 * b, f),
+                           _box_line(_periodic_dist(fy, 0.6 * b), 0.004 * b, f))
         sub = alb[fl] * concrete[:, None] * scene.floor_tint
-        sub[joint] *= 0.45
-        safety = np.abs(fy - 0.95 * b) < 0.02 * b
-        sub[safety] = [0.65, 0.5, 0.02]
+        sub *= (1 - 0.55 * joint)[:, None]
+        safety = _box_line(np.abs(fy - 0.95 * b), 0.04 * b, f)
+        sub = sub * (1 - safety[:, None]) + safety[:, None] * np.array([0.65, 0.5, 0.02])
         alb[fl] = sub
         spec[fl] = 0.04
     wd = material == M_WOOD
     if wd.any():
-        grain = 0.82 + 0.18 * np.sin(2 * np.pi * ((x[wd] + 0.5 * y[wd]) / (0.004 * b) + 3 * noise(x[wd] / (0.02 * b), z[wd] / (0.02 * b))))
+        amp = 0.18 * _fade(0.004 * b, fp[wd])
+        grain = 1 - amp + amp * np.sin(2 * np.pi * ((x[wd] + 0.5 * y[wd]) / (0.004 * b) + 3 * noise(x[wd] / (0.02 * b), z[wd] / (0.02 * b))))
         alb[wd] *= grain[:, None]
     bk = material == M_BOOK
     if bk.any():
-        print_ = 1 + 0.25 * noise(x[bk] / (0.004 * b) + 5, y[bk] / (0.004 * b) + z[bk] / (0.004 * b))
+        print_ = 1 + 0.25 * _fade(0.004 * b, fp[bk]) * noise(x[bk] / (0.004 * b) + 5, y[bk] / (0.004 * b) + z[bk] / (0.004 * b))
         alb[bk] *= print_[:, None]
         spec[bk] = 0.1
     cn = material == M_COIN
@@ -268,27 +293,39 @@ def render(scene: Scene, cam: CameraModel, cam_from_world: np.ndarray, rng: np.r
     flip = np.einsum("nd,nd->n", normal, view) > 0
     normal[flip] *= -1
     material = scene.face_material[face]
+    # size of the pixel on the surface (m): range / focal length, stretched by the incidence angle
+    incidence = np.abs(np.einsum("nd,nd->n", normal, view))
+    footprint = t_hit[idx].astype(np.float64) / cam.fx / np.maximum(incidence, 0.3)
     albedo = np.zeros((len(idx), 3))
     spec_w = np.zeros(len(idx))
     skin = material == M_SKIN
     if skin.any():
         uv = np.einsum("nk,nkd->nd", w[skin], scene.mesh.surface_uv[tri[skin]])
-        a, s = skin_albedo(scene, scene.mesh.face_part[face[skin]], uv, pos[skin], normal[skin], fuselage_radius_m)
+        a, s = skin_albedo(scene, scene.mesh.face_part[face[skin]], uv, pos[skin], normal[skin], fuselage_radius_m,
+                           footprint[skin])
         albedo[skin], spec_w[skin] = a, s
     if (~skin).any():
-        a, s = background_albedo(scene, material[~skin], face[~skin], pos[~skin])
+        a, s = background_albedo(scene, material[~skin], face[~skin], pos[~skin], footprint[~skin])
         albedo[~skin], spec_w[~skin] = a, s
-    # lamp: inverse-square falloff normalised at the aircraft, soft shadows from a jittered point
+    # lamp: inverse-square falloff normalised at the aircraft; soft shadows from a few fixed points on
+    # the lamp's disc (the same for every pixel, so a penumbra sits at the same place in every view)
     light = scene.light
-    lpos = light.position + (rng.normal(0, light.radius_m / 2, (len(idx), 3)) if light.radius_m else 0)
-    to_l = lpos - pos
+    eps = 1e-4 * scene.span_m
+    offsets = [np.zeros(3)]
+    if light.radius_m:
+        offsets = [light.radius_m * np.array([math.cos(a), math.sin(a), 0.3 * math.sin(2 * a)])
+                   for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)]
+    vis = np.zeros(len(idx))
+    for off in offsets:
+        to_s = light.position + off - pos
+        dist_s = np.linalg.norm(to_s, axis=1)
+        srays = np.concatenate([pos + normal * eps, to_s / dist_s[:, None]], 1).astype(np.float32)
+        th = scene.raycaster.cast_rays(o3d.core.Tensor(srays))["t_hit"].numpy()
+        vis += th >= dist_s - eps  # blockers beyond the lamp do not count
+    vis /= len(offsets)
+    to_l = light.position - pos
     dist_l = np.linalg.norm(to_l, axis=1)
     ldir = to_l / dist_l[:, None]
-    eps = 1e-4 * scene.span_m
-    srays = np.concatenate([pos + normal * eps, ldir], 1).astype(np.float32)
-    th = scene.raycaster.cast_rays(o3d.core.Tensor(srays))["t_hit"].numpy()
-    occluded = th < dist_l - eps  # blockers beyond the lamp do not count
-    vis = (~occluded).astype(np.float64)
     ref = np.linalg.norm(light.position - scene.aircraft_center)
     atten = light.intensity * (ref / dist_l) ** 2
     ndl = np.clip(np.einsum("nd,nd->n", normal, ldir), 0, None)

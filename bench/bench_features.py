@@ -1,0 +1,91 @@
+"""Module 2: speed and accuracy of ALIKED + LightGlue against mutual NN and OpenCV SIFT, in one run.
+
+* speed on the 11 real photos of ../shared/data/sceaux_castle (2832x2128) at 1024 px long edge;
+* share of matches within 3 px of the truth on adjacent views of the simulated demo flight;
+* geometrically verified matches (MAGSAC++ essential matrix, 1.5 px) on every adjacent real pair.
+Usage: .venv/bin/python bench/bench_features.py
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from wing_inspection.core.evaluation import correspondence_errors
+from wing_inspection.core.features import FeatureConfig, extract_features, match_features, verify_matches
+from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
+from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
+from wing_inspection.sim.render import render
+from wing_inspection.sim.scene import build_scene
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
+CONFIGS = {
+    "aliked+lightglue": FeatureConfig(),
+    "aliked+mutual_nn": FeatureConfig(matcher="mutual_nn", nn_threshold=0.9),
+    "sift+mutual_nn": FeatureConfig(extractor="sift", matcher="mutual_nn", nn_threshold=0.9, ratio_test=0.85),
+}
+
+
+def main() -> None:
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device cpu")
+    files = sorted(DATA.glob("*.JPG"))
+    images = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
+    small = [cv2.resize(im, (1024, round(im.shape[0] * 1024 / im.shape[1])), interpolation=cv2.INTER_AREA) for im in images]
+    K = np.loadtxt(DATA / "K.txt")
+    times = {}
+    for name in ("aliked+lightglue", "sift+mutual_nn"):
+        cfg = CONFIGS[name]
+        extract_features(small[0], cfg)  # warm-up: weights, allocator
+        t0 = time.perf_counter()
+        feats = [extract_features(im, cfg) for im in small]
+        t_ex = (time.perf_counter() - t0) / len(small)
+        match_features(feats[0], feats[1], cfg)
+        t0 = time.perf_counter()
+        ms = [match_features(a, b, cfg) for a, b in zip(feats, feats[1:])]
+        t_m = (time.perf_counter() - t0) / len(ms)
+        times[name] = (t_ex, t_m, np.mean([len(f) for f in feats]))
+    (ae, am, an), (se, sm, sn) = times["aliked+lightglue"], times["sift+mutual_nn"]
+    print(f"extract at 1024 px : ALIKED {ae:5.2f} s/image ({an:.0f} kp)   SIFT {se:5.2f} s/image ({sn:.0f} kp)   "
+          f"ratio {ae / se:5.1f}x   (target ALIKED <= 1.2 s)")
+    print(f"match one pair     : LightGlue {am:5.2f} s ({an:.0f} kp)   mutual NN on SIFT {sm:5.3f} s   "
+          f"ratio {am / max(sm, 1e-9):5.1f}x   (target LightGlue <= 0.5 s at 2048 kp)")
+
+    cfg = SimConfig.preset("demo")
+    ref = build_aircraft(cfg.aircraft)
+    dmg = place_damage(ref, cfg.damage_specs())
+    scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng([cfg.seed, 0]))
+    _, radius, _ = fuselage_shape(cfg.aircraft)
+    plan = [f for f in plan_flight(cfg, scene) if f.orbit == 1][:7]
+    views = []
+    for f in plan:
+        cam = drone_camera(cfg, int(f.drone[5:]) - 1)
+        views.append((render(scene, cam, f.cam_from_world, np.random.default_rng(f.index), fuselage_radius_m=radius),
+                      cam, f.cam_from_world))
+    print(f"simulated demo flight, {len(views) - 1} adjacent pairs ({cfg.width}x{cfg.height}, 15 deg, two drones):")
+    for name, fc in CONFIGS.items():
+        good = checked = total = 0
+        for (r0, c0, T0), (r1, c1, T1) in zip(views, views[1:]):
+            f0, f1 = extract_features(r0.rgb, fc), extract_features(r1.rgb, fc)
+            m = match_features(f0, f1, fc)
+            e = correspondence_errors(f0.keypoints, f1.keypoints, m.indices, c0, T0, r0.depth, c1, T1, r1.depth)
+            ok = np.isfinite(e)
+            good += int(np.sum(e[ok] < 3))
+            checked += int(ok.sum())
+            total += len(m)
+        print(f"  {name:<18} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within 3 px "
+              f"({good} correct)")
+    print("real photos, geometrically verified matches per adjacent pair:")
+    for name in ("aliked+lightglue", "sift+mutual_nn"):
+        fc = CONFIGS[name]
+        feats = [extract_features(im, fc) for im in images]
+        counts = [int(verify_matches(a.keypoints, b.keypoints, match_features(a, b, fc), 1.5, K, K).sum())
+                  for a, b in zip(feats, feats[1:])]
+        print(f"  {name:<18} min {min(counts):4d}  median {int(np.median(counts)):4d}  (target >= 300 on every pair)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""feature_node in its own process: Features for every image, Matches for the selected pairs, survives bad input."""
+
+from __future__ import annotations
+
+import subprocess
+
+import numpy as np
+import pytest
+import rclpy
+
+from helpers.ros import spin_until
+from wing_inspection.io.convert import numpy_to_image
+from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
+from wing_inspection.io.kit import RclpyKit
+from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
+from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
+from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
+from wing_inspection.sim.render import render
+from wing_inspection.sim.scene import build_scene
+
+
+@pytest.fixture(scope="module")
+def node():
+    configure_ros_environment()
+    rclpy.init()
+    n = rclpy.create_node("test_feature_client")
+    yield n
+    n.destroy_node()
+    rclpy.try_shutdown()
+
+
+def frames(n):
+    cfg = SimConfig.preset("demo", width=480, height=360, drones=1)
+    ref = build_aircraft(cfg.aircraft)
+    dmg = place_damage(ref, cfg.damage_specs())
+    scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng(0))
+    _, radius, _ = fuselage_shape(cfg.aircraft)
+    cam = drone_camera(cfg, 0, 480, 360)
+    return [render(scene, cam, f.cam_from_world, np.random.default_rng(k), fuselage_radius_m=radius).rgb
+            for k, f in enumerate(plan_flight(cfg, scene)[:n])]
+
+
+def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
+    kit = RclpyKit()
+    feats, matches = [], []
+    node.create_subscription(kit.cls("wing_inspection_msgs/msg/Features"), "/drone1/camera/features", feats.append,
+                             reliable_qos(50))
+    node.create_subscription(kit.cls("wing_inspection_msgs/msg/Matches"), "/drone1/camera/matches", matches.append,
+                             reliable_qos(50))
+    pub = node.create_publisher(kit.cls("sensor_msgs/msg/Image"), "/drone1/camera/image_raw", reliable_qos(50))
+    log = tmp_path / "node.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([str(venv_bin / "feature_node"), "--ros-args", "-r", "__ns:=/drone1/camera",
+                                 "-p", "extractor:=sift", "-p", "matcher:=mutual_nn", "-p", "nn_threshold:=0.9",
+                                 "-p", "window:=2", "-p", "retrieval_k:=1"], stdout=out, stderr=subprocess.STDOUT)
+    try:
+        assert spin_until(node, lambda: pub.get_subscription_count() > 0, 60), log.read_text()
+        imgs = frames(4)
+        bad = kit.new("sensor_msgs/msg/Image", {"height": 2, "width": 2, "encoding": "yuv9", "step": 2,
+                                                "data": np.zeros(4, np.uint8)})
+        pub.publish(bad)  # the node must log and go on
+        for k, img in enumerate(imgs):
+            pub.publish(numpy_to_image(img, "rgb8", kit, stamp_ns=(10 + k) * 10**9, frame_id="drone1/camera"))
+        assert spin_until(node, lambda: len(feats) == 4 and len(matches) >= 6, 90), log.read_text()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    ids = [msg_to_features(f)[0] for f in feats]
+    assert ids == [f"drone1/camera/{(10 + k) * 10**9}" for k in range(4)]
+    _, _, f0 = msg_to_features(feats[0])
+    assert len(f0) > 20 and f0.dim == 128 and f0.image_size == (480, 360)
+    pairs = {(msg_to_matches(m)[0], msg_to_matches(m)[1]) for m in matches}
+    # window 2: (0,1) (0,2) (1,2) (1,3) (2,3), plus one retrieval pair for image 3: (0,3)
+    assert pairs == {(ids[a], ids[b]) for a, b in [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (0, 3)]}
+    assert all(len(msg_to_matches(m)[2]) > 0 for m in matches if m.image_id1 == ids[1])
+    assert "skipping image" in log.read_text() and "unknown image encoding" in log.read_text()

@@ -1,0 +1,147 @@
+"""feature_node (module 2): ``image_raw`` (+ optional ``parts/mask``) -> ``features`` and ``matches``.
+
+Inference runs on a worker thread fed by a bounded queue, so the executor never waits on the network.
+Each new image is matched with the previous ``window`` images and with the ``retrieval_k`` most
+similar older images in a bounded cache (loops of the orbit); every pair goes out as one Matches.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from rclpy.node import Node
+
+from wing_inspection.core.features import FeatureConfig, FeatureError, Features, make_extractor, match_features
+from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, image_to_numpy
+from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
+from wing_inspection.io.kit import RclpyKit, stamp_to_ns
+from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+
+
+@dataclass(frozen=True)
+class FeatureNodeConfig:
+    """Parameters of feature_node besides :class:`FeatureConfig`."""
+
+    window: int = field(default=3, metadata={"help": "match each image with this many previous images"})
+    retrieval_k: int = field(default=2, metadata={"help": "plus this many most similar older images in the cache"})
+    cache_size: int = field(default=40, metadata={"help": "features kept for matching (bounded memory)"})
+    queue_size: int = field(default=16, metadata={"help": "images waiting for the worker; the oldest is dropped"})
+    use_mask: bool = field(default=False, metadata={"help": "drop keypoints outside parts/mask (same stamp)"})
+    mask_wait_s: float = field(default=1.0, metadata={"help": "how long to wait for the mask of an image"})
+    image_id_prefix: str = field(default="", metadata={"help": "prefix of image ids (default: the node namespace)"})
+
+
+def _global_descriptor(f: Features) -> np.ndarray:
+    """Mean of the unit descriptors, normalised: a cheap retrieval signature for the cache."""
+    if len(f) == 0:
+        return np.zeros(max(f.dim, 1), np.float32)
+    g = f.descriptors.mean(axis=0)
+    return g / max(float(np.linalg.norm(g)), 1e-12)
+
+
+class FeatureNode(Node):
+    """See the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__("feature_node")
+        self.node_cfg = declare_config(self, FeatureNodeConfig)
+        self.cfg = declare_config(self, FeatureConfig)
+        self.kit = RclpyKit()
+        self.extractor = make_extractor(self.cfg)  # load weights once, before any message
+        if self.cfg.matcher == "lightglue":
+            match_features(Features.empty((1, 1), self.extractor.dim, self.cfg.extractor),
+                           Features.empty((1, 1), self.extractor.dim, self.cfg.extractor), self.cfg)
+        prefix = self.node_cfg.image_id_prefix or self.get_namespace().strip("/") or "camera"
+        self.prefix = prefix
+        self.pub_features = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Features"), "features",
+                                                  reliable_qos(depth=50))
+        self.pub_matches = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Matches"), "matches",
+                                                 reliable_qos(depth=200))
+        self.create_subscription(self.kit.cls("sensor_msgs/msg/Image"), "image_raw", self._on_image, reliable_qos(50))
+        self.masks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+        if self.node_cfg.use_mask:
+            self.create_subscription(self.kit.cls("sensor_msgs/msg/Image"), "parts/mask", self._on_mask,
+                                     reliable_qos(50))
+        self.cache: collections.deque = collections.deque(maxlen=self.node_cfg.cache_size)
+        self.queue: collections.deque = collections.deque(maxlen=self.node_cfg.queue_size)
+        self.dropped = 0
+        self.processed = 0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name="features", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"{self.cfg.extractor} + {self.cfg.matcher}, window {self.node_cfg.window}, "
+                               f"retrieval {self.node_cfg.retrieval_k}")
+
+    def _on_image(self, msg) -> None:
+        if len(self.queue) == self.queue.maxlen:
+            self.dropped += 1
+            self.get_logger().warning(f"worker behind: dropped the oldest image ({self.dropped} so far)")
+        self.queue.append(msg)
+        self._wake.set()
+
+    def _on_mask(self, msg) -> None:
+        try:
+            self.masks[stamp_to_ns(msg.header.stamp)] = image_to_numpy(msg).copy()
+        except MessageConversionError as err:
+            self.get_logger().warning(f"bad parts/mask: {err}")
+            return
+        while len(self.masks) > 64:
+            self.masks.popitem(last=False)
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._wake.wait(0.2):
+                continue
+            self._wake.clear()
+            while self.queue and not self._stop.is_set():
+                msg = self.queue.popleft()
+                try:
+                    self._process(msg)
+                except (MessageConversionError, FeatureError) as err:
+                    self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
+
+    def _process(self, msg) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        rgb = image_msg_to_rgb8(msg)
+        mask = None
+        if self.node_cfg.use_mask:
+            deadline = time.monotonic() + self.node_cfg.mask_wait_s
+            while stamp not in self.masks and time.monotonic() < deadline and not self._stop.is_set():
+                time.sleep(0.01)
+            mask = self.masks.get(stamp)
+        feats = self.extractor.extract(rgb, mask)
+        image_id = f"{self.prefix}/{stamp}"
+        frame = msg.header.frame_id
+        self.pub_features.publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
+        partners = list(self.cache)[-self.node_cfg.window:] if self.node_cfg.window > 0 else []
+        older = list(self.cache)[:-self.node_cfg.window] if self.node_cfg.window > 0 else list(self.cache)
+        if older and self.node_cfg.retrieval_k > 0 and len(feats):
+            g = _global_descriptor(feats)
+            sims = [float(g @ entry[3]) for entry in older]
+            partners += [older[i] for i in np.argsort(sims)[::-1][: self.node_cfg.retrieval_k]]
+        for other_id, other_stamp, other_feats, _ in partners:
+            m = match_features(other_feats, feats, self.cfg)
+            self.pub_matches.publish(matches_to_msg(m, self.kit, image_id0=other_id, image_id1=image_id,
+                                                    stamp0_ns=other_stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
+                                                    frame_id=frame))
+        self.cache.append((image_id, stamp, feats, _global_descriptor(feats)))
+        self.processed += 1
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=10)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """``feature_node --ros-args -r __ns:=/drone1/camera [-p extractor:=sift -p matcher:=mutual_nn]``"""
+    return run_node(FeatureNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
