@@ -11,4 +11,4 @@ demo:
 	.venv/bin/wing-inspect demo
 
 bench:
-	.venv/bin/python bench/bench_io.py
+	for b in bench/bench_*.py; do echo "== $$b"; .venv/bin/python $$b || exit 1; done
