@@ -54,7 +54,7 @@ def main() -> None:
     print(f"match one pair     : LightGlue {am:5.2f} s ({an:.0f} kp)   mutual NN on SIFT {sm:5.3f} s   "
           f"ratio {am / max(sm, 1e-9):5.1f}x   (target LightGlue <= 0.5 s at 2048 kp)")
 
-    cfg = SimConfig.preset("demo")
+    cfg = SimConfig.from_preset("demo")
     ref = build_aircraft(cfg.aircraft)
     dmg = place_damage(ref, cfg.damage_specs())
     scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng([cfg.seed, 0]))

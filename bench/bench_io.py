@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from wing_inspection.io.bag import BagReader, BagWriter
-from wing_inspection.io.convert import image_msg_to_rgb8, image_to_numpy, numpy_to_image
+from wing_inspection.io.convert import image_to_numpy, numpy_to_image
 from wing_inspection.io.kit import RclpyKit, RosbagsKit
 from wing_inspection.io.typestore import typestore
 

@@ -26,7 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--preset", default="demo")
     args = ap.parse_args()
-    cfg = SimConfig.preset(args.preset)
+    cfg = SimConfig.from_preset(args.preset)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         simulate_to_folder(cfg, Path(tmp) / "sim", progress=False)

@@ -50,7 +50,7 @@ def _cmd_play(args: argparse.Namespace) -> int:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from wing_inspection.sim.flight import SimConfig, simulate_to_folder
 
-    config = SimConfig.preset(args.preset, seed=args.seed, drones=args.drones, images_per_drone=args.images,
+    config = SimConfig.from_preset(args.preset, seed=args.seed, drones=args.drones, images_per_drone=args.images,
                               bag_format=args.format)
     result = simulate_to_folder(config, Path(args.out), progress=not args.quiet)
     print(f"bag:   {result['bag']}")
@@ -131,7 +131,7 @@ def _print_calibration(result) -> None:
           + (f"; few corners in: {', '.join(cov.missing_regions)}" if cov.missing_regions else ""))
 
 
-def _load_images(source: str, topic: str | None, limit: int) -> list[tuple[str, "np.ndarray"]]:
+def _load_images(source: str, topic: str | None, limit: int) -> list:
     """RGB images of a folder (sorted by name) or of an image topic of a bag (time order)."""
     import cv2
 

@@ -48,7 +48,7 @@ def run_demo(out: Path, seed: int = 0) -> int:
     """Run the demo into ``out``; returns an exit code."""
     out = Path(out)
     sim_dir = out / "sim"
-    cfg = SimConfig.preset("demo", seed=seed)
+    cfg = SimConfig.from_preset("demo", seed=seed)
     bag = bag_path_for(sim_dir, cfg.bag_format)
     if not bag.exists():
         print(f"[1/3] simulating a {cfg.drones}-drone flight ({cfg.drones * cfg.images_per_drone} images) -> {sim_dir}")

@@ -161,7 +161,7 @@ def test_other_models(model):
 
 def test_calibrate_from_simulated_bag(tmp_path):
     from wing_inspection.sim.flight import SimConfig, camera_from_json, load_truth, simulate_to_folder
-    cfg = SimConfig.preset("tiny", seed=2, drones=1, images_per_drone=3, seg_images=0, write_depth=False,
+    cfg = SimConfig.from_preset("tiny", seed=2, drones=1, images_per_drone=3, seg_images=0, write_depth=False,
                            width=640, height=480, calib_views=16)
     simulate_to_folder(cfg, tmp_path / "sim", progress=False)
     out = tmp_path / "cal"

@@ -22,7 +22,7 @@ from wing_inspection.sim.scene import build_scene
 @pytest.fixture(scope="module")
 def flight_views():
     """Three consecutive views of the demo flight (two drones, 15 degrees apart) at 640x480, with truth."""
-    cfg = SimConfig.preset("demo", width=640, height=480)
+    cfg = SimConfig.from_preset("demo", width=640, height=480)
     ref = build_aircraft(cfg.aircraft)
     dmg = place_damage(ref, cfg.damage_specs())
     scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng([cfg.seed, 0]))

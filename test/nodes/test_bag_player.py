@@ -7,26 +7,15 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
 
 from helpers.ros import spin_until
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.bag import BagWriter
 from wing_inspection.io.convert import image_to_numpy, model_to_camera_info, numpy_to_image
 from wing_inspection.io.kit import RclpyKit
-from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
+from wing_inspection.nodes.common import reliable_qos
 
 N = 25
-
-
-@pytest.fixture(scope="module")
-def node():
-    configure_ros_environment()
-    rclpy.init()
-    n = rclpy.create_node("test_player_listener")
-    yield n
-    n.destroy_node()
-    rclpy.try_shutdown()
 
 
 def write_flight(path, fmt):

@@ -5,28 +5,16 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
-import pytest
-import rclpy
 
 from helpers.ros import spin_until
 from wing_inspection.core.calibration import camera_info_yaml, read_camera_info_yaml
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.convert import numpy_to_image
 from wing_inspection.io.kit import RclpyKit
-from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
+from wing_inspection.nodes.common import reliable_qos
 from wing_inspection.sim.chessboard import Board, board_poses, render_board
 
 CAM = CameraModel(640, 480, [[550.0, 0, 325.0], [0, 552.0, 237.0], [0, 0, 1]], [-0.12, 0.08, 0.0005, -0.0004, -0.01])
-
-
-@pytest.fixture(scope="module")
-def node():
-    configure_ros_environment()
-    rclpy.init()
-    n = rclpy.create_node("test_calibration_client")
-    yield n
-    n.destroy_node()
-    rclpy.try_shutdown()
 
 
 def start(venv_bin, log, ns, *params):

@@ -5,32 +5,20 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
-import pytest
-import rclpy
 
 from helpers.ros import spin_until
 from wing_inspection.io.convert import numpy_to_image
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit
-from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
+from wing_inspection.nodes.common import reliable_qos
 from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
 from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
 from wing_inspection.sim.render import render
 from wing_inspection.sim.scene import build_scene
 
 
-@pytest.fixture(scope="module")
-def node():
-    configure_ros_environment()
-    rclpy.init()
-    n = rclpy.create_node("test_feature_client")
-    yield n
-    n.destroy_node()
-    rclpy.try_shutdown()
-
-
 def frames(n):
-    cfg = SimConfig.preset("demo", width=480, height=360, drones=1)
+    cfg = SimConfig.from_preset("demo", width=480, height=360, drones=1)
     ref = build_aircraft(cfg.aircraft)
     dmg = place_damage(ref, cfg.damage_specs())
     scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng(0))

@@ -4,22 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import rclpy
 
 from helpers.ros import finish, spin_until, start_helper
 from wing_inspection.io.convert import image_to_numpy
 from wing_inspection.io.kit import RclpyKit
-from wing_inspection.nodes.common import best_effort_qos, configure_ros_environment, reliable_qos
-
-
-@pytest.fixture(scope="module")
-def node():
-    configure_ros_environment()
-    rclpy.init()
-    n = rclpy.create_node("test_subscriber")
-    yield n
-    n.destroy_node()
-    rclpy.try_shutdown()
+from wing_inspection.nodes.common import best_effort_qos, reliable_qos
 
 
 def test_custom_features_message_between_processes(node, tmp_path):

@@ -44,7 +44,7 @@ def scene(aircraft):
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "tiny"
-    simulate_to_folder(SimConfig.preset("tiny", seed=3), out, progress=False)
+    simulate_to_folder(SimConfig.from_preset("tiny", seed=3), out, progress=False)
     return out
 
 
@@ -232,7 +232,7 @@ def _digest(folder):
 
 def test_same_seed_same_bytes(tiny_run, tmp_path):
     again = tmp_path / "again"
-    simulate_to_folder(SimConfig.preset("tiny", seed=3), again, progress=False)
+    simulate_to_folder(SimConfig.from_preset("tiny", seed=3), again, progress=False)
     assert _digest(again) == _digest(tiny_run)
     other = tmp_path / "other"
     assert cli_main(["simulate", "--preset", "tiny", "--seed", "4", "--quiet", "--drones", "1", str(other)]) == 0
@@ -241,7 +241,7 @@ def test_same_seed_same_bytes(tiny_run, tmp_path):
 
 def test_ros1_and_db3_bags(tmp_path):
     for fmt, name in (("bag", "flight.bag"), ("db3", "flight_db3")):
-        cfg = SimConfig.preset("tiny", seed=1, drones=1, images_per_drone=3, calib_views=2, seg_images=0,
+        cfg = SimConfig.from_preset("tiny", seed=1, drones=1, images_per_drone=3, calib_views=2, seg_images=0,
                                bag_format=fmt, write_depth=False)
         simulate_to_folder(cfg, tmp_path / fmt, progress=False)
         with BagReader(tmp_path / fmt / name) as r:
@@ -251,7 +251,7 @@ def test_ros1_and_db3_bags(tmp_path):
 
 
 def test_drone_cameras_differ_and_are_4_3():
-    cfg = SimConfig.preset("demo")
+    cfg = SimConfig.from_preset("demo")
     cams = [drone_camera(cfg, k) for k in range(2)]
     assert all(c.width * 3 == c.height * 4 for c in cams)
     assert cams[0].fx != cams[1].fx and not np.allclose(cams[0].dist, cams[1].dist)

@@ -207,7 +207,7 @@ def build_aircraft(p: AircraftParams) -> LabelledMesh:
     length, radius, z0 = fuselage_shape(p)
     h = p.edge_length * p.span_m
     b = p.span_m
-    ey, ez, ex = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    ey, ez = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
     wing_root = np.array([p.wing_x * length + 0.5 * p.root_chord * b, 0.0, z0 - 0.45 * radius])
     left = _lifting_surface(wing_root, ey, ez, b / 2, p.root_chord * b, p.taper, p.sweep_deg, p.dihedral_deg,
                             p.tip_upturn_deg, p.thickness, p.camber, h, Part.LEFT_WING)

@@ -61,7 +61,7 @@ _DRONE_CAMERAS = [
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Everything a simulated flight depends on (see :meth:`preset`)."""
+    """Everything a simulated flight depends on (see :meth:`from_preset`)."""
 
     preset: str = field(default="demo", metadata={"help": "name of the preset this config came from"})
     seed: int = field(default=0, metadata={"help": "seed of every random choice"})
@@ -91,7 +91,7 @@ class SimConfig:
     write_depth: bool = field(default=True, metadata={"help": "write per-image depth and part masks"})
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "SimConfig":
+    def from_preset(cls, name: str, **overrides: Any) -> "SimConfig":
         """``tiny`` (tests), ``demo`` (2 drones x 36), ``paper`` (1 drone x 201, 6x6 board), ``airliner`` (35.8 m)."""
         presets = {
             "tiny": dict(drones=2, images_per_drone=6, width=320, height=240, calib_views=12, seg_images=6, seg_width=256,
