@@ -1,0 +1,86 @@
+"""Module 3 core on synthetic correspondences with exact truth: the COLMAP database, conventions and mapper."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.evaluation import camera_center, evaluate_poses
+from wing_inspection.core.features import Features, Matches
+from wing_inspection.core.poses import PoseConfig, PoseError, reconstruct, scale_from_known_length, scale_from_pose_priors
+from wing_inspection.sim.render import look_at
+
+CAMS = [CameraModel(640, 480, [[520.0, 0, 321.3], [0, 521.0, 238.7], [0, 0, 1]], [-0.1, 0.05, 0.001, -0.0005, 0.0]),
+        CameraModel(640, 480, [[560.0, 0, 318.2], [0, 559.0, 241.9], [0, 0, 1]], [-0.06, 0.02, 0.0, 0.0005, 0.0])]
+
+
+def synthetic_flight(n_per_drone=10, n_points=1500, noise_px=0.3, seed=0):
+    """Two drones orbiting a random 3D scene; keypoints are the projections of visible points plus noise."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-1, -0.6, 0], [1, 0.6, 0.5], (n_points, 3))
+    feats, poses, cams, seqs = {}, {}, {}, {}
+    obs = {}
+    for d in range(2):
+        for k in range(n_per_drone):
+            a = 2 * np.pi * (k + 0.5 * d) / n_per_drone * 0.5  # half an orbit, drones interleaved
+            eye = np.array([2.2 * np.cos(a), 2.2 * np.sin(a), 1.2 + 0.2 * d])
+            T = look_at(eye, np.array([0.0, 0.0, 0.2]))
+            name = f"drone{d + 1}/{k:06d}"
+            cam = CAMS[d]
+            pc = pts @ T[:3, :3].T + T[:3, 3]
+            uv = cam.project(pc)
+            vis = np.flatnonzero((pc[:, 2] > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 639) & (uv[:, 1] > 0) & (uv[:, 1] < 479))
+            kp = (uv[vis] + rng.normal(0, noise_px, (len(vis), 2))).astype(np.float32)
+            feats[name] = Features(kp, np.ones(len(vis), np.float32), np.zeros((len(vis), 8), np.float32), (640, 480))
+            obs[name] = {int(p): i for i, p in enumerate(vis)}
+            poses[name], cams[name] = T, cam
+            seqs.setdefault(f"drone{d + 1}", []).append(name)
+    names = sorted(feats)
+    matches = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:i + 6]:
+            common = sorted(set(obs[a]) & set(obs[b]))
+            if len(common) > 20:
+                idx = np.array([[obs[a][p], obs[b][p]] for p in common], np.int64)
+                matches[(a, b)] = Matches(idx, np.ones(len(idx), np.float32))
+    return feats, matches, cams, poses, pts
+
+
+def test_reconstruct_recovers_the_truth(tmp_path):
+    feats, matches, cams, truth, _ = synthetic_flight()
+    model = reconstruct(feats, matches, cams, tmp_path / "work", PoseConfig())
+    assert len(model.registered) == len(feats)
+    err = evaluate_poses(model.cam_from_world, truth, span_m=2.0)
+    assert err.center_median_frac < 1e-3 and err.rotation_median_deg < 0.05
+    assert model.mean_reproj_error_px < 0.6 and model.track_lengths.mean() > 4
+    assert all(s.registered and s.num_observations > 50 for s in model.stats.values())
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(model.model_dir))
+    assert rec.num_reg_images() == len(feats) and rec.num_cameras() == 2  # one COLMAP camera per drone
+
+
+def test_metric_scale_from_priors_and_known_length(tmp_path):
+    feats, matches, cams, truth, pts = synthetic_flight(seed=1)
+    model = reconstruct(feats, matches, cams, tmp_path / "work", PoseConfig())
+    rng = np.random.default_rng(3)
+    priors = {k: camera_center(T) + rng.normal(0, 0.02, 3) for k, T in truth.items()}  # RTK-grade centres
+    scale, (s, R, t) = scale_from_pose_priors(model, priors)
+    metric = model.transformed(s, R, t)
+    err = evaluate_poses(metric.cam_from_world, truth, span_m=2.0, with_scale=False)
+    assert err.center_median_m < 0.03 and scale.std / scale.metres_per_unit < 0.01
+    # the same scale from a known length: the distance between two registered cameras
+    a, b = sorted(truth)[0], sorted(truth)[-1]
+    known = np.linalg.norm(camera_center(truth[a]) - camera_center(truth[b]))
+    s2 = scale_from_known_length(camera_center(model.cam_from_world[a]), camera_center(model.cam_from_world[b]), known)
+    assert s2.metres_per_unit == pytest.approx(scale.metres_per_unit, rel=0.01)
+    with pytest.raises(PoseError, match="at least 3"):
+        scale_from_pose_priors(model, dict(list(priors.items())[:2]))
+
+
+def test_bad_input(tmp_path):
+    feats, matches, cams, _, _ = synthetic_flight(n_per_drone=4)
+    with pytest.raises(PoseError, match="no camera_info"):
+        reconstruct(feats, matches, {}, tmp_path / "a", PoseConfig())
+    with pytest.raises(PoseError, match="no model could be initialised"):
+        reconstruct(feats, {}, cams, tmp_path / "b", PoseConfig())

@@ -1,0 +1,99 @@
+"""Offline modules 2 + 3: images -> features -> pairs -> matches -> poses and sparse cloud, files in, files out."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.features import (
+    FeatureConfig, Features, exhaustive_pairs, global_descriptors, make_extractor, match_features, retrieval_pairs,
+    sequential_pairs)
+from wing_inspection.core.poses import PoseConfig, SparseModel, plot_poses, reconstruct
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """Which image pairs are matched."""
+
+    mode: str = field(default="auto", metadata={"help": "auto (exhaustive up to 30 images), exhaustive, or sequential"})
+    window: int = field(default=4, metadata={"help": "sequential: next images of the same drone"})
+    retrieval_k: int = field(default=4, metadata={"help": "sequential: plus the k most similar images (loops, drones)"})
+
+
+def select_pairs(features: Mapping[str, Features], sequences: Mapping[str, list[str]], cfg: PairConfig) -> list[tuple[str, str]]:
+    ids = [i for seq in sequences.values() for i in seq]
+    if cfg.mode == "exhaustive" or (cfg.mode == "auto" and len(ids) <= 30):
+        return exhaustive_pairs(ids)
+    pairs = sequential_pairs(dict(sequences), cfg.window)
+    if cfg.retrieval_k > 0:
+        pairs += retrieval_pairs(global_descriptors(dict(features)), cfg.retrieval_k, exclude=set(pairs))
+    return pairs
+
+
+def _progress(items, desc: str, enabled: bool):
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="it")
+
+
+def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraModel], sequences: Mapping[str, list[str]],
+               out: Path, feature_cfg: FeatureConfig = FeatureConfig(), pose_cfg: PoseConfig = PoseConfig(),
+               pair_cfg: PairConfig = PairConfig(), masks: Mapping[str, np.ndarray] | None = None,
+               progress: bool = True) -> SparseModel:
+    """Features, matches and poses of ``images`` (id -> RGB); writes ``out/sparse/`` (COLMAP), ``out/poses.json``,
+    ``out/sparse_points.ply``, ``out/poses.png`` (Fig. 14) and ``out/sparse_stats.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    extractor = make_extractor(feature_cfg)
+    features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
+                for i in _progress(list(images), "features", progress)}
+    pairs = select_pairs(features, sequences, pair_cfg)
+    matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg) for p in _progress(pairs, "matches", progress)}
+    model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
+    write_model(model, out)
+    return model
+
+
+def write_model(model: SparseModel, out: Path) -> None:
+    """COLMAP model into ``out/sparse`` and our own JSON/PLY/PNG beside it."""
+    sparse = out / "sparse"
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    shutil.copytree(model.model_dir, sparse)
+    poses = {k: np.round(T, 10).tolist() for k, T in sorted(model.cam_from_world.items())}
+    (out / "poses.json").write_text(json.dumps({
+        "frame": "model" if model.scale is None else "metric", "convention": "cam_from_world 4x4",
+        "scale": None if model.scale is None else model.scale.to_json(),
+        "note": "up to scale: no pose priors or known length given" if model.scale is None else "",
+        "cam_from_world": poses}, indent=1) + "\n")
+    stats = {k: {"registered": s.registered, "keypoints": s.num_keypoints, "observations": s.num_observations,
+                 "mean_reproj_error_px": None if np.isnan(s.mean_reproj_error_px) else round(s.mean_reproj_error_px, 4)}
+             for k, s in sorted(model.stats.items())}
+    (out / "sparse_stats.json").write_text(json.dumps({
+        "registered": len(model.registered), "images": len(model.stats), "points": int(len(model.points)),
+        "mean_track_length": float(model.track_lengths.mean()) if len(model.track_lengths) else 0.0,
+        "mean_reproj_error_px": model.mean_reproj_error_px, "seconds": model.seconds, "per_image": stats}, indent=1) + "\n")
+    _write_ply(out / "sparse_points.ply", model.points, model.colors)
+    if model.cam_from_world:
+        plot_poses(model, out / "poses.png")
+
+
+def _write_ply(path: Path, pts: np.ndarray, cols: np.ndarray) -> None:
+    v = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    if len(pts):
+        v["x"], v["y"], v["z"] = pts.T.astype(np.float32)
+        v["red"], v["green"], v["blue"] = cols.T
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty float x\nproperty float y\n"
+              "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    path.write_bytes(header.encode() + v.tobytes())
