@@ -178,6 +178,71 @@ def _cmd_study_features(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_camera(path: str, width: int, height: int):
+    """A camera_info YAML, or a bare 3x3 K matrix (openMVG's K.txt: no distortion, refine it)."""
+    import numpy as np
+
+    from wing_inspection.core.calibration import read_camera_info_yaml
+    from wing_inspection.core.camera import CameraModel
+
+    p = Path(path)
+    if p.suffix.lower() in (".yaml", ".yml"):
+        return read_camera_info_yaml(p)
+    K = np.loadtxt(p)
+    if K.shape != (3, 3):
+        raise WingInspectionError(f"{p}: expected a camera_info YAML or a 3x3 matrix, got shape {K.shape}")
+    return CameraModel(width, height, K, np.zeros(5))
+
+
+def _cmd_sparse(args: argparse.Namespace) -> int:
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.poses import PoseConfig
+    from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
+    from wing_inspection.io.convert import camera_info_to_model
+
+    images, cameras, sequences = {}, {}, {}
+    if args.images:
+        loaded = _load_images(args.images, None, args.max_images)
+        if not args.camera_info:
+            raise WingInspectionError("missing camera_info: --images needs --camera-info YAML (wing-inspect calibrate) "
+                                      "or a 3x3 K matrix file")
+        h, w = loaded[0][1].shape[:2]
+        cam = _read_camera(args.camera_info, w, h)
+        for name, img in loaded:
+            images[name], cameras[name] = img, cam
+            sequences.setdefault("camera", []).append(name)
+    else:
+        from wing_inspection.io.bag import BagReader
+        from wing_inspection.io.info import camera_info_topic_for
+
+        with BagReader(args.bag) as reader:
+            topics = [t for t in reader.image_topics() if "calibration" not in t]
+            have = {t.name for t in reader.topics()}
+            for topic in topics:
+                drone = topic.strip("/").split("/")[0]
+                if args.camera_info:
+                    cam = None
+                elif camera_info_topic_for(topic) in have:
+                    first = next(reader.messages([camera_info_topic_for(topic)]))
+                    cam = camera_info_to_model(first.msg, drone)
+                else:
+                    raise WingInspectionError(f"missing camera_info for {topic} in {args.bag}: pass --camera-info")
+                for k, (stamp, rgb) in enumerate(reader.images(topic)):
+                    if k >= args.max_images:
+                        break
+                    name = f"{drone}/{k:06d}"
+                    images[name] = rgb
+                    cameras[name] = cam or _read_camera(args.camera_info, rgb.shape[1], rgb.shape[0])
+                    sequences.setdefault(drone, []).append(name)
+    print(f"{len(images)} images from {len(sequences)} camera(s)")
+    model = run_sparse(images, cameras, sequences, Path(args.out), FeatureConfig(resize_long_edge=args.resize),
+                       PoseConfig(refine_intrinsics=args.refine_intrinsics), PairConfig(mode=args.pairs))
+    print(f"registered {len(model.registered)}/{len(images)} images, {len(model.points)} points, mean reprojection "
+          f"error {model.mean_reproj_error_px:.3f} px; model up to scale (no pose priors or known length)")
+    print(f"wrote {Path(args.out) / 'sparse'} (COLMAP), poses.json, sparse_points.ply, poses.png, sparse_stats.json")
+    return 0 if len(model.registered) == len(images) else 3
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 
@@ -259,6 +324,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="feature_study", help="output folder")
     p.set_defaults(func=_cmd_study_features)
 
+    p = sub.add_parser("sparse", help="modules 2+3: features, matches, camera poses and sparse cloud (COLMAP)",
+                       description="ALIKED + LightGlue features and matches, two-view RANSAC and COLMAP's incremental "
+                                   "mapper with the calibrated intrinsics; writes OUT/sparse/ (readable by "
+                                   "pycolmap.Reconstruction), poses.json, sparse_points.ply, poses.png (Fig. 14). "
+                                   "Exit 3 when some images did not register.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", help="folder of images of one camera")
+    src.add_argument("--bag", help="bag: every non-calibration image topic, camera_info beside each")
+    p.add_argument("--camera-info", help="camera_info YAML (or a 3x3 K matrix file) for all images")
+    p.add_argument("--refine-intrinsics", action="store_true", help="refine focal, principal point, distortion")
+    p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential"])
+    p.add_argument("--resize", type=int, default=1024, help="long edge the feature network sees")
+    p.add_argument("--max-images", type=int, default=500)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_cmd_sparse)
+
     p = sub.add_parser("demo", help="simulate a 2-drone flight with dents and run the pipeline on it",
                        description="The main job with no arguments: simulate, then run every stage that is "
                                    "available, writing everything under --out.")
@@ -280,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     except WingInspectionError as err:
         print(f"wing-inspect {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except FileNotFoundError as err:
+    except (FileNotFoundError, OSError) as err:
         print(f"wing-inspect {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

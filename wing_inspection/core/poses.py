@@ -114,6 +114,9 @@ def _colmap_camera(cam: CameraModel):
     if cam.distortion_model == "equidistant":
         return pycolmap.Camera(model="OPENCV_FISHEYE", width=cam.width, height=cam.height,
                                params=[K[0, 0], K[1, 1], cx, cy, *d[:4]])
+    if not np.any(d[4:]):  # k1 k2 p1 p2 only: OPENCV, fewer parameters for bundle adjustment to refine
+        return pycolmap.Camera(model="OPENCV", width=cam.width, height=cam.height,
+                               params=[K[0, 0], K[1, 1], cx, cy, *d[:4]])
     # plumb_bob k1 k2 p1 p2 k3 and rational k1 k2 p1 p2 k3 k4 k5 k6 -> FULL_OPENCV k1 k2 p1 p2 k3 k4 k5 k6
     return pycolmap.Camera(model="FULL_OPENCV", width=cam.width, height=cam.height,
                            params=[K[0, 0], K[1, 1], cx, cy, *d])
