@@ -60,6 +60,29 @@ def test_reconstruct_recovers_the_truth(tmp_path):
     assert rec.num_reg_images() == len(feats) and rec.num_cameras() == 2  # one COLMAP camera per drone
 
 
+def test_online_extension_matches_batch(tmp_path):
+    from wing_inspection.core.evaluation import umeyama
+    from wing_inspection.core.poses import extend
+    feats, matches, cams, truth, _ = synthetic_flight(seed=2)
+    batch = reconstruct(feats, matches, cams, tmp_path / "batch", PoseConfig())
+    names = sorted(feats, key=lambda n: (int(n.split("/")[1]), n))  # arrival order: drones interleaved
+    first = set(names[:8])
+    model = reconstruct({k: feats[k] for k in first}, {p: m for p, m in matches.items() if set(p) <= first},
+                        cams, tmp_path / "online0", PoseConfig())
+    for step, end in enumerate((12, 16, len(names))):
+        have = set(names[:end])
+        model = extend(model, {k: feats[k] for k in have}, {p: m for p, m in matches.items() if set(p) <= have},
+                       cams, tmp_path / f"online{step + 1}", PoseConfig())
+        assert set(model.registered) == have
+    ids = sorted(feats)
+    a = np.array([camera_center(model.cam_from_world[i]) for i in ids])
+    b = np.array([camera_center(batch.cam_from_world[i]) for i in ids])
+    s, R, t = umeyama(a, b)
+    diff = np.linalg.norm((s * (R @ a.T)).T + t - b, axis=1)
+    span = np.ptp(b, axis=0).max()
+    assert diff.max() < 0.002 * span
+
+
 def test_metric_scale_from_priors_and_known_length(tmp_path):
     feats, matches, cams, truth, pts = synthetic_flight(seed=1)
     model = reconstruct(feats, matches, cams, tmp_path / "work", PoseConfig())

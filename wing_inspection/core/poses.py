@@ -69,6 +69,7 @@ class SparseModel:
     model_dir: Path
     scale: "ScaleEstimate | None" = None
     seconds: float = 0.0
+    image_order: list[str] = field(default_factory=list)  # database order (kept stable by ``extend``)
 
     @property
     def registered(self) -> list[str]:
@@ -141,8 +142,9 @@ def _options(cfg: PoseConfig):
 
 
 def write_database(db_path: Path, features: Mapping[str, Features], matches: Mapping[tuple[str, str], Matches],
-                   cameras: Mapping[str, CameraModel], cfg: PoseConfig) -> dict[str, int]:
-    """Cameras (one per distinct model), images, keypoints and raw matches; returns image id -> COLMAP id."""
+                   cameras: Mapping[str, CameraModel], cfg: PoseConfig, order: list[str] | None = None) -> dict[str, int]:
+    """Cameras (one per distinct model), images (in ``order``, default sorted), keypoints and raw matches;
+    returns image id -> COLMAP id."""
     import pycolmap
 
     if not features:
@@ -155,7 +157,7 @@ def write_database(db_path: Path, features: Mapping[str, Features], matches: Map
     cam_ids: dict[tuple, int] = {}
     ids: dict[str, int] = {}
     try:
-        for name in sorted(features):
+        for name in order or sorted(features):
             cam = cameras[name]
             key = (cam.width, cam.height, tuple(cam.K.ravel()), tuple(cam.dist.ravel()), cam.distortion_model)
             if key not in cam_ids:
@@ -218,7 +220,10 @@ def _run(db_path: Path, work: Path, out: Path, cfg: PoseConfig, input_path: Path
     if not recs:
         return None
     best = max(recs, key=lambda k: recs[k].num_reg_images())
-    return recs[best], out / str(best)
+    model_dir = out / "model"  # COLMAP writes out/<k> for new models but not always when continuing one
+    model_dir.mkdir()
+    recs[best].write(str(model_dir))
+    return recs[best], model_dir
 
 
 def reconstruct(features: Mapping[str, Features], matches: Mapping[tuple[str, str], Matches],
@@ -251,9 +256,52 @@ def reconstruct(features: Mapping[str, Features], matches: Mapping[tuple[str, st
                         "verified matches, or only rotation between views (no baseline)")
     rec, model_dir = found
     model = _read_model(rec, features, model_dir, images)
+    model.image_order = sorted(features)
     model.seconds = time.perf_counter() - t0
     log.info("registered %d/%d images, %d points, mean reprojection error %.3f px in %.1f s",
              len(model.registered), len(features), len(model.points), model.mean_reproj_error_px, model.seconds)
+    return model
+
+
+def extend(previous: SparseModel, features: Mapping[str, Features], matches: Mapping[tuple[str, str], Matches],
+           cameras: Mapping[str, CameraModel], work_dir: str | Path, cfg: PoseConfig = PoseConfig(),
+           images: Mapping[str, np.ndarray] | None = None) -> SparseModel:
+    """Online mode: continue ``previous`` with every image in ``features`` it lacks.
+
+    COLMAP's mapper, given the previous model as input, keeps its registered images, registers the
+    new ones by next-best-view with local bundle adjustment and runs its periodic global adjustment;
+    images are tied to the model by name, so the database can be rebuilt with the grown image set.
+    """
+    import pycolmap
+
+    t0 = time.perf_counter()
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    db_path = work / "database.db"
+    if db_path.exists():
+        db_path.unlink()
+    order = [n for n in previous.image_order if n in features]
+    order += sorted(set(features) - set(order))  # frames and rigs keep the ids the previous model has
+    write_database(db_path, features, matches, cameras, cfg, order)
+    pairs = work / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in matches if a in features and b in features))
+    tvg = pycolmap.TwoViewGeometryOptions()
+    tvg.ransac.max_error = cfg.max_error_px
+    tvg.ransac.random_seed = cfg.seed
+    tvg.min_num_inliers = cfg.min_num_matches
+    pycolmap.verify_matches(str(db_path), str(pairs), tvg)
+    prev_dir = work / "previous"
+    if prev_dir.exists():
+        shutil.rmtree(prev_dir)
+    shutil.copytree(previous.model_dir, prev_dir)
+    found = _run(db_path, work, work / "sparse", cfg, input_path=prev_dir)
+    if found is None:
+        return previous
+    rec, model_dir = found
+    model = _read_model(rec, features, model_dir, images)
+    model.image_order = order
+    model.seconds = time.perf_counter() - t0
+    log.info("online: %d -> %d registered images in %.1f s", len(previous.registered), len(model.registered), model.seconds)
     return model
 
 
