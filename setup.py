@@ -26,6 +26,7 @@ setup(
             "bag_player = wing_inspection.nodes.bag_player:main",
             "calibration_node = wing_inspection.nodes.calibration_node:main",
             "feature_node = wing_inspection.nodes.feature_node:main",
+            "pose_node = wing_inspection.nodes.pose_node:main",
         ],
     },
 )

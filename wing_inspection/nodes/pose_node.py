@@ -1,0 +1,209 @@
+"""pose_node (module 3): ``features``, ``matches``, ``camera_info`` of every drone -> one model.
+
+Subscribes ``<ns>/features``, ``<ns>/matches`` and ``<ns>/camera_info`` for each namespace in
+``cameras`` (e.g. ``drone1/camera``), reconstructs once ``min_images`` have arrived and extends the
+model every ``update_every`` new images (online mode) on a worker thread. Publishes ``poses``
+(PoseArray, the model frame), ``<ns>/path`` (nav_msgs/Path per drone), ``sparse_points``
+(PointCloud2 x y z rgb, transient local) and ``poses/status`` (what it is doing or waiting for);
+writes the COLMAP model to ``output_dir``. Bad input is reported on the status topic, never fatal.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rclpy.node import Node
+from scipy.spatial.transform import Rotation
+
+from wing_inspection.core.evaluation import camera_center
+from wing_inspection.core.poses import PoseConfig, SparseModel, extend, reconstruct
+from wing_inspection.errors import WingInspectionError
+from wing_inspection.io.convert import MessageConversionError, camera_info_to_model, numpy_to_pointcloud2, points_to_fields
+from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
+from wing_inspection.io.kit import RclpyKit, header_dict
+from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+
+
+@dataclass(frozen=True)
+class PoseNodeConfig:
+    """Parameters of pose_node besides :class:`PoseConfig`."""
+
+    cameras: tuple[str, ...] = field(default=("drone1/camera", "drone2/camera"), metadata={
+        "help": "namespaces whose features, matches and camera_info feed the one model"})
+    min_images: int = field(default=6, metadata={"help": "images before the first reconstruction"})
+    update_every: int = field(default=4, metadata={"help": "new images between model updates"})
+    settle_s: float = field(default=1.0, metadata={
+        "help": "also update when new features/matches have come and nothing else for this long"})
+    output_dir: str = field(default="", metadata={"help": "write the COLMAP model and poses.json here"})
+    frame_id: str = field(default="world", metadata={"help": "frame of poses, paths and points"})
+
+
+class PoseNode(Node):
+    """See the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__("pose_node")
+        self.node_cfg = declare_config(self, PoseNodeConfig)
+        self.cfg = declare_config(self, PoseConfig)
+        self.kit = RclpyKit()
+        k = self.kit
+        self.features: dict = {}
+        self.stamps: dict[str, int] = {}
+        self.matches: dict = {}
+        self.cameras: dict = {}
+        self.model: SparseModel | None = None
+        self._pending = 0          # new images since the last update
+        self._pending_matches = 0  # new matches since the last update
+        self._last_msg = time.monotonic()
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.pub_poses = self.create_publisher(k.cls("geometry_msgs/msg/PoseArray"), "poses", reliable_qos(5, True))
+        self.pub_points = self.create_publisher(k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", reliable_qos(1, True))
+        self.pub_status = self.create_publisher(k.cls("std_msgs/msg/String"), "poses/status", reliable_qos(20, True))
+        self.pub_paths = {}
+        for ns in self.node_cfg.cameras:
+            ns = ns.strip("/")
+            self.create_subscription(k.cls("wing_inspection_msgs/msg/Features"), f"{ns}/features", self._on_features,
+                                     reliable_qos(200))
+            self.create_subscription(k.cls("wing_inspection_msgs/msg/Matches"), f"{ns}/matches", self._on_matches,
+                                     reliable_qos(500))
+            self.create_subscription(k.cls("sensor_msgs/msg/CameraInfo"), f"{ns}/camera_info",
+                                     lambda msg, ns=ns: self._on_camera_info(ns, msg), reliable_qos(5, True))
+            self.pub_paths[ns] = self.create_publisher(k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
+        self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
+        self._worker.start()
+        self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
+
+    # -- callbacks -----------------------------------------------------------------------------
+    def _status(self, text: str) -> None:
+        self.get_logger().info(text)
+        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": text}))
+
+    def _on_camera_info(self, ns: str, msg) -> None:
+        try:
+            cam = camera_info_to_model(msg, ns)
+        except MessageConversionError as err:
+            self._status(f"bad camera_info on {ns}: {err}")
+            return
+        with self._lock:
+            if ns not in self.cameras:  # images of this camera that waited can join now
+                self._pending_matches += 1
+                self._last_msg = time.monotonic()
+            self.cameras[ns] = cam
+
+    def _on_features(self, msg) -> None:
+        try:
+            image_id, stamp, feats = msg_to_features(msg)
+        except MessageConversionError as err:
+            self._status(f"bad features message: {err}")
+            return
+        with self._lock:
+            if image_id not in self.features:
+                self._pending += 1
+            self.features[image_id] = feats
+            self.stamps[image_id] = stamp
+            self._last_msg = time.monotonic()
+        self._wake.set()
+
+    def _on_matches(self, msg) -> None:
+        try:
+            a, b, m = msg_to_matches(msg)
+        except MessageConversionError as err:
+            self._status(f"bad matches message: {err}")
+            return
+        with self._lock:
+            self.matches[(a, b)] = m
+            self._pending_matches += 1
+            self._last_msg = time.monotonic()
+
+    # -- worker --------------------------------------------------------------------------------
+    def _camera_of(self, image_id: str):
+        for ns, cam in self.cameras.items():
+            if image_id.startswith(ns + "/"):
+                return cam
+        return None
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(0.2)
+            self._wake.clear()
+            with self._lock:
+                n = len(self.features)
+                news = self._pending + self._pending_matches
+                settled = news > 0 and time.monotonic() - self._last_msg >= self.node_cfg.settle_s
+                due = n >= self.node_cfg.min_images and (
+                    (self.model is not None and self._pending >= self.node_cfg.update_every) or settled)
+                if not due:
+                    continue
+                cams = {i: self._camera_of(i) for i in self.features}
+                ready = {i for i, c in cams.items() if c is not None}
+                feats = {i: self.features[i] for i in ready}
+                matches = {p: m for p, m in self.matches.items() if set(p) <= ready}
+                self._pending = self._pending_matches = 0
+            if len(ready) < len(cams):
+                waiting = sorted({i.rsplit("/", 1)[0] for i in set(cams) - ready})
+                self._status(f"no camera_info yet for {', '.join(waiting)}: those images wait")
+            if len(feats) < self.node_cfg.min_images:
+                continue  # a camera_info arriving later counts as news and wakes this up again
+            try:
+                self._update(feats, matches, {i: cams[i] for i in feats})
+            except WingInspectionError as err:
+                self._status(f"no model yet: {err}")
+            except Exception as err:  # a failing solver must not take the node down
+                self._status(f"reconstruction failed ({type(err).__name__}: {err}); keeping the last model")
+
+    def _update(self, feats, matches, cams) -> None:
+        work = Path(self.node_cfg.output_dir or "/tmp/wing_inspection_pose_node") / "colmap"
+        if self.model is None:
+            model = reconstruct(feats, matches, cams, work / "batch", self.cfg)
+        else:
+            model = extend(self.model, feats, matches, cams, work / "online", self.cfg)
+        self.model = model
+        self._publish(model)
+        if self.node_cfg.output_dir:
+            from wing_inspection.core.sparse_pipeline import write_model
+
+            write_model(model, Path(self.node_cfg.output_dir))
+        self._status(f"registered {len(model.registered)}/{len(feats)} images, {len(model.points)} points, "
+                     f"mean reprojection error {model.mean_reproj_error_px:.3f} px")
+
+    def _publish(self, model: SparseModel) -> None:
+        frame = self.node_cfg.frame_id
+        ids = sorted(model.cam_from_world, key=lambda i: self.stamps.get(i, 0))
+        last = max((self.stamps.get(i, 0) for i in ids), default=0)
+
+        def pose(T):
+            c = camera_center(T)
+            x, y, z, w = Rotation.from_matrix(T[:3, :3].T).as_quat()
+            return {"position": {"x": c[0], "y": c[1], "z": c[2]},
+                    "orientation": {"x": x, "y": y, "z": z, "w": w}}
+
+        self.pub_poses.publish(self.kit.new("geometry_msgs/msg/PoseArray", {
+            "header": header_dict(last, frame), "poses": [pose(model.cam_from_world[i]) for i in ids]}))
+        for ns, pub in self.pub_paths.items():
+            mine = [i for i in ids if i.startswith(ns + "/")]
+            pub.publish(self.kit.new("nav_msgs/msg/Path", {
+                "header": header_dict(last, frame),
+                "poses": [{"header": header_dict(self.stamps.get(i, 0), frame), "pose": pose(model.cam_from_world[i])}
+                          for i in mine]}))
+        pts = points_to_fields(model.points, rgb=model.colors)
+        self.pub_points.publish(numpy_to_pointcloud2(pts, self.kit, stamp_ns=last, frame_id=frame))
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=30)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """``pose_node --ros-args -p cameras:="['drone1/camera','drone2/camera']" -p output_dir:=run/poses``"""
+    return run_node(PoseNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
