@@ -32,3 +32,25 @@ def test_topic_mapping():
     assert map_topic("/camera/image_raw", cfg) == "/drone2/camera/image_raw"
     cfg = dataclasses.replace(cfg, remap=("/camera/camera_info:=/cam/info",))
     assert map_topic("/camera/camera_info", cfg) == "/cam/info"
+
+
+@pytest.mark.parametrize("node_name,module,classes", [
+    ("calibration_node", "wing_inspection.nodes.calibration_node", ["CalibrationNodeConfig", "CalibrationConfig"]),
+    ("feature_node", "wing_inspection.nodes.feature_node", ["FeatureNodeConfig", "FeatureConfig"]),
+    ("pose_node", "wing_inspection.nodes.pose_node", ["PoseNodeConfig", "PoseConfig"]),
+])
+def test_node_yaml_holds_every_parameter_with_its_default(node_name, module, classes):
+    import importlib
+
+    import yaml
+    mod = importlib.import_module(module)
+    params = yaml.safe_load((CONFIG / f"{node_name}.yaml").read_text())[node_name]["ros__parameters"]
+    names = set()
+    for cls_name in classes:
+        cls = getattr(mod, cls_name)
+        fields = {f.name for f in dataclasses.fields(cls)}
+        names |= fields
+        cfg = load_config(cls, None, node_name, **{k: v for k, v in params.items() if k in fields})
+        assert cfg == cls(), f"{node_name}.yaml differs from the defaults of {cls_name}"
+        assert all(describe(cls).values())
+    assert set(params) == names

@@ -1,0 +1,22 @@
+# ROS 2 parameters of feature_node: FeatureNodeConfig (nodes/feature_node.py) and FeatureConfig (core/features.py).
+feature_node:
+  ros__parameters:
+    window: 3
+    retrieval_k: 2
+    cache_size: 40
+    queue_size: 16
+    use_mask: false
+    mask_wait_s: 1.0
+    image_id_prefix: ''
+    extractor: aliked
+    matcher: lightglue
+    max_keypoints: 2048
+    resize_long_edge: 1024
+    detection_threshold: 0.2
+    keypoint_threshold: 0.02
+    nn_threshold: 0.5
+    ratio_test: 0.0
+    superpoint_weights: ''
+    lightglue_threshold: 0.1
+    min_local_contrast: 2.0
+    device: auto

@@ -1,0 +1,17 @@
+# ROS 2 parameters of pose_node: PoseNodeConfig (nodes/pose_node.py) and PoseConfig (core/poses.py).
+pose_node:
+  ros__parameters:
+    cameras:
+    - drone1/camera
+    - drone2/camera
+    min_images: 6
+    update_every: 4
+    settle_s: 1.0
+    output_dir: ''
+    frame_id: world
+    refine_intrinsics: false
+    min_num_matches: 15
+    max_error_px: 4.0
+    seed: 0
+    num_threads: 1
+    multiple_models: false
