@@ -11,7 +11,7 @@ pose_node:
     frame_id: world
     refine_intrinsics: false
     min_num_matches: 15
-    max_error_px: 4.0
+    max_error_px: 2.0
     seed: 0
     num_threads: 1
     multiple_models: false

@@ -39,7 +39,8 @@ class PoseConfig:
     refine_intrinsics: bool = field(default=False, metadata={
         "help": "refine focal length, principal point and distortion in bundle adjustment (default: keep calibrated)"})
     min_num_matches: int = field(default=15, metadata={"help": "fewest verified matches for an image pair to count"})
-    max_error_px: float = field(default=4.0, metadata={"help": "RANSAC and registration threshold (px)"})
+    max_error_px: float = field(default=2.0, metadata={
+        "help": "RANSAC, registration and point filter threshold (px); 2 rejects the matches that slip along epipolar lines"})
     seed: int = field(default=0, metadata={"help": "random seed of RANSAC and the mapper"})
     num_threads: int = field(default=1, metadata={"help": "threads (1: results repeat exactly)"})
     multiple_models: bool = field(default=False, metadata={"help": "keep several models when the images split"})
@@ -136,6 +137,7 @@ def _options(cfg: PoseConfig):
     opts.ba_refine_principal_point = cfg.refine_intrinsics
     opts.ba_refine_extra_params = cfg.refine_intrinsics
     opts.mapper.abs_pose_max_error = cfg.max_error_px
+    opts.mapper.filter_max_reproj_error = cfg.max_error_px
     opts.mapper.random_seed = cfg.seed
     opts.mapper.num_threads = cfg.num_threads
     return opts
