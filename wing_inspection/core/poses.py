@@ -177,6 +177,25 @@ def write_database(db_path: Path, features: Mapping[str, Features], matches: Map
     return ids
 
 
+def _verified_database(work: Path, features, matches, cameras, cfg: PoseConfig, order: list[str]) -> Path:
+    """A fresh ``work/database.db`` with our features and matches, two-view geometry verified by RANSAC."""
+    import pycolmap
+
+    work.mkdir(parents=True, exist_ok=True)
+    db_path = work / "database.db"
+    if db_path.exists():
+        db_path.unlink()
+    write_database(db_path, features, matches, cameras, cfg, order)
+    pairs = work / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in matches if a in features and b in features))
+    tvg = pycolmap.TwoViewGeometryOptions()
+    tvg.ransac.max_error = cfg.max_error_px
+    tvg.ransac.random_seed = cfg.seed
+    tvg.min_num_inliers = cfg.min_num_matches
+    pycolmap.verify_matches(str(db_path), str(pairs), tvg)
+    return db_path
+
+
 def _read_model(rec, features: Mapping[str, Features], model_dir: Path,
                 images: Mapping[str, np.ndarray] | None) -> SparseModel:
     poses, stats = {}, {}
@@ -236,22 +255,10 @@ def reconstruct(features: Mapping[str, Features], matches: Mapping[tuple[str, st
     The COLMAP database and model go into ``work_dir`` (``database.db``, ``sparse/<k>``). Images that do
     not register are listed in ``stats`` as not registered. Raises :class:`PoseError` when no model forms.
     """
-    import pycolmap
 
     t0 = time.perf_counter()
     work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    db_path = work / "database.db"
-    if db_path.exists():
-        db_path.unlink()
-    write_database(db_path, features, matches, cameras, cfg)
-    pairs = work / "pairs.txt"
-    pairs.write_text("".join(f"{a} {b}\n" for a, b in matches if a in features and b in features))
-    tvg = pycolmap.TwoViewGeometryOptions()
-    tvg.ransac.max_error = cfg.max_error_px
-    tvg.ransac.random_seed = cfg.seed
-    tvg.min_num_inliers = cfg.min_num_matches
-    pycolmap.verify_matches(str(db_path), str(pairs), tvg)
+    db_path = _verified_database(work, features, matches, cameras, cfg, sorted(features))
     found = _run(db_path, work, work / "sparse", cfg)
     if found is None:
         raise PoseError(f"no model could be initialised from {len(features)} images and {len(matches)} pairs: too few "
@@ -274,24 +281,12 @@ def extend(previous: SparseModel, features: Mapping[str, Features], matches: Map
     new ones by next-best-view with local bundle adjustment and runs its periodic global adjustment;
     images are tied to the model by name, so the database can be rebuilt with the grown image set.
     """
-    import pycolmap
 
     t0 = time.perf_counter()
     work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    db_path = work / "database.db"
-    if db_path.exists():
-        db_path.unlink()
     order = [n for n in previous.image_order if n in features]
     order += sorted(set(features) - set(order))  # frames and rigs keep the ids the previous model has
-    write_database(db_path, features, matches, cameras, cfg, order)
-    pairs = work / "pairs.txt"
-    pairs.write_text("".join(f"{a} {b}\n" for a, b in matches if a in features and b in features))
-    tvg = pycolmap.TwoViewGeometryOptions()
-    tvg.ransac.max_error = cfg.max_error_px
-    tvg.ransac.random_seed = cfg.seed
-    tvg.min_num_inliers = cfg.min_num_matches
-    pycolmap.verify_matches(str(db_path), str(pairs), tvg)
+    db_path = _verified_database(work, features, matches, cameras, cfg, order)
     prev_dir = work / "previous"
     if prev_dir.exists():
         shutil.rmtree(prev_dir)

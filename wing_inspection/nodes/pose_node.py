@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from rclpy.node import Node
 from scipy.spatial.transform import Rotation
 

@@ -1,0 +1,106 @@
+"""Module 3: pose accuracy on the simulated two-drone flight, and wall time against the COLMAP CLI.
+
+1. Simulated demo flight (2 drones x 36 images, 640x480 here to keep CPU time sane): registered images,
+   camera-centre and rotation errors after a similarity alignment, metric scale from noisy pose priors.
+2. ../shared/data/sceaux_castle (11 x 2832x2128): wing-inspect's extract + match + map against the COLMAP
+   command-line pipeline (feature_extractor, exhaustive_matcher, mapper; Debian colmap, CPU) in the same run.
+Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from wing_inspection.core.evaluation import camera_center, evaluate_poses
+from wing_inspection.core.features import FeatureConfig
+from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors
+from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
+from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
+from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
+from wing_inspection.sim.render import render
+from wing_inspection.sim.scene import build_scene
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
+
+
+def simulated(tmp: Path) -> None:
+    cfg = SimConfig.from_preset("demo", width=640, height=480)
+    ref = build_aircraft(cfg.aircraft)
+    dmg = place_damage(ref, cfg.damage_specs())
+    scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng([cfg.seed, 0]))
+    _, radius, _ = fuselage_shape(cfg.aircraft)
+    images, cams, seqs, truth = {}, {}, {}, {}
+    for f in plan_flight(cfg, scene):
+        k = int(f.drone[5:]) - 1
+        cam = drone_camera(cfg, k)
+        images[f.image_id] = render(scene, cam, f.cam_from_world, np.random.default_rng([0, k, f.index]),
+                                    fuselage_radius_m=radius).rgb
+        cams[f.image_id], truth[f.image_id] = cam, f.cam_from_world
+        seqs.setdefault(f.drone, []).append(f.image_id)
+    t0 = time.perf_counter()
+    model = run_sparse(images, cams, seqs, tmp / "sim", FeatureConfig(resize_long_edge=640), PoseConfig(),
+                       PairConfig(mode="sequential", window=4, retrieval_k=2), progress=False)
+    t = time.perf_counter() - t0
+    span = cfg.aircraft.span_m
+    e = evaluate_poses(model.cam_from_world, truth, span_m=span)
+    rng = np.random.default_rng(0)
+    priors = {k: camera_center(T) + rng.normal(0, 0.01 * span, 3) for k, T in truth.items()}
+    scale, _ = scale_from_pose_priors(model, priors)
+    print(f"simulated flight: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
+    print(f"  centre error median {100 * e.center_median_frac:.3f} % of span (target 0.1 %), max {1000 * e.center_max_m:.1f} mm;"
+          f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
+    print(f"  metric scale from priors (1 % of span noise): {scale.metres_per_unit:.5f} m/unit +- {100 * scale.std / scale.metres_per_unit:.2f} %,"
+          f" error against truth {100 * (scale.metres_per_unit / e.scale - 1):+.2f} %")
+
+
+def sceaux(tmp: Path, run_colmap: bool) -> None:
+    import cv2
+
+    files = sorted(DATA.glob("*.JPG"))
+    images = {f.name: cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files}
+    from wing_inspection.core.camera import CameraModel
+    K = np.loadtxt(DATA / "K.txt")
+    cams = {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in images}
+    t0 = time.perf_counter()
+    model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "ours", FeatureConfig(),
+                       PoseConfig(refine_intrinsics=True), PairConfig(mode="exhaustive"), progress=False)
+    t_ours = time.perf_counter() - t0
+    print(f"sceaux: wing-inspect {t_ours:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} points, "
+          f"{model.mean_reproj_error_px:.3f} px")
+    if not run_colmap or not shutil.which("colmap"):
+        print("  COLMAP CLI not run (missing or --skip-colmap)")
+        return
+    work = tmp / "colmap"
+    (work / "sparse").mkdir(parents=True)
+    t0 = time.perf_counter()
+    for cmd in (["feature_extractor", "--database_path", str(work / "db.db"), "--image_path", str(DATA),
+                 "--ImageReader.single_camera", "1", "--SiftExtraction.use_gpu", "0"],
+                ["exhaustive_matcher", "--database_path", str(work / "db.db"), "--SiftMatching.use_gpu", "0"],
+                ["mapper", "--database_path", str(work / "db.db"), "--image_path", str(DATA),
+                 "--output_path", str(work / "sparse")]):
+        subprocess.run(["colmap", *cmd], check=True, capture_output=True)
+    t_colmap = time.perf_counter() - t0
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+    print(f"sceaux: COLMAP CLI {t_colmap:6.1f} s, {rec.num_reg_images()}/11 registered, {rec.num_points3D()} points, "
+          f"{rec.compute_mean_reprojection_error():.3f} px;  wall-time ratio ours/COLMAP {t_ours / t_colmap:.2f} (target <= 0.33)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--skip-colmap", action="store_true")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        simulated(Path(tmp))
+        sceaux(Path(tmp), not args.skip_colmap)
+
+
+if __name__ == "__main__":
+    main()
