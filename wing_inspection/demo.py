@@ -44,6 +44,35 @@ def _calibrate_drones(bag: Path, sim_dir: Path, out: Path, drones: int) -> None:
               f"-> {out / name / 'camera_info.yaml'}")
 
 
+def _sparse(bag: Path, sim_dir: Path, out: Path, cfg) -> None:
+    import numpy as np
+
+    from wing_inspection.core.calibration import read_camera_info_yaml
+    from wing_inspection.core.evaluation import evaluate_poses
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
+    from wing_inspection.sim.flight import load_truth
+
+    truth = load_truth(sim_dir)
+    images, cams, seqs = {}, {}, {}
+    with BagReader(bag) as reader:
+        for k in range(cfg.drones):
+            name = f"drone{k + 1}"
+            cam = read_camera_info_yaml(out / "calibration" / name / "camera_info.yaml")
+            for i, (_, rgb) in enumerate(reader.images(f"/{name}/camera/image_raw")):
+                image_id = f"{name}/{i:06d}"
+                images[image_id], cams[image_id] = rgb, cam
+                seqs.setdefault(name, []).append(image_id)
+    # the network sees the images at their own size (960 px): no up- or down-sampling
+    model = run_sparse(images, cams, seqs, out / "sparse", FeatureConfig(resize_long_edge=0),
+                       pair_cfg=PairConfig(mode="sequential", window=4, retrieval_k=2))
+    true_poses = {t["image_id"]: np.array(t["cam_from_world"]) for t in truth["poses"]["images"]}
+    err = evaluate_poses(model.cam_from_world, true_poses, span_m=cfg.aircraft.span_m)
+    print(f"  {err.registered}/{err.total} images registered, {len(model.points)} points, reprojection "
+          f"{model.mean_reproj_error_px:.2f} px; vs truth: centre error median {100 * err.center_median_frac:.2f} % of "
+          f"the span, rotation {err.rotation_median_deg:.2f} deg -> {out / 'sparse' / 'poses.png'}")
+
+
 def run_demo(out: Path, seed: int = 0) -> int:
     """Run the demo into ``out``; returns an exit code."""
     out = Path(out)
@@ -60,8 +89,10 @@ def run_demo(out: Path, seed: int = 0) -> int:
         summary = bag_summary(reader)
     print(format_summary(summary))
     (out / "bag_info.json").write_text(json.dumps(summary, indent=2))
-    print("[3/4] module 1: calibrating each drone's camera from its chessboard views")
+    print("[3/5] module 1: calibrating each drone's camera from its chessboard views")
     _calibrate_drones(bag, sim_dir, out / "calibration", cfg.drones)
-    print(f"[4/4] contact sheet: {sim_dir / 'contact_sheet.png'}; ground truth: {sim_dir / 'truth'}")
-    print("later stages (features, poses, segmentation, dense, report) join the demo as they land")
+    print("[4/5] modules 2+3: ALIKED + LightGlue features and matches, COLMAP poses with the calibrated cameras")
+    _sparse(bag, sim_dir, out, cfg)
+    print(f"[5/5] contact sheet: {sim_dir / 'contact_sheet.png'}; ground truth: {sim_dir / 'truth'}")
+    print("later stages (segmentation, dense, mesh, report) join the demo as they land")
     return 0

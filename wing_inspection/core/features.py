@@ -221,7 +221,10 @@ class AlikedExtractor(Extractor):
             scale = self.cfg.resize_long_edge / max(h, w)
             rgb = cv2.resize(rgb, (round(w * scale), round(h * scale)),
                              interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-        x = torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device).permute(2, 0, 1)[None].float() / 255.0
+        rgb = np.ascontiguousarray(rgb)
+        if not rgb.flags.writeable:  # a zero-copy view on a message buffer: torch wants its own memory
+            rgb = rgb.copy()
+        x = torch.from_numpy(rgb).to(self.device).permute(2, 0, 1)[None].float() / 255.0
         with torch.inference_mode():
             out = self.model.extract(x, resize=None)
         kp = out["keypoints"][0].cpu().numpy().astype(np.float32)

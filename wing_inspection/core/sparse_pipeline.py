@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -60,6 +61,10 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
                 for i in _progress(list(images), "features", progress)}
     pairs = select_pairs(features, sequences, pair_cfg)
     matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg) for p in _progress(pairs, "matches", progress)}
+    # keypoints are only as precise as the resolution the network saw: scale the pixel thresholds with it
+    long_edge = max(max(im.shape[:2]) for im in images.values())
+    if feature_cfg.resize_long_edge and long_edge > feature_cfg.resize_long_edge:
+        pose_cfg = dataclasses.replace(pose_cfg, max_error_px=pose_cfg.max_error_px * long_edge / feature_cfg.resize_long_edge)
     model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
     write_model(model, out)
     return model
