@@ -17,10 +17,7 @@ import torch
 
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import FeatureConfig, extract_features, match_features, verify_matches
-from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
-from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
-from wing_inspection.sim.render import render
-from wing_inspection.sim.scene import build_scene
+from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 CONFIGS = {
@@ -55,16 +52,7 @@ def main() -> None:
           f"ratio {am / max(sm, 1e-9):5.1f}x   (target LightGlue <= 0.5 s at 2048 kp)")
 
     cfg = SimConfig.from_preset("demo")
-    ref = build_aircraft(cfg.aircraft)
-    dmg = place_damage(ref, cfg.damage_specs())
-    scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng([cfg.seed, 0]))
-    _, radius, _ = fuselage_shape(cfg.aircraft)
-    plan = [f for f in plan_flight(cfg, scene) if f.orbit == 1][:7]
-    views = []
-    for f in plan:
-        cam = drone_camera(cfg, int(f.drone[5:]) - 1)
-        views.append((render(scene, cam, f.cam_from_world, np.random.default_rng(f.index), fuselage_radius_m=radius),
-                      cam, f.cam_from_world))
+    views = [(r, cam, f.cam_from_world) for f, cam, r in render_flight(cfg, keep=lambda f: f.orbit == 1)[:7]]
     print(f"simulated demo flight, {len(views) - 1} adjacent pairs ({cfg.width}x{cfg.height}, 15 deg, two drones):")
     for name, fc in CONFIGS.items():
         good = checked = total = 0

@@ -22,27 +22,16 @@ from wing_inspection.core.evaluation import camera_center, evaluate_poses
 from wing_inspection.core.features import FeatureConfig
 from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors
 from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
-from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
-from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
-from wing_inspection.sim.render import render
-from wing_inspection.sim.scene import build_scene
+from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 
 
 def simulated(tmp: Path) -> None:
     cfg = SimConfig.from_preset("demo", width=640, height=480)
-    ref = build_aircraft(cfg.aircraft)
-    dmg = place_damage(ref, cfg.damage_specs())
-    scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng([cfg.seed, 0]))
-    _, radius, _ = fuselage_shape(cfg.aircraft)
     images, cams, seqs, truth = {}, {}, {}, {}
-    for f in plan_flight(cfg, scene):
-        k = int(f.drone[5:]) - 1
-        cam = drone_camera(cfg, k)
-        images[f.image_id] = render(scene, cam, f.cam_from_world, np.random.default_rng([0, k, f.index]),
-                                    fuselage_radius_m=radius).rgb
-        cams[f.image_id], truth[f.image_id] = cam, f.cam_from_world
+    for f, cam, r in render_flight(cfg):
+        images[f.image_id], cams[f.image_id], truth[f.image_id] = r.rgb, cam, f.cam_from_world
         seqs.setdefault(f.drone, []).append(f.image_id)
     t0 = time.perf_counter()
     model = run_sparse(images, cams, seqs, tmp / "sim", FeatureConfig(resize_long_edge=640), PoseConfig(),

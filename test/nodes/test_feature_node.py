@@ -11,21 +11,12 @@ from wing_inspection.io.convert import numpy_to_image
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit
 from wing_inspection.nodes.common import reliable_qos
-from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
-from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight
-from wing_inspection.sim.render import render
-from wing_inspection.sim.scene import build_scene
+from wing_inspection.sim.flight import SimConfig, render_flight
 
 
 def frames(n):
     cfg = SimConfig.from_preset("demo", width=480, height=360, drones=1)
-    ref = build_aircraft(cfg.aircraft)
-    dmg = place_damage(ref, cfg.damage_specs())
-    scene = build_scene(apply_geometric_damage(ref, dmg), cfg.aircraft, dmg, np.random.default_rng(0))
-    _, radius, _ = fuselage_shape(cfg.aircraft)
-    cam = drone_camera(cfg, 0, 480, 360)
-    return [render(scene, cam, f.cam_from_world, np.random.default_rng(k), fuselage_radius_m=radius).rgb
-            for k, f in enumerate(plan_flight(cfg, scene)[:n])]
+    return [r.rgb for _, _, r in render_flight(cfg)[:n]]
 
 
 def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):

@@ -269,6 +269,30 @@ def _mat(T: np.ndarray) -> list[list[float]]:
     return [[round(float(x), 10) for x in row] for row in T]
 
 
+def build_flight_scene(cfg: SimConfig) -> tuple[Scene, LabelledMesh, list]:
+    """The scene ``simulate_to_folder`` renders: (scene, reference mesh, placed damages)."""
+    reference = build_aircraft(cfg.aircraft)
+    damages = place_damage(reference, cfg.damage_specs())
+    scene = build_scene(apply_geometric_damage(reference, damages), cfg.aircraft, damages,
+                        np.random.default_rng([cfg.seed, 0]), n_clutter=cfg.n_clutter)
+    return scene, reference, damages
+
+
+def render_flight(cfg: SimConfig, scene: Scene | None = None, keep=lambda f: True) -> list[tuple[FlightImage, CameraModel, Any]]:
+    """``(truth, camera, Render)`` of the planned images that ``keep`` accepts, in time order, without writing a bag."""
+    scene = scene or build_flight_scene(cfg)[0]
+    _, radius, _ = fuselage_shape(cfg.aircraft)
+    out = []
+    for f in plan_flight(cfg, scene):
+        if not keep(f):
+            continue
+        cam = drone_camera(cfg, int(f.drone[5:]) - 1)
+        rng = np.random.default_rng([cfg.seed, 4, int(f.drone[5:]), f.index])
+        out.append((f, cam, render(scene, cam, f.cam_from_world, rng, fuselage_radius_m=radius,
+                                   jpeg_quality=cfg.jpeg_quality)))
+    return out
+
+
 def bag_path_for(out: Path, fmt: str) -> Path:
     return out / ("flight.bag" if fmt == "bag" else ("flight" if fmt == "mcap" else "flight_db3"))
 
@@ -282,11 +306,8 @@ def simulate_to_folder(cfg: SimConfig, out: Path, progress: bool = True) -> dict
     truth = out / "truth"
     for sub in ("depth", "masks"):
         (truth / sub).mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng([cfg.seed, 0])
-    reference = build_aircraft(cfg.aircraft)
-    damages = place_damage(reference, cfg.damage_specs())
-    damaged = apply_geometric_damage(reference, damages)
-    scene = build_scene(damaged, cfg.aircraft, damages, rng, n_clutter=cfg.n_clutter)
+    scene, reference, damages = build_flight_scene(cfg)
+    damaged = apply_geometric_damage(reference, damages)  # the aircraft part of the scene, on its own
     _, radius, _ = fuselage_shape(cfg.aircraft)
     plan = plan_flight(cfg, scene)
     cams = {drone_name(k): drone_camera(cfg, k) for k in range(cfg.drones)}
