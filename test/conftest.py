@@ -15,7 +15,7 @@ import pytest
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="wing_ros_log_"))
-os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
+os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")  # node logs are read by the tests
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds.xml"))
 SHARED_DATA = REPO.parent / "shared" / "data"

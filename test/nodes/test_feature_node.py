@@ -33,7 +33,12 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
                                  "-p", "extractor:=sift", "-p", "matcher:=mutual_nn", "-p", "nn_threshold:=0.9",
                                  "-p", "window:=2", "-p", "retrieval_k:=1"], stdout=out, stderr=subprocess.STDOUT)
     try:
-        assert spin_until(node, lambda: pub.get_subscription_count() > 0, 60), log.read_text()
+        # features/matches are volatile: wait until the node's publishers have matched our subscriptions too
+        ready = lambda: (pub.get_subscription_count() > 0  # noqa: E731
+                         and node.count_publishers("/drone1/camera/features") > 0
+                         and node.count_publishers("/drone1/camera/matches") > 0)
+        assert spin_until(node, ready, 60), log.read_text()
+        spin_until(node, lambda: False, 1.0)  # let the reverse direction of discovery settle
         imgs = frames(4)
         bad = kit.new("sensor_msgs/msg/Image", {"height": 2, "width": 2, "encoding": "yuv9", "step": 2,
                                                 "data": np.zeros(4, np.uint8)})
