@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     except WingInspectionError as err:
         print(f"wing-inspect {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, OSError) as err:
+    except OSError as err:  # missing files and the like, with the path in the message
         print(f"wing-inspect {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -87,6 +87,7 @@ class BagReader:
         self.damage: str | None = None
         self._reader: AnyReader | None = None
         self._recovered: _McapRecovery | None = None
+        self._topics: list[TopicInfo] | None = None  # counting needs a pass over the bag: do it once
         if not self.path.exists():
             raise BagError(f"bag not found: {self.path}")
 
@@ -131,7 +132,9 @@ class BagReader:
 
     # -- content ---------------------------------------------------------------------------
     def topics(self) -> list[TopicInfo]:
-        """Topics sorted by name, with counts and time spans."""
+        """Topics sorted by name, with counts and time spans (one pass over the bag, then cached)."""
+        if self._topics is not None:
+            return self._topics
         infos: dict[str, TopicInfo] = {}
         for m in self._iter_raw(None):
             info = infos.get(m[0])
@@ -143,7 +146,8 @@ class BagReader:
                 info.end_ns = max(info.end_ns, m[2])
         for name, typ in self._connections():
             infos.setdefault(name, TopicInfo(name, typ, 0))
-        return sorted(infos.values(), key=lambda t: t.name)
+        self._topics = sorted(infos.values(), key=lambda t: t.name)
+        return self._topics
 
     def _connections(self) -> list[tuple[str, str]]:
         if self._reader is not None:
@@ -198,8 +202,8 @@ class BagReader:
         yield from self._iter_raw(self._check_topics(topics))
 
     def image_topics(self) -> list[str]:
-        """Topics carrying Image or CompressedImage."""
-        return [t.name for t in self.topics() if t.type in IMAGE_TYPES]
+        """Topics carrying Image or CompressedImage (from the connections: no pass over the messages)."""
+        return sorted({name for name, typ in self._connections() if typ in IMAGE_TYPES})
 
     def images(self, topic: str) -> Iterator[tuple[int, np.ndarray]]:
         """``(header stamp ns, RGB [H x W x 3] uint8)`` for each image of ``topic``."""
