@@ -17,6 +17,7 @@ setup(
         (f"share/{package}", ["package.xml"]),
         (f"share/{package}/config", sorted(str(p) for p in (here / "config").glob("*") if p.is_file())),
         (f"share/{package}/msg", sorted(str(p) for p in (here / "msg").glob("*.msg"))),
+        (f"share/{package}/models", sorted(str(p) for p in (here / "models").glob("*.pt"))),
     ],
     python_requires=">=3.11,<3.12",
     zip_safe=False,
@@ -27,6 +28,8 @@ setup(
             "calibration_node = wing_inspection.nodes.calibration_node:main",
             "feature_node = wing_inspection.nodes.feature_node:main",
             "pose_node = wing_inspection.nodes.pose_node:main",
+            "segmentation_node = wing_inspection.nodes.segmentation_node:main",
+            "dense_node = wing_inspection.nodes.dense_node:main",
         ],
     },
 )

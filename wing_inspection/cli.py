@@ -51,7 +51,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from wing_inspection.sim.flight import SimConfig, simulate_to_folder
 
     config = SimConfig.from_preset(args.preset, seed=args.seed, drones=args.drones, images_per_drone=args.images,
-                              bag_format=args.format)
+                                   bag_format=args.format, calib_views=args.calib_views,
+                                   seg_images=args.seg_images)
     result = simulate_to_folder(config, Path(args.out), progress=not args.quiet)
     print(f"bag:   {result['bag']}")
     print(f"truth: {result['truth']}")
@@ -243,6 +244,51 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
     return 0 if len(model.registered) == len(images) else 3
 
 
+def _cmd_train_segmenter(args: argparse.Namespace) -> int:
+    from wing_inspection.config import from_mapping
+    from wing_inspection.core.segmentation_train import TrainConfig, train_segmenter
+
+    values = {k: getattr(args, k) for k in ("arch", "epochs", "runs", "batch_size", "lr", "min_size", "max_size",
+                                            "max_steps", "seed", "threads", "device", "pretrained", "eval_every")
+              if getattr(args, k) is not None}
+    if args.no_mirror:
+        values["mirror"] = False
+    cfg = from_mapping(TrainConfig, values, "train-segmenter")
+    result = train_segmenter(args.coco_json, args.images, Path(args.out), cfg, resume=args.resume,
+                             progress=not args.quiet)
+    best = result["best"]
+    print("validation: mean IoU {:.3f}; ".format(best["mean_iou"]) +
+          ", ".join(f"{k} {v:.3f}" for k, v in best["iou"].items()) +
+          f"; mask AP50 {best['ap50']:.3f}, AP {best['ap']:.3f}")
+    print(f"wrote {result['model']}, metrics.json, loss_curves.png in {args.out}")
+    return 0
+
+
+def _cmd_segment(args: argparse.Namespace) -> int:
+    import cv2
+
+    from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, overlay
+
+    cfg = SegmentationConfig(model_path=args.model or "", score_threshold=args.score_threshold,
+                             resize_long_edge=args.resize, device=args.device)
+    segmenter = PartSegmenter(cfg)
+    images = _load_images(args.images, None, args.max_images)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    for name, rgb in images:
+        seg = segmenter.segment(rgb)
+        stem = Path(name).stem
+        cv2.imwrite(str(out / f"{stem}.png"), seg.label)
+        if args.overlays:
+            cv2.imwrite(str(out / f"{stem}_overlay.jpg"), cv2.cvtColor(overlay(rgb, seg.label), cv2.COLOR_RGB2BGR))
+        summary[stem] = [i.to_dict() for i in seg.instances]
+        print(f"{stem}: " + (", ".join(f"{i.part.label} {i.score:.2f}" for i in seg.instances) or "no aircraft"))
+    (out / "instances.json").write_text(json.dumps(summary, indent=1))
+    print(f"wrote {len(images)} label masks (0 background, 1 left wing, 2 right wing, 3 fuselage, 4 tail) to {out}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 
@@ -286,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drones", type=int, default=None, help="number of drones (default of the preset)")
     p.add_argument("--images", type=int, default=None, help="images per drone (default of the preset)")
     p.add_argument("--format", default="mcap", choices=["mcap", "db3", "bag"], help="bag format")
+    p.add_argument("--calib-views", type=int, default=None, help="chessboard views per drone (default of the preset)")
+    p.add_argument("--seg-images", type=int, default=None,
+                   help="images of the COCO segmentation set in OUT/segmentation (default of the preset)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_simulate)
 
@@ -339,6 +388,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-images", type=int, default=500)
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_sparse)
+
+    p = sub.add_parser("train-segmenter", help="module 4: train the Mask R-CNN part segmenter on a COCO set",
+                       description="Mask R-CNN for left wing, right wing, fuselage, tail. The paper's augmentation "
+                                   "(zoom, translation, mirror with left/right wing swapped) plus photometric "
+                                   "jitter; shuffled 70/30 split; --runs independent runs, the best by validation "
+                                   "IoU kept. Writes OUT/segmenter.pt, metrics.json (per-part IoU, mask AP), "
+                                   "loss_curves.png (Fig. 16), checkpoint.pt (--resume).")
+    p.add_argument("coco_json", help="COCO instance segmentation file (polygons; categories named by part)")
+    p.add_argument("images", nargs="?", default=None, help="folder the file_name entries are relative to "
+                   "(default: the JSON's folder)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--arch", choices=["mobilenet_v3_small", "resnet50"], default=None,
+                   help="mobilenet_v3_small (default, CPU) or resnet50 (the paper's ResNet-50-FPN)")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--runs", type=int, default=None, help="independent runs, best kept (paper: 12)")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--min-size", type=int, default=None, help="network input short edge")
+    p.add_argument("--max-size", type=int, default=None, help="network input long edge")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on steps per run")
+    p.add_argument("--eval-every", type=int, default=None, help="validate every N epochs")
+    p.add_argument("--pretrained", default=None, help="auto (torch hub cache, no download), none, or a weights file")
+    p.add_argument("--no-mirror", action="store_true", help="no mirror augmentation")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_train_segmenter)
+
+    p = sub.add_parser("segment", help="module 4: one PNG part label mask per image",
+                       description="Run the part segmenter on every image of a folder (or the first image topic of "
+                                   "a bag); writes OUT/<stem>.png (0 background, 1 left wing, 2 right wing, "
+                                   "3 fuselage, 4 tail) and instances.json.")
+    p.add_argument("--model", default=None, help="segmenter .pt (default: the model shipped for the simulator)")
+    p.add_argument("--images", required=True, help="folder of images or a bag")
+    p.add_argument("--out", required=True)
+    p.add_argument("--score-threshold", type=float, default=0.5)
+    p.add_argument("--resize", type=int, default=0, help="network input long edge (0: as trained)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--overlays", action="store_true", help="also write <stem>_overlay.jpg (Fig. 15)")
+    p.add_argument("--max-images", type=int, default=100000)
+    p.set_defaults(func=_cmd_segment)
 
     p = sub.add_parser("demo", help="simulate a 2-drone flight with dents and run the pipeline on it",
                        description="The main job with no arguments: simulate, then run every stage that is "

@@ -260,3 +260,22 @@ def part_label_agreement(points: np.ndarray, labels: np.ndarray, truth: Labelled
 
 __all__ = ["Part", "umeyama", "evaluate_poses", "evaluate_cloud", "mask_iou", "evaluate_findings",
            "sample_surface", "distance_to_mesh", "part_label_agreement", "camera_center"]
+
+
+def views_seeing(points: np.ndarray, cameras: Iterable, cam_from_world: Iterable[np.ndarray],
+                 depth_maps: Iterable[np.ndarray], rel_tol: float = 0.01) -> np.ndarray:
+    """``[N]`` number of views in which each point is visible (projects inside and matches the truth depth)."""
+    points = np.asarray(points, float).reshape(-1, 3)
+    count = np.zeros(len(points), np.int32)
+    for cam, T, depth in zip(cameras, cam_from_world, depth_maps, strict=True):
+        T = np.asarray(T, float)
+        pc = points @ T[:3, :3].T + T[:3, 3]
+        uv = cam.project(pc)
+        ok = np.all(np.isfinite(uv), 1)
+        ui = np.round(np.nan_to_num(uv[:, 0], nan=-1)).astype(np.int64)
+        vi = np.round(np.nan_to_num(uv[:, 1], nan=-1)).astype(np.int64)
+        ok &= (ui >= 0) & (ui < depth.shape[1]) & (vi >= 0) & (vi < depth.shape[0])
+        dz = np.full(len(points), np.inf)
+        dz[ok] = np.abs(depth[vi[ok], ui[ok]] - pc[ok, 2])
+        count += ok & (dz < rel_tol * np.maximum(pc[:, 2], 1e-9))
+    return count

@@ -283,3 +283,32 @@ def unpack_rgb(rgb: np.ndarray) -> np.ndarray:
     """``[N x 3]`` uint8 from the float32- or uint32-packed ``rgb`` field."""
     packed = np.ascontiguousarray(rgb).view(np.uint32)
     return np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
+
+
+def cloud_to_pointcloud2(cloud: Any, kit: MessageKit, *, stamp_ns: int = 0, frame_id: str = "") -> Any:
+    """PointCloud2 ``x y z [rgb] [normal_*] [part] [views] [confidence]`` of a :class:`~wing_inspection.core.cloud.LabelledCloud`."""
+    extra = {}
+    if cloud.views is not None:
+        extra["views"] = np.asarray(cloud.views, np.uint16)
+    if cloud.confidence is not None:
+        extra["confidence"] = np.asarray(cloud.confidence, np.float32)
+    fields = points_to_fields(cloud.points, rgb=cloud.colors, normals=cloud.normals, part=cloud.parts, extra=extra)
+    return numpy_to_pointcloud2(fields, kit, stamp_ns=stamp_ns, frame_id=frame_id)
+
+
+def pointcloud2_to_cloud(msg: Any) -> Any:
+    """:class:`~wing_inspection.core.cloud.LabelledCloud` from a PointCloud2 with at least x y z."""
+    from wing_inspection.core.cloud import LabelledCloud
+
+    arr = pointcloud2_to_numpy(msg)
+    names = set(arr.dtype.names or ())
+    if not {"x", "y", "z"} <= names:
+        raise MessageConversionError(f"PointCloud2 has no x y z fields (fields: {', '.join(sorted(names))})")
+    pts = np.stack([arr["x"], arr["y"], arr["z"]], 1).astype(np.float64)
+    ok = np.all(np.isfinite(pts), 1)
+    col = unpack_rgb(arr["rgb"])[ok] if "rgb" in names else None
+    nrm = np.stack([arr["normal_x"], arr["normal_y"], arr["normal_z"]], 1).astype(np.float64)[ok] \
+        if {"normal_x", "normal_y", "normal_z"} <= names else None
+    one = (lambda k, t: np.asarray(arr[k]).astype(t)[ok] if k in names else None)
+    return LabelledCloud(pts[ok], col, nrm, one("part", np.uint8), one("views", np.int32),
+                         one("confidence", np.float32))

@@ -1,0 +1,631 @@
+"""Module 5: dense multi-view stereo inside the part masks, on CPU (torch; the same code runs on CUDA).
+
+The paper runs CMVS/PMVS restricted to the Mask R-CNN regions. COLMAP's PatchMatch needs CUDA, so
+this is our own MVS, written for a laptop CPU:
+
+1. **Views**: images undistorted to a pinhole camera (:func:`prepare_view`), optionally scaled to a
+   processing size, with the part label mask; depth range from the sparse points each view sees.
+2. **Source views** per reference: the ``num_sources`` views with the best product of overlap (share of
+   the reference's scene points they see) and a Gaussian preference for a ~10 degree triangulation
+   angle (COLMAP/MVSNet style), within ``[min_angle_deg, max_angle_deg]``.
+3. **Depth**: coarse-to-fine plane sweep over a 3-level image pyramid, cropped to the mask's bounding box.
+   Level 0 sweeps ``depth_samples`` fronto-parallel planes uniform in inverse depth; finer levels test
+   ``2 * refine_radius + 1`` per-pixel hypotheses around the upsampled estimate. The photometric
+   cost is zero-mean NCC over a ``window`` (gain and offset invariant: shadows, exposure), aggregated as
+   the mean of the best half of the sources (occlusion robust); parabolic sub-sample refinement; pixels
+   of too little texture or with low NCC get no depth. The score is the per-pixel confidence.
+4. **Geometric consistency** (:meth:`DenseReconstructor.fuse`): a depth survives if at least
+   ``min_consistent`` source depth maps reproject onto it within ``geo_px`` and ``geo_rel_depth``; its
+   point is the mean of the agreeing back-projections.
+5. **Fusion**: one point per ``voxel_m`` voxel (auto: the ground sample distance), with mean colour and
+   normal, the majority part label of the masks and the number of views that saw it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.cloud import LabelledCloud, voxel_fuse
+from wing_inspection.errors import WingInspectionError
+
+
+class DenseError(WingInspectionError):
+    """Dense reconstruction cannot run on the given input."""
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Options of the dense stage (ROS parameters of dense_node, CLI options)."""
+
+    use_masks: bool = field(default=True, metadata={"help": "estimate depth inside the part masks only (paper Fig. 17b)"})
+    max_image_size: int = field(default=1280, metadata={"help": "long edge the views are processed at (px)"})
+    num_sources: int = field(default=5, metadata={"help": "source views per reference view"})
+    min_sources: int = field(default=2, metadata={"help": "skip a reference view with fewer usable sources"})
+    min_angle_deg: float = field(default=2.0, metadata={"help": "smallest triangulation angle of a source"})
+    max_angle_deg: float = field(default=40.0, metadata={"help": "largest triangulation angle of a source"})
+    best_angle_deg: float = field(default=10.0, metadata={"help": "preferred triangulation angle"})
+    depth_samples: int = field(default=96, metadata={"help": "planes of the coarse sweep (inverse depth)"})
+    levels: int = field(default=3, metadata={"help": "pyramid levels (coarse sweep on the smallest)"})
+    refine_radius: int = field(default=3, metadata={"help": "per-pixel hypotheses either side on finer levels"})
+    window: int = field(default=7, metadata={"help": "NCC window (odd, px)"})
+    min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
+    min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
+    fill_radius_px: int = field(default=32, metadata={
+        "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
+                "filled depths must pass the same multi-view consistency check"})
+    min_consistent: int = field(default=2, metadata={"help": "source depth maps that must agree with a depth"})
+    geo_px: float = field(default=1.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
+    geo_rel_depth: float = field(default=0.01, metadata={"help": "relative depth tolerance of the check"})
+    voxel_m: float = field(default=0.0, metadata={"help": "fusion voxel (m); 0: the median ground sample distance"})
+    mask_erode_px: int = field(default=2, metadata={
+        "help": "shrink the masks by this much: windows on the silhouette straddle a depth edge"})
+    min_views: int = field(default=3, metadata={"help": "drop fused points seen by fewer views"})
+    outlier_neighbors: int = field(default=6, metadata={
+        "help": "drop fused points with fewer neighbours within 3 voxels (isolated outliers; 0: off)"})
+    min_mask_pixels: int = field(default=400, metadata={"help": "skip a view whose mask has fewer pixels"})
+    depth_margin: float = field(default=0.15, metadata={"help": "widen the sparse points' depth range by this share"})
+    device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
+
+
+@dataclass
+class DenseView:
+    """A posed pinhole view: undistorted ``image`` (RGB uint8), ``K``, ``cam_from_world`` 4x4, ``label`` mask."""
+
+    name: str
+    image: np.ndarray
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    label: np.ndarray | None = None
+    depth_range: tuple[float, float] | None = None
+
+    @property
+    def R(self) -> np.ndarray:
+        return np.asarray(self.cam_from_world)[:3, :3]
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.asarray(self.cam_from_world)[:3, 3]
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.image.shape[:2]
+
+    def project(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points -> (pixels [N x 2], depth [N])."""
+        pc = pts @ self.R.T + self.t
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (pc @ self.K.T)[:, :2] / z[:, None]
+        return uv, z
+
+
+def _scaled_K(K: np.ndarray, s: float) -> np.ndarray:
+    """K of an image resized by ``s`` (pixel centres at integer coordinates)."""
+    out = np.array(K, float)
+    out[0, 0] *= s
+    out[1, 1] *= s
+    out[0, 1] *= s
+    out[0, 2] = (K[0, 2] + 0.5) * s - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * s - 0.5
+    return out
+
+
+def prepare_view(name: str, image: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray,
+                 label: np.ndarray | None = None, max_image_size: int = 0) -> DenseView:
+    """Undistort ``image`` (and nearest-neighbour ``label``) to a pinhole camera, resized to ``max_image_size``."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.size == 0 or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise DenseError(f"view {name}: expected an RGB uint8 image, got {img.dtype} {img.shape}")
+    h, w = img.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise DenseError(f"view {name}: image is {w}x{h} but its camera is {camera.width}x{camera.height}")
+    if label is not None and np.asarray(label).shape[:2] != (h, w):
+        raise DenseError(f"view {name}: mask is {np.asarray(label).shape[:2]} but the image is {(h, w)}")
+    s = min(1.0, max_image_size / max(w, h)) if max_image_size > 0 else 1.0
+    nw, nh = int(round(w * s)), int(round(h * s))
+    newK = _scaled_K(camera.K, s) if s < 1 else camera.K.copy()
+    newK[0, 1] = 0.0
+    if camera.distortion_model == "equidistant":
+        m1, m2 = cv2.fisheye.initUndistortRectifyMap(camera.K, camera.dist[:4], np.eye(3), newK, (nw, nh),
+                                                     cv2.CV_32FC1)
+    else:
+        m1, m2 = cv2.initUndistortRectifyMap(camera.K, camera.dist, None, newK, (nw, nh), cv2.CV_32FC1)
+    und = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    lab = None
+    if label is not None:
+        lab = cv2.remap(np.asarray(label, np.uint8), m1, m2, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    T = np.eye(4)
+    T[:3, :] = np.asarray(cam_from_world, float)[:3, :]
+    return DenseView(name, und, newK, T, lab)
+
+
+@dataclass
+class DepthMap:
+    """Depth (m, NaN where none), world normals, NCC confidence and the sources used, at the view's size."""
+
+    depth: np.ndarray
+    normal: np.ndarray
+    confidence: np.ndarray
+    sources: list[int]
+    seconds: float
+    measured: np.ndarray | None = None   # True where the depth came from matching, not from hole filling
+
+
+@dataclass
+class DenseResult:
+    """The fused cloud and what happened per view."""
+
+    cloud: LabelledCloud
+    depth_maps: dict[str, DepthMap]
+    skipped: dict[str, str]
+    per_view: dict[str, dict]
+    seconds: float
+    voxel_m: float
+
+
+def _resolve_device(device: str) -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise DenseError(f"device {device!r} asked for but torch sees no CUDA device")
+    return device
+
+
+class DenseReconstructor:
+    """Holds views and their depth maps; incremental: add views, compute depths, fuse what is ready."""
+
+    def __init__(self, cfg: DenseConfig = DenseConfig(), log=None) -> None:
+        import torch
+
+        if cfg.window % 2 == 0 or cfg.window < 3:
+            raise DenseError(f"window must be odd and >= 3, got {cfg.window}")
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        self.cfg = cfg
+        self.device = _resolve_device(cfg.device)
+        self.views: list[DenseView] = []
+        self.depth_maps: dict[int, DepthMap] = {}
+        self.skipped: dict[str, str] = {}
+        self.fused: set[int] = set()
+        self.points: np.ndarray | None = None
+        self.log = log or (lambda msg: None)
+
+    # ------------------------------------------------------------------ views and sources
+
+    def add_view(self, view: DenseView) -> int:
+        if self.cfg.use_masks and view.label is None:
+            raise DenseError(f"view {view.name}: use_masks is on but the view has no mask")
+        self.views.append(view)
+        return len(self.views) - 1
+
+    def set_points(self, points: np.ndarray) -> None:
+        """Scene points (the sparse cloud) for depth ranges and source selection."""
+        self.points = np.asarray(points, float).reshape(-1, 3)
+
+    def _roi(self, view: DenseView) -> np.ndarray:
+        if self.cfg.use_masks and view.label is not None:
+            roi = view.label > 0
+            e = self.cfg.mask_erode_px
+            if e > 0:
+                roi = cv2.erode(roi.astype(np.uint8), np.ones((2 * e + 1, 2 * e + 1), np.uint8)) > 0
+            return roi
+        return np.ones(view.shape, bool)
+
+    def _seen_points(self, i: int) -> np.ndarray:
+        """Scene points inside view ``i``'s ROI (the sparse points, or the ROI at mid range)."""
+        v = self.views[i]
+        roi = self._roi(v)
+        h, w = v.shape
+        if self.points is not None and len(self.points):
+            uv, z = v.project(self.points)
+            ok = (z > 0) & np.all(np.isfinite(uv), 1)
+            ui, vi = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+            ok &= (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+            ok[ok] &= roi[vi[ok], ui[ok]]
+            if ok.sum() >= 10:
+                return self.points[ok]
+        return np.zeros((0, 3))
+
+    def depth_range(self, i: int) -> tuple[float, float] | None:
+        v = self.views[i]
+        if v.depth_range is not None:
+            return v.depth_range
+        pts = self._seen_points(i)
+        if len(pts) < 10:
+            return None
+        z = v.project(pts)[1]
+        lo, hi = np.percentile(z, [1, 99])
+        m = self.cfg.depth_margin
+        return float(lo * (1 - m)), float(hi * (1 + m))
+
+    def select_sources(self, i: int) -> list[int]:
+        """Best ``num_sources`` views for reference ``i`` (overlap x angle preference)."""
+        ref = self.views[i]
+        pts = self._seen_points(i)
+        if len(pts) < 10:
+            rng = self.depth_range(i)
+            if rng is None:
+                return []
+            ys, xs = np.nonzero(self._roi(ref)[::8, ::8])
+            d = math.sqrt(rng[0] * rng[1])
+            rays = np.stack([xs * 8.0, ys * 8.0, np.ones_like(xs, float)], 1) @ np.linalg.inv(ref.K).T
+            pts = (rays * d - ref.t) @ ref.R
+        if len(pts) > 2000:
+            pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
+        c0 = ref.center
+        scores = []
+        for j, src in enumerate(self.views):
+            if j == i:
+                continue
+            uv, z = src.project(pts)
+            h, w = src.shape
+            inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            if inside.sum() < 0.1 * len(pts):
+                continue
+            a = pts[inside] - c0
+            b = pts[inside] - src.center
+            cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+            ang = float(np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))))
+            if not (self.cfg.min_angle_deg <= ang <= self.cfg.max_angle_deg):
+                continue
+            pref = math.exp(-((ang - self.cfg.best_angle_deg) ** 2) / (2 * 6.0 ** 2)) if ang < self.cfg.best_angle_deg \
+                else math.exp(-((ang - self.cfg.best_angle_deg) ** 2) / (2 * 15.0 ** 2))
+            scores.append((float(inside.mean()) * pref, j))
+        scores.sort(reverse=True)
+        return [j for s, j in scores[: self.cfg.num_sources] if s > 0.02]
+
+    # ------------------------------------------------------------------ depth estimation
+
+    def compute_depth(self, i: int) -> DepthMap | None:
+        """Depth map of view ``i`` (None, with the reason in ``skipped``, when it cannot be made)."""
+        v = self.views[i]
+        roi = self._roi(v)
+        if roi.sum() < self.cfg.min_mask_pixels:
+            self.skipped[v.name] = f"only {int(roi.sum())} mask pixels (min_mask_pixels {self.cfg.min_mask_pixels})"
+            return None
+        rng = self.depth_range(i)
+        if rng is None:
+            self.skipped[v.name] = "no depth range: fewer than 10 sparse points inside its mask"
+            return None
+        sources = self.select_sources(i)
+        if len(sources) < self.cfg.min_sources:
+            self.skipped[v.name] = (f"{len(sources)} source view(s) with overlap and a {self.cfg.min_angle_deg:g}-"
+                                    f"{self.cfg.max_angle_deg:g} deg triangulation angle (min_sources "
+                                    f"{self.cfg.min_sources})")
+            return None
+        t0 = time.perf_counter()
+        depth, score = _plane_sweep(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device)
+        depth[~roi] = np.nan
+        measured = np.isfinite(depth)
+        conf = np.where(measured, score, 0).astype(np.float32)
+        if self.cfg.fill_radius_px > 0:
+            depth = fill_depth_holes(depth, v.label if (self.cfg.use_masks and v.label is not None) else
+                                     roi.astype(np.uint8), self.cfg.fill_radius_px)
+            conf = np.where(measured, conf, np.where(np.isfinite(depth), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
+        dm = DepthMap(depth, _normals_from_depth(depth, v), conf, sources, time.perf_counter() - t0, measured)
+        self.depth_maps[i] = dm
+        self.skipped.pop(v.name, None)
+        self.log(f"depth {v.name}: {int(np.isfinite(depth).sum())} px from {len(sources)} sources in "
+                 f"{dm.seconds:.1f} s")
+        return dm
+
+    # ------------------------------------------------------------------ fusion
+
+    def fusable(self) -> list[int]:
+        """Views with a depth map whose sources all have depth maps and that are not fused yet."""
+        return [i for i, dm in self.depth_maps.items() if i not in self.fused
+                and all(j in self.depth_maps for j in dm.sources)]
+
+    def fuse(self, indices: list[int] | None = None) -> LabelledCloud:
+        """Consistency-checked points of the given views (default: every fusable one), not yet voxelised."""
+        out = []
+        for i in (self.fusable() if indices is None else indices):
+            out.append(self._consistent_points(i))
+            self.fused.add(i)
+        return LabelledCloud.concatenate(out)
+
+    def _consistent_points(self, i: int) -> LabelledCloud:
+        v, dm = self.views[i], self.depth_maps[i]
+        h, w = v.shape
+        ys, xs = np.nonzero(np.isfinite(dm.depth))
+        d = dm.depth[ys, xs]
+        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
+        Xw = (rays * d[:, None] - v.t) @ v.R
+        acc = Xw.copy()
+        count = np.zeros(len(d), np.int32)
+        for j in dm.sources:
+            if j not in self.depth_maps:
+                continue
+            s, ds = self.views[j], self.depth_maps[j].depth
+            uv, z = s.project(Xw)
+            ui, vi = np.round(uv[:, 0]), np.round(uv[:, 1])
+            ok = (z > 0) & (ui >= 0) & (ui < s.shape[1]) & (vi >= 0) & (vi < s.shape[0])
+            ui, vi = ui.astype(np.int64).clip(0, s.shape[1] - 1), vi.astype(np.int64).clip(0, s.shape[0] - 1)
+            dsrc = ds[vi, ui]
+            ok &= np.isfinite(dsrc)
+            raysj = np.stack([ui, vi, np.ones_like(ui)], 1).astype(float) @ np.linalg.inv(s.K).T
+            Xj = (raysj * np.where(ok, dsrc, 1.0)[:, None] - s.t) @ s.R
+            uvr, zr = v.project(Xj)
+            err = np.hypot(uvr[:, 0] - xs, uvr[:, 1] - ys)
+            good = ok & (err < self.cfg.geo_px) & (np.abs(zr - d) < self.cfg.geo_rel_depth * d)
+            count += good
+            acc[good] += Xj[good]
+        keep = count >= self.cfg.min_consistent
+        pts = acc[keep] / (count[keep, None] + 1)
+        yk, xk = ys[keep], xs[keep]
+        parts = v.label[yk, xk] if v.label is not None else np.zeros(len(yk), np.uint8)
+        return LabelledCloud(pts, v.image[yk, xk], dm.normal[yk, xk], parts, count[keep] + 1, dm.confidence[yk, xk])
+
+    def finish(self, raw: LabelledCloud, voxel: float) -> LabelledCloud:
+        """Voxel fusion, then the view-count and isolated-point filters."""
+        cloud = voxel_fuse(raw, voxel)
+        if len(cloud) and cloud.views is not None and self.cfg.min_views > 1:
+            cloud = cloud.select(cloud.views >= self.cfg.min_views)
+        if len(cloud) and self.cfg.outlier_neighbors > 0 and voxel > 0:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(cloud.points)
+            counts = tree.query_ball_point(cloud.points, 3 * voxel, return_length=True)
+            cloud = cloud.select(counts > self.cfg.outlier_neighbors)
+        return cloud
+
+    def auto_voxel(self) -> float:
+        """The median ground sample distance (depth / focal) over the depth maps."""
+        gsd = [float(np.nanmedian(dm.depth)) / self.views[i].K[0, 0] for i, dm in self.depth_maps.items()
+               if np.isfinite(dm.depth).any()]
+        return float(np.median(gsd)) if gsd else 0.0
+
+    def run(self, progress: bool = False) -> DenseResult:
+        """Depth for every view, then consistency and fusion of all of them."""
+        t0 = time.perf_counter()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(self.views), desc="dense", unit="view")
+        for i in range(len(self.views)):
+            if i not in self.depth_maps:
+                self.compute_depth(i)
+            if bar:
+                bar.update(1)
+        if bar:
+            bar.close()
+        for name, why in self.skipped.items():
+            self.log(f"skipped view {name}: {why}")
+        raw = self.fuse(sorted(self.depth_maps))
+        voxel = self.cfg.voxel_m or self.auto_voxel()
+        cloud = self.finish(raw, voxel)
+        per_view = {self.views[i].name: {"depth_px": int(np.isfinite(dm.depth).sum()), "sources":
+                                         [self.views[j].name for j in dm.sources], "seconds": round(dm.seconds, 2)}
+                    for i, dm in self.depth_maps.items()}
+        return DenseResult(cloud, {self.views[i].name: dm for i, dm in self.depth_maps.items()}, dict(self.skipped),
+                           per_view, time.perf_counter() - t0, voxel)
+
+
+def dense_reconstruct(views: list[DenseView], points: np.ndarray | None, cfg: DenseConfig = DenseConfig(),
+                      progress: bool = False, log=None) -> DenseResult:
+    """Depth maps for ``views`` (sources among them), consistency check, voxel fusion (see the module doc)."""
+    if not views:
+        raise DenseError("no views to reconstruct")
+    rec = DenseReconstructor(cfg, log)
+    for v in views:
+        rec.add_view(v)
+    if points is not None:
+        rec.set_points(points)
+    return rec.run(progress)
+
+
+# --------------------------------------------------------------------------------- the torch kernels
+
+
+def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_residual: float = 0.008) -> np.ndarray:
+    """Fill NaN holes of ``depth`` inside each part of ``label`` from a local plane fit of inverse depth.
+
+    Inverse depth is linear in the pixel coordinates on a plane, so a Gaussian-weighted least-squares
+    plane through the measured pixels around a hole (radius ``radius_px``) interpolates wing skins
+    exactly and curved skins closely; a fill is refused where the fit's weighted residual exceeds
+    ``max_residual`` (relative), where too few pixels support it, and never crosses parts (the wing root
+    is a depth edge). The multi-view consistency check later keeps only fills that views agree on.
+    """
+    out = depth.copy()
+    h, w = depth.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    xx = (xx - w / 2) / 100.0
+    yy = (yy - h / 2) / 100.0
+    sigma = max(radius_px / 2.0, 1.0)
+    for part in np.unique(label):
+        if part == 0:
+            continue
+        m = label == part
+        valid = m & np.isfinite(depth)
+        if valid.sum() < 20:
+            continue
+        holes = m & ~valid
+        if not holes.any():
+            continue
+        dist = cv2.distanceTransform((~valid).astype(np.uint8), cv2.DIST_L2, 5)
+        todo = holes & (dist <= radius_px)
+        if not todo.any():
+            continue
+        wgt = valid.astype(np.float64)
+        z = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
+        basis = [np.ones_like(xx), xx, yy]
+        G = (lambda a: cv2.GaussianBlur(a, (0, 0), sigma)[todo])
+        A = np.empty((int(todo.sum()), 3, 3))
+        b = np.empty((int(todo.sum()), 3))
+        for i in range(3):
+            for j in range(i, 3):
+                A[:, i, j] = A[:, j, i] = G(wgt * basis[i] * basis[j])
+            b[:, i] = G(wgt * basis[i] * z)
+        zz = G(wgt * z * z)
+        support = A[:, 0, 0]
+        ok = support > 0.02
+        det = np.linalg.det(A)
+        ok &= np.abs(det) > 1e-12 * np.maximum(support, 1e-12) ** 3
+        beta = np.zeros_like(b)
+        beta[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+        px = np.stack([np.ones(len(b)), xx[todo], yy[todo]], 1)
+        val = np.sum(beta * px, 1)
+        resid = np.sqrt(np.maximum(zz - np.sum(beta * b, 1), 0) / np.maximum(support, 1e-12))
+        ok &= (val > 0) & (resid < max_residual * np.maximum(val, 1e-12))
+        ys, xs = np.nonzero(todo)
+        out[ys[ok], xs[ok]] = 1.0 / val[ok]
+    return out
+
+
+def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
+    """World-frame unit normals from the depth map's neighbours, facing the camera."""
+    h, w = depth.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(v.K).T
+    P = rays * depth[..., None]
+    dx = np.zeros_like(P)
+    dy = np.zeros_like(P)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    n = np.cross(dx, dy)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    flip = np.sum(n * P, -1) > 0
+    n[flip] *= -1
+    n = np.nan_to_num(n)
+    return (n.reshape(-1, 3) @ v.R).reshape(h, w, 3).astype(np.float32)
+
+
+def _box(x, k: int):
+    import torch.nn.functional as F
+
+    return F.avg_pool2d(x, k, stride=1, padding=k // 2, count_include_pad=False)
+
+
+def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, depth_range: tuple[float, float],
+                 cfg: DenseConfig, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse-to-fine NCC sweep; returns (depth, score) at the reference's size."""
+    import torch
+    import torch.nn.functional as F
+
+    h, w = ref.shape
+    L = max(1, cfg.levels)
+    ys, xs = np.nonzero(roi)
+    pad = cfg.window * 2 ** (L - 1)
+    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + 1 + pad)
+    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + 1 + pad)
+
+    def gray(v: DenseView):
+        g = cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        return torch.from_numpy(g).to(device)[None, None]
+
+    ref_full = gray(ref)[..., y0:y1, x0:x1]
+    src_full = [gray(s) for s in sources]
+    rel = []
+    for s in sources:
+        R = s.R @ ref.R.T
+        t = s.t - R @ ref.t
+        rel.append((torch.tensor(R, dtype=torch.float32, device=device), torch.tensor(t, dtype=torch.float32,
+                                                                                        device=device)))
+    near, far = depth_range
+    inv_hi, inv_lo = 1.0 / near, 1.0 / far
+    step0 = (inv_hi - inv_lo) / max(cfg.depth_samples - 1, 1)
+    k = cfg.window
+    n_best = max(1, math.ceil(len(sources) / 2))
+
+    inv = None
+    score = None
+    for level in range(L):
+        f = 0.5 ** (L - 1 - level)
+        if f < 1:
+            rg = F.interpolate(ref_full, scale_factor=f, mode="area", recompute_scale_factor=False)
+            srcs = [F.interpolate(sg, scale_factor=f, mode="area", recompute_scale_factor=False) for sg in src_full]
+        else:
+            rg, srcs = ref_full, src_full
+        hh, ww = rg.shape[-2:]
+        Kr = _scaled_K(ref.K, f)
+        # pixel (u, v) of the crop at this level is ((u + 0.5) / f - 0.5 + x0) at full size
+        us = (torch.arange(ww, device=device, dtype=torch.float32) + 0.5) / f - 0.5 + x0
+        vs = (torch.arange(hh, device=device, dtype=torch.float32) + 0.5) / f - 0.5 + y0
+        Kf_inv = torch.tensor(np.linalg.inv(ref.K), dtype=torch.float32, device=device)
+        grid_v, grid_u = torch.meshgrid(vs, us, indexing="ij")
+        pix = torch.stack([grid_u, grid_v, torch.ones_like(grid_u)], 0).reshape(3, -1)
+        rays = (Kf_inv @ pix).reshape(3, hh, ww)
+        del Kr
+        mr = _box(rg, k)
+        vr = (_box(rg * rg, k) - mr * mr).clamp_min(0)
+        if level == 0:
+            hyps = torch.linspace(inv_lo, inv_hi, cfg.depth_samples, device=device)[:, None, None].expand(
+                -1, hh, ww)
+            step = step0
+        else:
+            inv = F.interpolate(inv[None, None], size=(hh, ww), mode="bilinear", align_corners=False)[0, 0]
+            step = step0 * 0.5 ** level * 2 / max(cfg.refine_radius, 1)
+            offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
+            hyps = (inv[None] + offs[:, None, None] * step).clamp(inv_lo * 0.9, inv_hi * 1.1)
+        costs = torch.empty((len(hyps), hh, ww), device=device)
+        chunk = max(1, int(4e6 // (hh * ww)))
+        for c0 in range(0, len(hyps), chunk):
+            hc = hyps[c0:c0 + chunk]
+            per_src = []
+            for sg, (R, t), s in zip(srcs, rel, sources, strict=True):
+                per_src.append(_ncc_for_hypotheses(rg, mr, vr, sg, rays, 1.0 / hc, R, t, s.K, f, k))
+            stack = torch.stack(per_src, 0)                      # S x D x h x w
+            best = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best else stack.mean(0)
+            costs[c0:c0 + chunk] = best
+        sc, idx = costs.max(0)
+        # parabola through the neighbours of the best hypothesis (sub-sample)
+        D = len(hyps)
+        im = (idx - 1).clamp(0, D - 1)
+        ip = (idx + 1).clamp(0, D - 1)
+        s_m = costs.gather(0, im[None])[0]
+        s_p = costs.gather(0, ip[None])[0]
+        denom = s_m - 2 * sc + s_p
+        off = torch.where((denom < -1e-6) & (idx > 0) & (idx < D - 1), 0.5 * (s_m - s_p) / denom,
+                          torch.zeros_like(sc)).clamp(-0.5, 0.5)
+        inv = hyps.gather(0, idx[None])[0] + off * step
+        score = sc
+        tex = vr[0, 0].sqrt()
+        score = torch.where(tex >= cfg.min_texture, score, torch.full_like(score, -1.0))
+    depth = torch.where(score >= cfg.min_ncc, 1.0 / inv, torch.full_like(inv, float("nan")))
+    out_d = np.full((h, w), np.nan, np.float32)
+    out_s = np.zeros((h, w), np.float32)
+    out_d[y0:y1, x0:x1] = depth.cpu().numpy()
+    out_s[y0:y1, x0:x1] = score.clamp_min(0).cpu().numpy()
+    return out_d, out_s
+
+
+def _ncc_for_hypotheses(rg, mr, vr, sg, rays, depths, R, t, Ks: np.ndarray, f: float, k: int):
+    """NCC between the reference window and the source warped by per-pixel depth hypotheses [D x h x w]."""
+    import torch
+    import torch.nn.functional as F
+
+    D, hh, ww = depths.shape
+    X = rays[None] * depths[:, None]                              # D x 3 x h x w
+    Xs = torch.einsum("ij,djhw->dihw", R, X) + t[None, :, None, None]
+    z = Xs[:, 2].clamp_min(1e-6)
+    Ksl = _scaled_K(Ks, f)
+    u = (Ksl[0, 0] * Xs[:, 0] + Ksl[0, 2] * z) / z
+    v = (Ksl[1, 1] * Xs[:, 1] + Ksl[1, 2] * z) / z
+    Hs, Ws = sg.shape[-2:]
+    grid = torch.stack([(2 * u + 1) / Ws - 1, (2 * v + 1) / Hs - 1], -1)
+    warped = F.grid_sample(sg.expand(D, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
+                           align_corners=False)                   # D x 1 x h x w
+    valid = ((grid.abs() <= 1).all(-1) & (Xs[:, 2] > 0)).float()[:, None]
+    ms = _box(warped, k)
+    vs = (_box(warped * warped, k) - ms * ms).clamp_min(0)
+    cov = _box(warped * rg, k) - ms * mr
+    ncc = cov / torch.sqrt(vs * vr + 1e-3)
+    frac = _box(valid, k)
+    ncc = torch.where(frac > 0.95, ncc, torch.full_like(ncc, -1.0))
+    return ncc[:, 0]

@@ -1,0 +1,320 @@
+"""Deviation of the reconstructed surface from a reference, and damage findings sized in mm.
+
+1. **Alignment** (:func:`align_to_reference`): the reconstruction (model frame, maybe up to scale) is
+   brought into the reference's aircraft frame by a similarity: a given 4x4 transform, or the part
+   centroids when both carry part labels (four labelled parts fix the mirror ambiguity that a symmetric
+   aircraft gives global feature registration), or else FPFH + RANSAC (Open3D); then point-to-point
+   ICP with scale and a point-to-plane ICP with a Tukey kernel (dents must not pull the fit). The
+   residual RMS and the inlier share are reported; an alignment that overlaps too little is an error.
+2. **Signed distance** of every reconstructed vertex to the reference surface (closest point, signed by
+   the reference face normal: negative is into the skin).
+3. **Findings**: vertices beyond ``tolerance_mm`` form connected regions over the mesh; regions of at
+   least ``min_area_mm2`` become findings with part, centre (aircraft frame), extent, area, signed max
+   depth and a confidence from point density and view count. With a reference that has colours (an
+   earlier inspection), colour residuals flag texture-only damage (``kind: paint``) the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from wing_inspection.core.cloud import LabelledCloud
+from wing_inspection.core.mesh import LabelledMesh
+from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
+from wing_inspection.errors import WingInspectionError
+
+
+class DeviationError(WingInspectionError):
+    """The reconstruction cannot be compared with the reference."""
+
+
+@dataclass(frozen=True)
+class DeviationConfig:
+    """Options of alignment, deviation and findings (ROS parameters of inspection_node, CLI options)."""
+
+    tolerance_mm: float = field(default=1.2, metadata={"help": "departures beyond this are damage candidates"})
+    min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
+    min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
+    smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
+    support_radius_mm: float = field(default=5.0, metadata={
+        "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
+    min_support: int = field(default=8, metadata={
+        "help": "vertices with fewer dense points around them get no deviation (holes, trimmed borders)"})
+    icp_max_mm: float = field(default=15.0, metadata={"help": "ICP correspondence distance (reference units: mm)"})
+    min_overlap: float = field(default=0.5, metadata={"help": "least share of vertices within icp_max_mm after ICP"})
+    alignment: str = field(default="auto", metadata={"help": "auto (parts, else FPFH), parts, fpfh, given, none"})
+    with_scale: bool = field(default=True, metadata={"help": "estimate scale (the reconstruction is up to scale)"})
+    color_tolerance: float = field(default=25.0, metadata={"help": "colour residual (RGB distance) of paint damage"})
+
+
+@dataclass
+class Alignment:
+    """``reference_from_model`` similarity (4x4, scale inside) and its quality."""
+
+    transform: np.ndarray
+    scale: float
+    method: str
+    rms_mm: float
+    overlap: float
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "scale": self.scale, "rms_mm": round(self.rms_mm, 3),
+                "overlap": round(self.overlap, 4), "reference_from_model": np.round(self.transform, 8).tolist()}
+
+
+def apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> np.ndarray:
+    from wing_inspection.core.evaluation import umeyama
+
+    s, R, t = umeyama(src, dst, with_scale=with_scale)
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = t
+    return T
+
+
+def _part_centroids(points: np.ndarray, parts: np.ndarray) -> dict[int, np.ndarray]:
+    return {int(p): points[parts == int(p)].mean(0) for p in AIRCRAFT_PARTS if (parts == int(p)).sum() >= 20}
+
+
+def _fpfh_ransac(src: np.ndarray, dst: np.ndarray, voxel: float) -> np.ndarray:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+
+    def prep(p):
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        return pc, f
+
+    ps, fs = prep(src)
+    pd, fd = prep(dst)
+    res = reg.registration_ransac_based_on_feature_matching(
+        ps, pd, fs, fd, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(True), 4,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    return np.asarray(res.transformation)
+
+
+def align_to_reference(model_points: np.ndarray, reference: LabelledMesh, cfg: DeviationConfig = DeviationConfig(),
+                       model_parts: np.ndarray | None = None, given: np.ndarray | None = None,
+                       seed: int = 0) -> Alignment:
+    """Similarity ``reference_from_model`` (see the module doc); refuses a fit that overlaps too little."""
+    import open3d as o3d
+
+    from wing_inspection.core.evaluation import sample_surface
+
+    reg = o3d.pipelines.registration
+    if len(model_points) < 10:
+        raise DeviationError(f"only {len(model_points)} reconstructed points to align")
+    ref_pts, ref_faces = sample_surface(reference, 60000, np.random.default_rng(seed))
+    ref_parts = reference.face_part[ref_faces]
+    method = cfg.alignment
+    if given is not None:
+        T0, method = np.asarray(given, float), "given"
+    elif method == "none":
+        T0 = np.eye(4)
+    else:
+        T0 = None
+        if method in ("auto", "parts") and model_parts is not None:
+            cm, cr = _part_centroids(model_points, model_parts), _part_centroids(ref_pts, ref_parts)
+            common = sorted(set(cm) & set(cr))
+            if len(common) >= 3:
+                T0, method = _similarity(np.array([cm[p] for p in common]), np.array([cr[p] for p in common]),
+                                         cfg.with_scale), "parts"
+            elif method == "parts":
+                raise DeviationError(f"alignment by parts needs 3 labelled parts in both, got {len(common)}")
+        if T0 is None:
+            ext = np.linalg.norm(ref_pts.max(0) - ref_pts.min(0))
+            # bring the model to the reference size first so one voxel size serves both
+            mext = np.linalg.norm(np.percentile(model_points, 99, 0) - np.percentile(model_points, 1, 0))
+            S = np.eye(4)
+            S[:3, :3] *= ext / max(mext, 1e-12)
+            T0 = _fpfh_ransac(apply(S, model_points), ref_pts, ext / 60) @ S
+            method = "fpfh"
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model_points))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref_pts))
+    dst.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    max_d = cfg.icp_max_mm / 1000.0
+    T = T0
+    if method != "none":
+        for dist in (4 * max_d, 2 * max_d, max_d):
+            T = np.asarray(reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(
+                cfg.with_scale), reg.ICPConvergenceCriteria(max_iteration=40)).transformation)
+        s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        # point-to-plane with a robust kernel for the last metre of accuracy (scale fixed)
+        scaled = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model_points * s))
+        Ts = T.copy()
+        Ts[:3, :3] /= s
+        Ts = np.asarray(reg.registration_icp(scaled, dst, max_d, Ts, reg.TransformationEstimationPointToPlane(
+            reg.TukeyLoss(k=max_d / 3)), reg.ICPConvergenceCriteria(max_iteration=40)).transformation)
+        T = Ts.copy()
+        T[:3, :3] *= s
+    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(ref_pts).query(apply(T, model_points), k=1)
+    inl = d <= max_d
+    overlap = float(inl.mean())
+    rms = float(np.sqrt(np.mean(d[inl] ** 2)) * 1000) if inl.any() else float("inf")
+    if overlap < cfg.min_overlap:
+        raise DeviationError(f"the reconstruction does not overlap the reference: {100 * overlap:.0f} % of its "
+                             f"points lie within {cfg.icp_max_mm:g} mm after {method} alignment + ICP "
+                             f"(min_overlap {100 * cfg.min_overlap:.0f} %); wrong reference or wrong scale?")
+    return Alignment(T, scale, method, rms, overlap)
+
+
+def signed_distance(points: np.ndarray, reference: LabelledMesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(signed distance [N] m, closest reference face [N])``; negative: inside (into the skin)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(reference.vertices.astype(np.float32)),
+                        o3d.core.Tensor(reference.faces.astype(np.uint32)))
+    res = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    q = res["points"].numpy().astype(np.float64)
+    face = res["primitive_ids"].numpy().astype(np.int64)
+    n = reference.face_normals()[face]
+    diff = np.asarray(points) - q
+    dist = np.linalg.norm(diff, axis=1)
+    sign = np.sign(np.sum(diff * n, axis=1))
+    sign[sign == 0] = 1
+    return dist * sign, face
+
+
+def _vertex_adjacency(mesh: LabelledMesh):
+    from scipy.sparse import coo_matrix
+
+    f = mesh.faces
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    n = len(mesh.vertices)
+    return coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+
+
+def vertex_areas(mesh: LabelledMesh) -> np.ndarray:
+    a = mesh.face_areas() / 3.0
+    out = np.zeros(len(mesh.vertices))
+    for k in range(3):
+        np.add.at(out, mesh.faces[:, k], a)
+    return out
+
+
+@dataclass
+class DeviationResult:
+    """Per-vertex signed deviation (m) of the aligned mesh and the findings."""
+
+    mesh: LabelledMesh               # in the reference (aircraft) frame
+    deviation_m: np.ndarray
+    findings: list[dict]
+    alignment: Alignment
+    stats: dict[str, Any]
+
+
+def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[np.ndarray]:
+    """Connected components (over mesh edges) of the flagged vertices."""
+    from scipy.sparse.csgraph import connected_components
+
+    adj = adjacency if adjacency is not None else _vertex_adjacency(mesh)
+    idx = np.nonzero(flag)[0]
+    if len(idx) == 0:
+        return []
+    sub = adj[idx][:, idx]
+    n, lab = connected_components(sub, directed=False)
+    return [idx[lab == k] for k in range(n)]
+
+
+def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.ndarray, kind: str,
+             support: np.ndarray | None, views: np.ndarray | None) -> dict:
+    pts = mesh.vertices[region]
+    w = np.abs(dev[region]) * areas[region]
+    center = (pts * w[:, None]).sum(0) / max(w.sum(), 1e-18)
+    c = pts - pts.mean(0)
+    if len(pts) >= 3:
+        _, _, vt = np.linalg.svd(c, full_matrices=False)
+        proj = c @ vt[:2].T
+        extent = float(np.max(proj.max(0) - proj.min(0)))
+    else:
+        extent = 0.0
+    k = int(np.argmax(np.abs(dev[region])))
+    parts = mesh.vertex_part[region] if kind != "paint" else mesh.vertex_part[region]
+    part = Part(int(np.bincount(parts, minlength=5)[1:].argmax() + 1)) if parts.any() else Part.BACKGROUND
+    dens = float(np.clip(np.median(support[region]) / 4.0, 0, 1)) if support is not None else 0.5
+    vc = float(np.clip(np.median(views[region]) / 5.0, 0, 1)) if views is not None else 0.5
+    return {"part": part.label, "center_m": [round(float(v), 5) for v in center],
+            "depth_mm": round(float(dev[region][k]) * 1000, 3) if kind != "paint" else 0.0,
+            "area_mm2": round(float(areas[region].sum()) * 1e6, 1), "extent_mm": round(extent * 1000, 2),
+            "confidence": round(float(np.sqrt(dens * vc)), 3), "kind": kind, "vertices": int(len(region))}
+
+
+def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: DeviationConfig = DeviationConfig(),
+                         cloud: LabelledCloud | None = None, given: np.ndarray | None = None) -> DeviationResult:
+    """Align ``mesh`` (and ``cloud``) to ``reference``, signed deviation per vertex, findings (module doc)."""
+    from scipy.spatial import cKDTree
+
+    if len(mesh.vertices) == 0:
+        raise DeviationError("the reconstructed mesh is empty")
+    if len(reference.faces) == 0:
+        raise DeviationError("the reference mesh has no faces")
+    al = align_to_reference(mesh.vertices, reference, cfg, mesh.vertex_part, given)
+    V = apply(al.transform, mesh.vertices)
+    aligned = LabelledMesh(V, mesh.faces, mesh.face_part, mesh.vertex_colors)
+    adj = _vertex_adjacency(aligned)
+    areas = vertex_areas(aligned)
+    support = views = None
+    if cloud is not None and len(cloud):
+        # robust: the median signed distance of the measured points around each vertex, so Poisson's
+        # interpolation over holes and single outliers never make a finding
+        cp = apply(al.transform, cloud.points)
+        sd, _ = signed_distance(cp, reference)
+        tree = cKDTree(cp)
+        r = cfg.support_radius_mm / 1000.0
+        dist, nn = tree.query(V, k=48, distance_upper_bound=r)
+        ok = np.isfinite(dist)
+        vals = np.where(ok, sd[np.minimum(nn, len(sd) - 1)], np.nan)
+        support = ok.sum(1).astype(float)
+        import warnings
+
+        with warnings.catch_warnings():  # all-NaN rows: vertices without support
+            warnings.simplefilter("ignore", RuntimeWarning)
+            dev = np.nanmedian(vals, axis=1)
+        dev[support < cfg.min_support] = np.nan
+        if cloud.views is not None:
+            views = cloud.views[np.minimum(nn[:, 0], len(cp) - 1)].astype(float)
+    else:
+        dev, _ = signed_distance(V, reference)
+    if cfg.smooth_iterations > 0:
+        for _ in range(cfg.smooth_iterations):
+            fin = np.isfinite(dev)
+            num = adj @ np.where(fin, dev, 0) + np.where(fin, dev, 0)
+            cnt = adj @ fin.astype(float) + fin
+            dev = np.where(fin, num / np.maximum(cnt, 1), np.nan)
+    tol = cfg.tolerance_mm / 1000.0
+    findings = []
+    for sign, kind in ((-1, "dent"), (1, "bump")):
+        for region in find_regions(aligned, np.nan_to_num(sign * dev, nan=0.0) > tol, adj):
+            if len(region) < cfg.min_vertices or areas[region].sum() * 1e6 < cfg.min_area_mm2:
+                continue
+            findings.append(_finding(aligned, region, dev, areas, kind, support, views))
+    if reference.vertex_colors is not None and mesh.vertex_colors is not None:
+        rt = cKDTree(reference.vertices)
+        _, nn = rt.query(V, k=1)
+        res = np.linalg.norm(mesh.vertex_colors.astype(float) - reference.vertex_colors[nn].astype(float), axis=1)
+        for region in find_regions(aligned, res > cfg.color_tolerance, adj):
+            if len(region) >= cfg.min_vertices and areas[region].sum() * 1e6 >= cfg.min_area_mm2:
+                findings.append(_finding(aligned, region, res / 1000.0, areas, "paint", support, views))
+    findings.sort(key=lambda f: -abs(f["depth_mm"]))
+    absd = np.abs(dev[np.isfinite(dev)]) * 1000
+    if len(absd) == 0:
+        raise DeviationError("no mesh vertex has enough dense points around it to measure a deviation")
+    stats = {"vertices": int(len(V)), "measured_vertices": int(len(absd)), "median_abs_mm": float(np.median(absd)), "p90_abs_mm": float(np.percentile(absd, 90)),
+             "p99_abs_mm": float(np.percentile(absd, 99)), "beyond_tolerance": float(np.mean(absd > cfg.tolerance_mm)),
+             "tolerance_mm": cfg.tolerance_mm}
+    return DeviationResult(aligned, dev, findings, al, stats)

@@ -1,0 +1,99 @@
+"""segmentation_node (module 4): ``image_raw`` -> ``parts/mask`` (mono8) and ``parts/masked_image`` (rgb8).
+
+Mask R-CNN runs on a worker thread fed by a bounded queue; the executor only queues messages. Both
+outputs carry the header of their image, so downstream nodes pair them by stamp. A bad message
+(unknown encoding, empty image) is logged and skipped.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from dataclasses import dataclass, field
+
+from rclpy.node import Node
+
+from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, SegmentationError, masked_image
+from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, numpy_to_image
+from wing_inspection.io.kit import RclpyKit, stamp_to_ns
+from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+
+
+@dataclass(frozen=True)
+class SegmentationNodeConfig:
+    """Parameters of segmentation_node besides :class:`SegmentationConfig`."""
+
+    queue_size: int = field(default=16, metadata={"help": "images waiting for the worker; the oldest is dropped"})
+    publish_masked_image: bool = field(default=True, metadata={"help": "also publish parts/masked_image"})
+
+
+class SegmentationNode(Node):
+    """See the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__("segmentation_node")
+        self.node_cfg = declare_config(self, SegmentationNodeConfig)
+        self.cfg = declare_config(self, SegmentationConfig)
+        self.kit = RclpyKit()
+        self.segmenter = PartSegmenter(self.cfg)  # load weights once, before any message
+        image_cls = self.kit.cls("sensor_msgs/msg/Image")
+        self.pub_mask = self.create_publisher(image_cls, "parts/mask", reliable_qos(depth=50))
+        self.pub_masked = self.create_publisher(image_cls, "parts/masked_image", reliable_qos(depth=20)) \
+            if self.node_cfg.publish_masked_image else None
+        self.create_subscription(image_cls, "image_raw", self._on_image, reliable_qos(50))
+        self.queue: collections.deque = collections.deque(maxlen=self.node_cfg.queue_size)
+        self.dropped = 0
+        self.processed = 0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name="segmentation", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"segmenter {self.segmenter.path} ({self.segmenter.spec.arch}) on "
+                               f"{self.segmenter.device}, score threshold {self.cfg.score_threshold}")
+
+    def _on_image(self, msg) -> None:
+        if len(self.queue) == self.queue.maxlen:
+            self.dropped += 1
+            self.get_logger().warning(f"worker behind: dropped the oldest image ({self.dropped} so far)")
+        self.queue.append(msg)
+        self._wake.set()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._wake.wait(0.2):
+                continue
+            self._wake.clear()
+            while self.queue and not self._stop.is_set():
+                msg = self.queue.popleft()
+                try:
+                    self._process(msg)
+                except (MessageConversionError, SegmentationError) as err:
+                    self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
+
+    def _process(self, msg) -> None:
+        rgb = image_msg_to_rgb8(msg)
+        seg = self.segmenter.segment(rgb)
+        out = numpy_to_image(seg.label, "mono8", self.kit)
+        out.header = msg.header
+        self.pub_mask.publish(out)
+        if self.pub_masked is not None:
+            masked = numpy_to_image(masked_image(rgb, seg.label), "rgb8", self.kit)
+            masked.header = msg.header
+            self.pub_masked.publish(masked)
+        self.processed += 1
+        parts = ", ".join(f"{i.part.label} {i.score:.2f}" for i in seg.instances) or "no aircraft"
+        self.get_logger().debug(f"image {stamp_to_ns(msg.header.stamp)}: {parts}")
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=10)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """``segmentation_node --ros-args -r __ns:=/drone1/camera [-p model_path:=segmenter.pt]``"""
+    return run_node(SegmentationNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
