@@ -30,6 +30,7 @@ setup(
             "pose_node = wing_inspection.nodes.pose_node:main",
             "segmentation_node = wing_inspection.nodes.segmentation_node:main",
             "dense_node = wing_inspection.nodes.dense_node:main",
+            "inspection_node = wing_inspection.nodes.inspection_node:main",
         ],
     },
 )

@@ -38,6 +38,10 @@ def test_topic_mapping():
     ("calibration_node", "wing_inspection.nodes.calibration_node", ["CalibrationNodeConfig", "CalibrationConfig"]),
     ("feature_node", "wing_inspection.nodes.feature_node", ["FeatureNodeConfig", "FeatureConfig"]),
     ("pose_node", "wing_inspection.nodes.pose_node", ["PoseNodeConfig", "PoseConfig"]),
+    ("segmentation_node", "wing_inspection.nodes.segmentation_node", ["SegmentationNodeConfig", "SegmentationConfig"]),
+    ("dense_node", "wing_inspection.nodes.dense_node", ["DenseNodeConfig", "DenseConfig"]),
+    ("inspection_node", "wing_inspection.nodes.inspection_node",
+     ["InspectionNodeConfig", "InspectionConfig", "MeshConfig", "DeviationConfig"]),
 ])
 def test_node_yaml_holds_every_parameter_with_its_default(node_name, module, classes):
     import importlib

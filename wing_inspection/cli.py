@@ -289,6 +289,36 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from wing_inspection.pipeline import PipelineConfig, run_pipeline
+
+    cfg = PipelineConfig(reference_path=args.reference or "", segmenter_path=args.segmenter or "",
+                         max_images=args.max_images, dense_views=args.dense_views, fig17_views=args.fig17_views,
+                         aircraft_id=args.aircraft_id)
+    board = (args.board[0], args.board[1], args.square_mm / 1000.0) if args.board else None
+    res = run_pipeline(args.bag, Path(args.out), cfg, board=board)
+    for i, f in enumerate(res["inspection"]["findings"]):
+        print(f"  finding {i + 1}: {f['kind']} on the {f['part'].replace('_', ' ')}, depth {f['depth_mm']:+.1f} mm, "
+              f"area {f['area_mm2']:.0f} mm2 at {f['center_m']}")
+    return 0 if not res["report"].errors else 4
+
+
+def _cmd_graph(args: argparse.Namespace) -> int:
+    from wing_inspection.graph import GraphConfig, GraphError, run_graph
+
+    cfg = GraphConfig(drones=args.drones, reference_path=args.reference or "", rate=args.rate,
+                      settle_s=args.settle, timeout_s=args.timeout, calibrate=not args.no_calibrate,
+                      board=tuple(args.board) if args.board else (9, 6), square_m=args.square_mm / 1000.0,
+                      record=not args.no_record, aircraft_id=args.aircraft_id, overrides=tuple(args.set or ()))
+    try:
+        res = run_graph(args.bag, Path(args.out), cfg)
+    except GraphError as err:
+        print(f"wing-inspect graph: {err}", file=sys.stderr)
+        return err.code
+    print(f"report: {res['report']}; outputs recorded in {Path(args.out) / 'outputs.mcap'}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 
@@ -431,6 +461,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlays", action="store_true", help="also write <stem>_overlay.jpg (Fig. 15)")
     p.add_argument("--max-images", type=int, default=100000)
     p.set_defaults(func=_cmd_segment)
+
+    p = sub.add_parser("inspect", help="the offline pipeline: bag -> calibration, poses, masks, dense, mesh, report",
+                       description="Every module through the core functions (no ROS): chessboard calibration per "
+                                   "drone (when the bag has /<drone>/calibration/image_raw and --board is given, "
+                                   "else the bag's camera_info), features and poses, part masks, masked dense MVS, "
+                                   "Poisson mesh, deviation from --reference, findings; OUT/report.html and "
+                                   "report.json. Exit 4 when a stage reported an error.")
+    p.add_argument("bag")
+    p.add_argument("--out", required=True)
+    p.add_argument("--reference", help="reference mesh (PLY/OBJ/STL) in the aircraft frame")
+    p.add_argument("--segmenter", help="part segmenter .pt (default: the shipped one)")
+    p.add_argument("--board", type=_parse_board, help="chessboard inner corners, e.g. 9x6, to calibrate from the bag")
+    p.add_argument("--square-mm", type=float, default=22.0)
+    p.add_argument("--max-images", type=int, default=500)
+    p.add_argument("--dense-views", type=int, default=0, help="views of the dense stage (0: all)")
+    p.add_argument("--fig17-views", type=int, default=8, help="views of the unmasked comparison run (0: skip)")
+    p.add_argument("--aircraft-id", default="aircraft")
+    p.set_defaults(func=_cmd_inspect)
+
+    p = sub.add_parser("graph", help="every module as its own ROS 2 process, fed by the bag player",
+                       description="Starts calibration, segmentation and feature nodes per drone, then the pose, "
+                                   "dense and inspection nodes, each its own process with parameters from "
+                                   "config/*.yaml (written per run to OUT/params/), plays the bag, records every "
+                                   "output topic into OUT/outputs.mcap, waits for the report and stops the nodes. "
+                                   "A node that fails is named with its exit code (exit 3).")
+    p.add_argument("--bag", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--drones", type=int, default=0, help="drones to run (0: all in the bag)")
+    p.add_argument("--reference", help="reference mesh for the deviation")
+    p.add_argument("--board", type=_parse_board, help="chessboard inner corners (default 9x6)")
+    p.add_argument("--square-mm", type=float, default=22.0)
+    p.add_argument("--no-calibrate", action="store_true", help="use the bag's camera_info instead of the chessboard")
+    p.add_argument("--rate", type=float, default=0.0, help="bag playback rate (0: as fast as the nodes take it)")
+    p.add_argument("--settle", type=float, default=20.0, help="quiet seconds after the bag that end the run")
+    p.add_argument("--timeout", type=float, default=1800.0)
+    p.add_argument("--no-record", action="store_true", help="do not record outputs.mcap")
+    p.add_argument("--aircraft-id", default="aircraft")
+    p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a node parameter")
+    p.set_defaults(func=_cmd_graph)
 
     p = sub.add_parser("demo", help="simulate a 2-drone flight with dents and run the pipeline on it",
                        description="The main job with no arguments: simulate, then run every stage that is "

@@ -158,9 +158,7 @@ def align_to_reference(model_points: np.ndarray, reference: LabelledMesh, cfg: D
         T = Ts.copy()
         T[:3, :3] *= s
     scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    from scipy.spatial import cKDTree
-
-    d, _ = cKDTree(ref_pts).query(apply(T, model_points), k=1)
+    d = np.abs(signed_distance(apply(T, model_points), reference)[0])   # to the surface, not to its samples
     inl = d <= max_d
     overlap = float(inl.mean())
     rms = float(np.sqrt(np.mean(d[inl] ** 2)) * 1000) if inl.any() else float("inf")

@@ -1,0 +1,86 @@
+"""Module 5: dense MVS against the simulator's truth surface, with and without masks, and its speed.
+
+1. Demo flight (2 drones x 36 images, 960x720) with the truth poses (module 5 on its own) and the
+   truth part masks: accuracy (median / 90th percentile distance to the truth surface, in % of the
+   wingspan; targets 0.1 % / 0.3 %), completeness of the surface seen by >= 3 views within 0.3 % of the span
+   (target 85 %), share of points off the aircraft (> 1 % of the span from it; target <= 2 %) with masks and
+   the same without masks, part labels against the nearest truth face (target 95 %).
+2. Speed: 20 views at 1152x864 (~1 MP) in <= 60 s on 2 cores; peak resident memory of the process.
+Usage: .venv/bin/python bench/bench_dense.py [--views N] [--skip-unmasked]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import numpy as np
+
+from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
+from wing_inspection.core.evaluation import (
+    distance_to_mesh, evaluate_cloud, part_label_agreement, sample_surface, views_seeing)
+from wing_inspection.sim.aircraft import apply_geometric_damage
+from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
+
+
+def evaluate(name, res, truth, span, vis, seconds):
+    c = res.cloud
+    e = evaluate_cloud(c.points, truth, 0.003 * span, truth_samples=vis)
+    d = distance_to_mesh(c.points, truth)
+    off = float(np.mean(d > 0.01 * span)) if len(d) else float("nan")
+    lab = part_label_agreement(c.points, c.parts, truth) if len(c) else float("nan")
+    print(f"{name}: {len(c)} points in {seconds:.0f} s; accuracy median {100 * e.accuracy_median_m / span:.3f} % "
+          f"of span (target 0.1), p90 {100 * e.accuracy_p90_m / span:.3f} % (target 0.3); completeness "
+          f"{100 * e.completeness:.1f} % (target 85); off the aircraft {100 * off:.2f} % (target 2); part labels "
+          f"{100 * lab:.1f} % (target 95); skipped {len(res.skipped)}")
+    return off, len(c)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--views", type=int, default=0, help="use only this many flight views (0: all 72)")
+    ap.add_argument("--skip-unmasked", action="store_true")
+    args = ap.parse_args()
+    cfg = SimConfig.from_preset("demo")
+    scene, ref, damages = build_flight_scene(cfg)
+    truth = apply_geometric_damage(ref, damages)
+    span = cfg.aircraft.span_m
+    flight = render_flight(cfg, scene)
+    if args.views:
+        flight = [flight[int(k)] for k in np.linspace(0, len(flight) - 1, args.views).round()]
+    samples, _ = sample_surface(truth, 100_000, np.random.default_rng(1))
+    seen = views_seeing(samples, [c for _, c, _ in flight], [f.cam_from_world for f, _, _ in flight],
+                        [r.depth for _, _, r in flight])
+    vis = samples[seen >= 3]
+    sparse, _ = sample_surface(truth, 3000, np.random.default_rng(0))   # stands in for the sparse cloud
+    print(f"{len(flight)} views 960x720; {100 * len(vis) / len(samples):.0f} % of the truth surface seen by >= 3")
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in flight]
+    t0 = time.perf_counter()
+    res = dense_reconstruct(views, sparse, DenseConfig())
+    off_m, n_m = evaluate("with masks", res, truth, span, vis, time.perf_counter() - t0)
+    if not args.skip_unmasked:
+        sub = views[::4]
+        t0 = time.perf_counter()
+        un = dense_reconstruct(sub, sparse, DenseConfig(use_masks=False))
+        t_un = time.perf_counter() - t0
+        sub_m = dense_reconstruct(sub, sparse, DenseConfig())
+        d_un = distance_to_mesh(un.cloud.points, truth)
+        d_m = distance_to_mesh(sub_m.cloud.points, truth)
+        print(f"Fig. 17 on {len(sub)} views: without masks {len(un.cloud)} points, {100 * np.mean(d_un > 0.01 * span):.1f} % "
+              f"off the aircraft ({t_un:.0f} s); with masks {len(sub_m.cloud)} points, "
+              f"{100 * np.mean(d_m > 0.01 * span):.2f} % off")
+    # speed: 20 views at ~1 MP
+    cfg1 = SimConfig.from_preset("demo", width=1152, height=864, images_per_drone=10)
+    fl = render_flight(cfg1)
+    v1 = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl]
+    t0 = time.perf_counter()
+    r1 = dense_reconstruct(v1, sparse, DenseConfig(max_image_size=1152))
+    t1 = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"speed: {len(v1)} views 1152x864 in {t1:.1f} s (target <= 60 s), {len(r1.cloud)} points; "
+          f"peak resident memory {peak:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

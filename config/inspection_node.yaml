@@ -1,0 +1,30 @@
+# ROS 2 parameters of inspection_node: InspectionNodeConfig, InspectionConfig, MeshConfig, DeviationConfig (nodes/inspection_node.py; core/inspection.py, core/surface.py, core/deviation.py).
+inspection_node:
+  ros__parameters:
+    output_dir: inspection
+    settle_s: 5.0
+    marker_faces: 40000
+    report_at_shutdown: true
+    frame_id: aircraft
+    reference_path: ''
+    reference_transform: []
+    aircraft_id: aircraft
+    heatmap_limit_mm: 4.0
+    render_width: 640
+    poisson_depth: 9
+    poisson_scale: 1.1
+    density_quantile: 0.03
+    max_gap_voxels: 4.0
+    min_points: 500
+    normal_neighbors: 20
+    tolerance_mm: 1.2
+    min_area_mm2: 150.0
+    min_vertices: 12
+    smooth_iterations: 2
+    support_radius_mm: 5.0
+    min_support: 8
+    icp_max_mm: 15.0
+    min_overlap: 0.5
+    alignment: auto
+    with_scale: true
+    color_tolerance: 25.0

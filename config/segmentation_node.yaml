@@ -1,0 +1,11 @@
+# ROS 2 parameters of segmentation_node: SegmentationNodeConfig, SegmentationConfig (nodes/segmentation_node.py; core/segmentation.py).
+segmentation_node:
+  ros__parameters:
+    queue_size: 16
+    publish_masked_image: true
+    model_path: ''
+    score_threshold: 0.5
+    mask_threshold: 0.5
+    resize_long_edge: 0
+    device: auto
+    threads: 0

@@ -1,0 +1,119 @@
+"""Module 5: plane-sweep MVS on simulated views with truth poses, hole filling, fusion, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.cloud import LabelledCloud, read_cloud_ply, voxel_fuse, write_cloud_ply
+from wing_inspection.core.dense import (
+    DenseConfig, DenseError, DenseReconstructor, dense_reconstruct, fill_depth_holes, prepare_view)
+from wing_inspection.core.evaluation import distance_to_mesh, part_label_agreement, sample_surface
+from wing_inspection.sim.aircraft import apply_geometric_damage
+from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
+
+
+@pytest.fixture(scope="module")
+def flight():
+    cfg = SimConfig.from_preset("demo", seed=3, drones=1, images_per_drone=48, width=480, height=360)
+    scene, ref, damages = build_flight_scene(cfg)
+    truth = apply_geometric_damage(ref, damages)
+    views = render_flight(cfg, scene, keep=lambda f: f.orbit == 1 and f.index % 16 < 7)
+    return cfg, truth, views
+
+
+def test_dense_cloud_lies_on_the_truth_surface(flight):
+    cfg, truth, fl = flight
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl]
+    sparse, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+    res = dense_reconstruct(views, sparse, DenseConfig(threads=2))
+    span = cfg.aircraft.span_m
+    c = res.cloud
+    assert not res.skipped and len(c) > 8000
+    d = distance_to_mesh(c.points, truth)
+    # 480 px views: one pixel is ~2.3 mm; the fused cloud must be well under a pixel
+    assert np.median(d) < 0.0015 * span and np.percentile(d, 90) < 0.006 * span
+    assert np.mean(d > 0.01 * span) < 0.03
+    assert part_label_agreement(c.points, c.parts, truth) > 0.93
+    assert c.views.min() >= 3 and np.all(np.abs(np.linalg.norm(c.normals, axis=1) - 1) < 1e-3)
+    # normals face the cameras that saw the points: up on the wings' upper skin
+    wing = c.parts == 2
+    assert np.median(c.normals[wing, 2]) > 0.8
+    # without masks the floor and clutter come in too
+    un = dense_reconstruct(views[:4], sparse, DenseConfig(use_masks=False, threads=2))
+    du = distance_to_mesh(un.cloud.points, truth)
+    assert np.mean(du > 0.01 * span) > 0.3
+
+
+def test_bad_views_are_skipped_with_a_reason(flight):
+    cfg, truth, fl = flight
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl[:3]]
+    empty = prepare_view("empty", fl[3][2].rgb, fl[3][1], fl[3][0].cam_from_world, np.zeros_like(fl[3][2].part))
+    # a lone view far from the others: no source within the triangulation angles
+    T = fl[3][0].cam_from_world.copy()
+    lone_T = np.eye(4)
+    lone_T[:3, :3] = T[:3, :3] @ np.array([[-1.0, 0, 0], [0, -1, 0], [0, 0, 1]])
+    lone_T[:3, 3] = T[:3, 3]
+    lone = prepare_view("lone", fl[3][2].rgb, fl[3][1], lone_T, fl[3][2].part)
+    sparse, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+    rec = DenseReconstructor(DenseConfig(threads=2))
+    for v in [*views, empty, lone]:
+        rec.add_view(v)
+    rec.set_points(sparse)
+    res = rec.run()
+    assert "mask pixels" in res.skipped["empty"]
+    assert "source view" in res.skipped["lone"] or "depth range" in res.skipped["lone"]
+    assert set(res.per_view) == {v.name for v in views}
+    with pytest.raises(DenseError, match="no mask"):
+        DenseReconstructor(DenseConfig()).add_view(prepare_view("x", fl[0][2].rgb, fl[0][1], T))
+    with pytest.raises(DenseError, match="camera is"):
+        prepare_view("y", fl[0][2].rgb[:100], fl[0][1], T)
+    with pytest.raises(DenseError, match="no views"):
+        dense_reconstruct([], None)
+
+
+def test_prepare_view_undistorts_to_the_pinhole_model():
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    cam = CameraModel(320, 240, K, np.array([-0.2, 0.05, 0, 0, 0]))
+    pt = np.array([[0.2, -0.15, 1.0]])
+    uv = cam.project(pt)[0]
+    img = np.zeros((240, 320, 3), np.uint8)
+    img[int(round(uv[1])) - 1:int(round(uv[1])) + 2, int(round(uv[0])) - 1:int(round(uv[0])) + 2] = 255
+    v = prepare_view("v", img, cam, np.eye(4))
+    ys, xs = np.nonzero(v.image[:, :, 0] > 60)
+    expect = (v.K @ pt[0])[:2] / pt[0, 2]
+    assert abs(xs.mean() - expect[0]) < 0.6 and abs(ys.mean() - expect[1]) < 0.6
+    half = prepare_view("h", img, cam, np.eye(4), max_image_size=160)
+    assert half.image.shape == (120, 160, 3) and half.K[0, 0] == pytest.approx(150.0)
+
+
+def test_hole_filling_is_exact_on_a_plane_and_stays_inside_its_part():
+    h, w = 80, 100
+    ys, xs = np.mgrid[0:h, 0:w].astype(float)
+    inv = 0.5 + 0.002 * xs - 0.001 * ys            # a plane: inverse depth linear in the pixel
+    depth = 1.0 / inv
+    label = np.ones((h, w), np.uint8)
+    label[:, 70:] = 3
+    holey = depth.copy()
+    holey[20:40, 20:45] = np.nan                     # a textureless patch
+    holey[:, 70:] = np.nan                           # another part with nothing measured
+    filled = fill_depth_holes(holey, label, radius_px=16)
+    assert np.allclose(filled[20:40, 20:45], depth[20:40, 20:45], rtol=1e-6)
+    assert np.isnan(filled[:, 70:]).all()
+
+
+def test_voxel_fusion_and_ply_round_trip(tmp_path):
+    pts = np.array([[0.0001, 0, 0], [0.0004, 0.0002, 0], [0.01, 0, 0]])
+    c = LabelledCloud(pts, np.array([[0, 0, 0], [200, 100, 50], [9, 9, 9]], np.uint8),
+                      np.array([[0, 0, 1.0], [0, 0, 1.0], [1.0, 0, 0]]), np.array([2, 2, 3], np.uint8),
+                      np.array([3, 5, 2]), np.array([0.5, 0.7, 0.9], np.float32))
+    f = voxel_fuse(c, 0.001)
+    assert len(f) == 2
+    i = int(np.argmin(f.points[:, 0]))
+    assert np.allclose(f.points[i], [0.00025, 0.0001, 0]) and list(f.colors[i]) == [100, 50, 25]
+    assert f.parts[i] == 2 and f.views[i] == 5
+    p = write_cloud_ply(tmp_path / "c.ply", f)
+    back = read_cloud_ply(p)
+    assert np.allclose(back.points, f.points, atol=1e-7) and np.array_equal(back.parts, f.parts)
+    assert np.array_equal(back.views, f.views) and np.array_equal(back.colors, f.colors)

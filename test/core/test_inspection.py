@@ -1,0 +1,127 @@
+"""Module 6: Poisson mesh, alignment to the reference, deviation findings and the report, on truth surfaces."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from wing_inspection.core.cloud import LabelledCloud
+from wing_inspection.core.deviation import DeviationConfig, DeviationError, compare_to_reference
+from wing_inspection.core.evaluation import distance_to_mesh, evaluate_findings, sample_surface
+from wing_inspection.core.inspection import inspect_cloud
+from wing_inspection.core.mesh import LabelledMesh, read_ply
+from wing_inspection.core.report import Report
+from wing_inspection.core.surface import SurfaceError, poisson_mesh, write_meshes
+from wing_inspection.sim.aircraft import AircraftParams, apply_geometric_damage, build_aircraft, default_damage, place_damage
+
+PARAMS = AircraftParams(edge_length=1 / 150)
+
+
+def _cloud(mesh: LabelledMesh, n: int, noise_m: float, seed: int) -> LabelledCloud:
+    rng = np.random.default_rng(seed)
+    pts, faces = sample_surface(mesh, n, rng)
+    nrm = mesh.face_normals()[faces]
+    pts = pts + rng.normal(0, noise_m, (n, 1)) * nrm
+    return LabelledCloud(pts, np.full((n, 3), 200, np.uint8), nrm, mesh.face_part[faces], np.full(n, 6),
+                         np.full(n, 0.9, np.float32))
+
+
+def _similarity(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = rng.uniform(0.3, 3.0) * Rotation.from_rotvec(rng.normal(0, 1.0, 3)).as_matrix()
+    T[:3, 3] = rng.normal(0, 2.0, 3)
+    return T
+
+
+def _move(c: LabelledCloud, T: np.ndarray) -> LabelledCloud:
+    R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
+    return LabelledCloud(c.points @ T[:3, :3].T + T[:3, 3], c.colors, c.normals @ R.T, c.parts, c.views, c.confidence)
+
+
+@pytest.fixture(scope="module")
+def aircraft():
+    ref = build_aircraft(PARAMS)
+    damages = place_damage(ref, default_damage(PARAMS))
+    return ref, damages, apply_geometric_damage(ref, damages)
+
+
+def test_mesh_findings_match_the_simulated_damage(aircraft, tmp_path):
+    ref, damages, damaged = aircraft
+    span = PARAMS.span_m
+    cloud = _move(_cloud(damaged, 250_000, 0.0003, 0), _similarity(4))  # an unknown similarity: up to scale
+    mesh, stats = poisson_mesh(cloud)
+    assert stats["faces"] > 50_000 and all(stats["faces_per_part"].values())
+    res = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
+    assert res.alignment.method == "parts" and res.alignment.overlap > 0.95 and res.alignment.rms_mm < 1.0
+    dm = distance_to_mesh(res.mesh.vertices, damaged)
+    assert np.median(dm) < 0.001 * span
+    # wing tips are kept: the outermost reference vertices of each wing have mesh within 2 mm
+    for part, sign in ((1, 1), (2, -1)):
+        tip = ref.vertices[ref.vertex_part == part]
+        tip = tip[sign * tip[:, 1] > 0.98 * np.max(sign * tip[:, 1])]
+        assert np.median(distance_to_mesh(tip, res.mesh)) < 0.002
+    truth = [d.to_json() for d in damages]
+    fm = evaluate_findings(res.findings, truth, 0.01 * span)
+    assert not fm.missed and not fm.false, res.findings
+    assert max(fm.position_errors_m) < 0.01 * span
+    for (fi, did), err in zip(fm.matched, fm.depth_errors_mm):
+        t = next(d for d in truth if d["id"] == did)
+        assert abs(err) <= 0.25 * abs(1000 * t["depth_m"]), (res.findings[fi], t)
+        assert res.findings[fi]["part"] == t["part"]
+    written = write_meshes(res.mesh, tmp_path)
+    assert len(read_ply(written["ply"]).faces) == len(res.mesh.faces) and written["glb"].stat().st_size > 10_000
+    assert {"left_wing", "right_wing", "fuselage", "tail"} <= set(written)
+
+
+def test_undamaged_aircraft_gives_no_finding(aircraft):
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 250_000, 0.0003, 1)
+    mesh, _ = poisson_mesh(cloud)
+    res = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
+    assert res.findings == [] and res.stats["p90_abs_mm"] < 0.6
+
+
+def test_bad_input_becomes_a_report_error(aircraft, tmp_path):
+    ref, _, damaged = aircraft
+    with pytest.raises(SurfaceError, match="at least"):
+        poisson_mesh(LabelledCloud(np.zeros((10, 3))))
+    # a reference that is not this aircraft (a small box far away): no overlap after alignment
+    box = LabelledMesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.05 + 5.0,
+                       np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]), np.zeros(4, np.uint8))
+    cloud = _cloud(damaged, 60_000, 0.0003, 2)
+    mesh, _ = poisson_mesh(cloud)
+    with pytest.raises(DeviationError, match="does not overlap"):
+        compare_to_reference(mesh, box, DeviationConfig(alignment="none"), cloud)
+    report = Report("test")
+    res = inspect_cloud(cloud, tmp_path / "a", report, box, dev_cfg=DeviationConfig(alignment="none"))
+    assert res["mesh"] is not None and res["findings"] == []
+    assert [e["stage"] for e in report.errors] == ["alignment"]
+    empty = Report("empty")
+    inspect_cloud(LabelledCloud(np.zeros((0, 3))), tmp_path / "b", empty, ref)
+    paths = empty.write(tmp_path / "b")
+    doc = json.loads(paths["json"].read_text())
+    assert doc["findings"] == [] and "empty" in doc["errors"][0]["message"]
+    assert "dense cloud is empty" in paths["html"].read_text()
+
+
+def test_report_json_schema_and_self_contained_html(aircraft, tmp_path):
+    ref, _, damaged = aircraft
+    cloud = _cloud(damaged, 120_000, 0.0003, 3)
+    report = Report("sim-1")
+    report.add_section("poses", {"registered": 10})
+    res = inspect_cloud(cloud, tmp_path, report, ref)
+    paths = report.write(tmp_path)
+    doc = json.loads(paths["json"].read_text())
+    assert doc["schema_version"] == "1.0" and doc["aircraft_id"] == "sim-1" and doc["frame"] == "aircraft"
+    assert len(doc["findings"]) == len(res["findings"]) >= 3
+    for f in doc["findings"]:
+        assert {"part", "center_m", "depth_mm", "area_mm2", "extent_mm", "confidence", "kind"} <= set(f)
+        assert len(f["center_m"]) == 3 and f["kind"] in ("dent", "bump", "paint") and 0 <= f["confidence"] <= 1
+    html = paths["html"].read_text()
+    n_figs = sum(len(v) for v in doc["figures"].values())
+    assert n_figs >= 7 and html.count("data:image/png;base64,") == n_figs
+    assert all((tmp_path / f["file"]).is_file() for v in doc["figures"].values() for f in v)

@@ -1,0 +1,83 @@
+"""The real graph (one process per node) on a small simulated 2-drone bag, and a node killed mid-run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from wing_inspection.core.parts import Part
+from wing_inspection.io.bag import BagReader
+from wing_inspection.sim.aircraft import DamageSpec
+from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
+
+# dents deep enough to see at 480 px (about 2.3 mm per pixel on the 1 m model)
+DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
+          DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
+
+
+@pytest.fixture(scope="module")
+def small_flight(tmp_path_factory):
+    out = tmp_path_factory.mktemp("graph") / "sim"
+    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=18, width=480, height=360,
+                                calib_views=14, seg_images=0, damage=DAMAGE)
+    simulate_to_folder(cfg, out, progress=False)
+    return out, cfg
+
+
+def _graph_cmd(sim, out, *extra):
+    return [sys.executable, "-m", "wing_inspection.cli", "graph", "--bag", str(bag_path_for(sim, "mcap")),
+            "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
+            "--timeout", "900", "--set", "dense_node.max_image_size=480", "--set", "feature_node.resize_long_edge=0",
+            "--set", "inspection_node.settle_s=3.0", "--set", "pose_node.update_every=6", *extra]
+
+
+def test_graph_end_to_end(small_flight, tmp_path):
+    sim, cfg = small_flight
+    out = tmp_path / "run"
+    proc = subprocess.run(_graph_cmd(sim, out), capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    result = json.loads((out / "graph_result.json").read_text())
+    assert result["registered"] == cfg.drones * cfg.images_per_drone
+    assert all(c in (0, -signal.SIGINT, 130) for c in result["exit_codes"].values()), result["exit_codes"]
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["schema_version"] == "1.0" and (out / "report" / "report.html").stat().st_size > 50_000
+    assert (out / "dense" / "dense_points.ply").stat().st_size > 10_000
+    truth = load_truth(sim)["damage"]["damages"]
+    from wing_inspection.core.evaluation import evaluate_findings
+
+    m = evaluate_findings(report["findings"], truth, match_radius_m=0.02)
+    assert not m.missed, (report["findings"], m)
+    for fi, did in m.matched:
+        f, d = report["findings"][fi], truth[did]
+        assert f["part"] == d["part"] and np.sign(f["depth_mm"]) == np.sign(d["depth_m"])
+    # every output topic was recorded and reads back with the project's own reader
+    with BagReader(out / "outputs.mcap") as reader:
+        names = {t.name: t.count for t in reader.topics()}
+    for topic in ("/poses", "/dense_points", "/mesh", "/inspection/report", "/drone1/camera/parts/mask",
+                  "/drone2/camera/features"):
+        assert names.get(topic, 0) >= 1, names
+    assert names["/drone1/camera/parts/mask"] == cfg.images_per_drone
+    for node in ("pose_node", "dense_node", "inspection_node", "feature_node_drone1", "segmentation_node_drone2"):
+        assert (out / "logs" / f"{node}.log").stat().st_size > 0
+
+
+def test_killed_node_is_named_with_its_exit_code(small_flight, tmp_path):
+    sim, _ = small_flight
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_graph_cmd(sim, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (out / "pids.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    time.sleep(5)
+    pids = json.loads((out / "pids.json").read_text())
+    os.kill(pids["dense_node"], signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 3, stdout[-2000:] + stderr[-2000:]
+    assert "node dense_node exited with code -9" in stderr

@@ -1,0 +1,307 @@
+"""The node graph: every module as its own process, fed by the bag player, watched by the launcher.
+
+``wing-inspect graph --bag BAG --out DIR`` (there is no ``ros2 launch`` in the wheels) starts, per drone
+``dK``: ``calibration_node`` (``/dK/calibration``, calibrate mode, publishing ``/dK/camera/camera_info``),
+``segmentation_node`` and ``feature_node`` (``/dK/camera``); then one ``pose_node``, ``dense_node`` and
+``inspection_node``. Parameters come from ``config/<node>.yaml`` (``ros__parameters``) with the run's
+overrides, written to ``DIR/params/`` so each run says exactly what it used. Logs go to
+``DIR/logs/<node>.log``. Once every node is up the ``bag_player`` plays the flight; the launcher records
+every output topic into ``DIR/outputs.mcap``, waits until the bag is played and the graph has been quiet
+for ``settle_s`` with a report newer than the last dense cloud, then stops the nodes with SIGINT. A node
+that exits early is reported with its name and exit code, and the launcher exits non-zero.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from wing_inspection.errors import WingInspectionError
+from wing_inspection.paths import config_file
+
+
+class GraphError(WingInspectionError):
+    """The graph could not run to the end."""
+
+    def __init__(self, message: str, code: int = 3) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Options of ``wing-inspect graph``."""
+
+    drones: int = field(default=0, metadata={"help": "drones to run (0: every /<drone>/camera/image_raw in the bag)"})
+    reference_path: str = field(default="", metadata={"help": "reference mesh for the inspection node"})
+    board: tuple[int, ...] = field(default=(9, 6), metadata={"help": "chessboard inner corners (cols, rows)"})
+    square_m: float = field(default=0.022, metadata={"help": "chessboard square size (m)"})
+    calibrate: bool = field(default=True, metadata={
+        "help": "calibrate each drone from its chessboard topic (else play the bag's camera_info)"})
+    rate: float = field(default=0.0, metadata={"help": "bag playback rate (0: as fast as the nodes take it)"})
+    settle_s: float = field(default=20.0, metadata={"help": "quiet time after the bag that ends the run"})
+    timeout_s: float = field(default=1800.0, metadata={"help": "give up after this long"})
+    startup_timeout_s: float = field(default=120.0, metadata={"help": "longest wait for the nodes to come up"})
+    record: bool = field(default=True, metadata={"help": "record every output topic into outputs.mcap"})
+    aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
+    overrides: tuple[str, ...] = field(default=(), metadata={
+        "help": "extra parameters 'node.param=value' (YAML value), e.g. dense_node.max_image_size=640"})
+
+
+def _bin(name: str) -> str:
+    cand = Path(sys.executable).parent / name
+    return str(cand) if cand.exists() else name
+
+
+def _params(node: str) -> dict[str, Any]:
+    doc = yaml.safe_load(config_file(f"{node}.yaml").read_text()) or {}
+    return dict((doc.get(node) or {}).get("ros__parameters") or {})
+
+
+@dataclass
+class NodeProc:
+    name: str
+    argv: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+
+
+def _drones_in(bag: Path) -> tuple[list[str], set[str]]:
+    from wing_inspection.io.bag import BagReader
+
+    with BagReader(bag) as reader:
+        topics = reader.image_topics()
+        names = {t.name for t in reader.topics()}
+    drones = sorted({t.strip("/").split("/")[0] for t in topics if t.endswith("camera/image_raw")})
+    return drones, names
+
+
+def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], list[str]]:
+    """The node processes (params files written) and the drones."""
+    drones, topics = _drones_in(bag)
+    if cfg.drones:
+        drones = drones[: cfg.drones]
+    if not drones:
+        raise GraphError(f"{bag} has no /<drone>/camera/image_raw topic", 2)
+    (out / "params").mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    over: dict[str, dict[str, Any]] = {}
+    for item in cfg.overrides:
+        key, sep, value = item.partition("=")
+        node, dot, param = key.partition(".")
+        if not sep or not dot:
+            raise GraphError(f"override {item!r} must look like node.param=value", 2)
+        over.setdefault(node, {})[param] = yaml.safe_load(value)
+    cams = [f"{d}/camera" for d in drones]
+    procs: list[NodeProc] = []
+
+    def add(name: str, exe: str, params: dict[str, Any], ns: str = "/", remaps: tuple[str, ...] = ()) -> None:
+        values = {**_params(exe), **params, **over.get(exe, {}), **over.get(name, {})}
+        values = {k: v for k, v in values.items() if v != []}  # rcl cannot type an empty array: keep the default
+        pfile = out / "params" / f"{name}.yaml"
+        pfile.write_text(yaml.safe_dump({"/**": {"ros__parameters": values}}, sort_keys=False))
+        argv = [_bin(exe), "--ros-args", "-r", f"__ns:={ns}", "--params-file", str(pfile)]
+        for r in remaps:
+            argv += ["-r", r]
+        procs.append(NodeProc(name, argv, out / "logs" / f"{name}.log"))
+
+    for d in drones:
+        calib_topic = f"/{d}/calibration/image_raw"
+        if cfg.calibrate and calib_topic in topics:
+            add(f"calibration_node_{d}", "calibration_node",
+                {"mode": "calibrate", "output_dir": str(out / "calibration" / d), "board_cols": cfg.board[0],
+                 "board_rows": cfg.board[1], "square_size_m": cfg.square_m, "camera_name": d,
+                 "min_view_distance": 0.0, "views_needed": 12},
+                ns=f"/{d}/calibration", remaps=(f"camera_info:=/{d}/camera/camera_info",))
+        add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False}, ns=f"/{d}/camera")
+        add(f"feature_node_{d}", "feature_node", {}, ns=f"/{d}/camera")
+    add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses")})
+    add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense")})
+    add("inspection_node", "inspection_node", {"reference_path": cfg.reference_path, "aircraft_id": cfg.aircraft_id,
+                                               "output_dir": str(out / "report")})
+    play = [f"/{d}/camera/image_raw" for d in drones]
+    play += [f"/{d}/calibration/image_raw" for d in drones if cfg.calibrate and f"/{d}/calibration/image_raw" in topics]
+    if not cfg.calibrate:
+        play += [f"/{d}/camera/camera_info" for d in drones if f"/{d}/camera/camera_info" in topics]
+    add("bag_player", "bag_player", {"bag": str(bag), "rate": float(cfg.rate), "topics": play,
+                                     "wait_for_subscribers": 1, "exit_when_done": True})
+    return procs, drones
+
+
+OUTPUT_TOPICS = [("/poses", "geometry_msgs/msg/PoseArray"), ("/sparse_points", "sensor_msgs/msg/PointCloud2"),
+                 ("/dense_points", "sensor_msgs/msg/PointCloud2"), ("/mesh", "visualization_msgs/msg/Marker"),
+                 ("/inspection/report", "wing_inspection_msgs/msg/InspectionReport"),
+                 ("/poses/status", "std_msgs/msg/String"), ("/dense/status", "std_msgs/msg/String"),
+                 ("/inspection/status", "std_msgs/msg/String")]
+PER_DRONE_TOPICS = [("camera/parts/mask", "sensor_msgs/msg/Image"),
+                    ("camera/features", "wing_inspection_msgs/msg/Features"),
+                    ("camera/matches", "wing_inspection_msgs/msg/Matches"), ("camera/path", "nav_msgs/msg/Path"),
+                    ("camera/camera_info", "sensor_msgs/msg/CameraInfo")]
+
+
+def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig(), log=print) -> dict[str, Any]:
+    """Run the graph on ``bag`` (see the module doc); raises :class:`GraphError` when a node fails."""
+    import rclpy
+
+    from wing_inspection.io.bag import BagWriter
+    from wing_inspection.io.kit import RclpyKit, stamp_to_ns
+    from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
+
+    bag, out = Path(bag), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    procs, drones = plan_graph(bag, out, cfg)
+    configure_ros_environment()
+    env = dict(os.environ)
+    env.setdefault("ROS_LOG_DIR", str(out / "logs" / "ros"))
+    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+    t0 = time.monotonic()
+    player = next(p for p in procs if p.name == "bag_player")
+    nodes = [p for p in procs if p is not player]
+    for p in nodes:
+        p.proc = subprocess.Popen(p.argv, stdout=open(p.log, "w"), stderr=subprocess.STDOUT, env=env)  # noqa: SIM115
+    (out / "pids.json").write_text(json.dumps({p.name: p.proc.pid for p in nodes}))
+    log(f"[graph] {len(nodes)} nodes for {', '.join(drones)}; logs in {out / 'logs'}")
+    rclpy.init(args=[])
+    client = rclpy.create_node("graph_launcher")
+    kit = RclpyKit()
+    state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "features": 0,
+             "status": {}}
+    writer = BagWriter(out / "outputs.mcap") if cfg.record else None
+
+    def recorder(topic: str, typ: str):
+        def cb(raw: bytes) -> None:
+            state["last_activity"] = time.monotonic()
+            if writer is not None:
+                writer.write_raw(topic, typ, bytes(raw), time.time_ns())
+        return cb
+
+    topics = list(OUTPUT_TOPICS) + [(f"/{d}/{t}", typ) for d in drones for t, typ in PER_DRONE_TOPICS]
+    latched = {"/poses", "/sparse_points", "/dense_points", "/mesh", "/inspection/report", "/poses/status",
+               "/dense/status", "/inspection/status"} | {f"/{d}/camera/path" for d in drones} | \
+        {f"/{d}/camera/camera_info" for d in drones}
+    for topic, typ in topics:
+        client.create_subscription(kit.cls(typ), topic, recorder(topic, typ),
+                                   reliable_qos(200, topic in latched), raw=True)
+
+    def on_report(msg) -> None:
+        state["reports"].append((time.monotonic(), stamp_to_ns(msg.header.stamp), len(msg.findings)))
+
+    def on_dense(msg) -> None:
+        state["last_dense_ns"] = stamp_to_ns(msg.header.stamp)
+        state["last_dense_t"] = time.monotonic()
+
+    def on_status(topic):
+        def cb(msg) -> None:
+            state["status"][topic] = msg.data
+        return cb
+
+    client.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report", on_report,
+                               reliable_qos(5, True))
+    client.create_subscription(kit.cls("sensor_msgs/msg/PointCloud2"), "/dense_points", on_dense, reliable_qos(1, True))
+    client.create_subscription(kit.cls("geometry_msgs/msg/PoseArray"), "/poses",
+                               lambda m: state.__setitem__("registered", len(m.poses)), reliable_qos(5, True))
+    for t in ("/poses/status", "/dense/status", "/inspection/status"):
+        client.create_subscription(kit.cls("std_msgs/msg/String"), t, on_status(t), reliable_qos(20, True))
+    request = client.create_publisher(kit.cls("std_msgs/msg/Empty"), "/inspection/request", reliable_qos(5))
+
+    def check_alive(ps: list[NodeProc]) -> None:
+        for p in ps:
+            code = p.proc.poll() if p.proc else None
+            if code is not None and not (p is player and code == 0):
+                tail = p.log.read_text(errors="replace")[-1500:] if p.log.exists() else ""
+                raise GraphError(f"node {p.name} exited with code {code} (log {p.log}):\n{tail}")
+
+    def spin(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            rclpy.spin_once(client, timeout_sec=0.05)
+
+    result: dict[str, Any] = {"drones": drones, "out": str(out)}
+    try:
+        expected = {(p.argv[p.argv.index("-r") + 1].split(":=")[1].rstrip("/") + "/" + _exe_name(p)).replace("//", "/")
+                    for p in nodes}
+        deadline = time.monotonic() + cfg.startup_timeout_s
+        while True:
+            spin(0.5)
+            check_alive(nodes)
+            have = {f"{ns.rstrip('/')}/{n}" for n, ns in client.get_node_names_and_namespaces()}
+            if expected <= have:
+                break
+            if time.monotonic() > deadline:
+                raise GraphError(f"nodes not up after {cfg.startup_timeout_s:.0f} s: "
+                                 f"{', '.join(sorted(expected - have))}")
+        log(f"[graph] all nodes up in {time.monotonic() - t0:.0f} s; playing {bag}")
+        spin(2.0)
+        player.proc = subprocess.Popen(player.argv, stdout=open(player.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
+                                       env=env)
+        t_play = time.monotonic()
+        played = False
+        asked = 0.0
+        last_print = 0.0
+        while True:
+            spin(0.5)
+            check_alive(procs)
+            now = time.monotonic()
+            if not played and player.proc.poll() == 0:
+                played = True
+                log(f"[graph] bag played in {now - t_play:.0f} s")
+            if now - last_print > 15:
+                last_print = now
+                log(f"[graph] {now - t0:5.0f} s: registered {state['registered']}; "
+                    + " | ".join(v for v in state["status"].values()))
+            quiet = now - state["last_activity"] > cfg.settle_s
+            dense_t = state.get("last_dense_t", 0.0)
+            fresh = [r for r in state["reports"] if r[0] > dense_t]
+            if played and quiet and fresh and dense_t:
+                break
+            if played and quiet and not fresh and dense_t and now - asked > cfg.settle_s:
+                request.publish(kit.new("std_msgs/msg/Empty", {}))  # the node reports on demand
+                asked = now
+            if now - t0 > cfg.timeout_s:
+                raise GraphError(f"no final report after {cfg.timeout_s:.0f} s; status: {state['status']}")
+        result.update(registered=state["registered"], findings=state["reports"][-1][2], seconds=now - t0)
+        log(f"[graph] done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
+    finally:
+        codes = _stop_all(procs)
+        result["exit_codes"] = codes
+        if writer is not None:
+            writer.close()
+        client.destroy_node()
+        rclpy.try_shutdown()
+    bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
+    if bad:
+        raise GraphError("nodes failed at shutdown: " + ", ".join(f"{n} (exit code {c})" for n, c in bad.items()))
+    result["report"] = str(out / "report" / "report.html")
+    (out / "graph_result.json").write_text(json.dumps(result, indent=2, default=str))
+    return result
+
+
+def _exe_name(p: NodeProc) -> str:
+    return Path(p.argv[0]).name
+
+
+def _stop_all(procs: list[NodeProc], timeout_s: float = 90.0) -> dict[str, int | None]:
+    """SIGINT to every running node (clean rclpy shutdown), SIGKILL after ``timeout_s``."""
+    for p in procs:
+        if p.proc and p.proc.poll() is None:
+            p.proc.send_signal(signal.SIGINT)
+    end = time.monotonic() + timeout_s
+    codes: dict[str, int | None] = {}
+    for p in procs:
+        if not p.proc:
+            continue
+        try:
+            codes[p.name] = p.proc.wait(timeout=max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.proc.kill()
+            codes[p.name] = p.proc.wait()
+    return codes

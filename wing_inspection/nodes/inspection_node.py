@@ -1,0 +1,189 @@
+"""inspection_node (module 6): ``dense_points`` -> ``mesh`` (Marker), ``inspection/report`` and a report folder.
+
+Keeps the latest dense cloud; when it has changed and nothing new came for ``settle_s`` (or on a message
+on ``inspection/request``, or at shutdown) a worker thread meshes it, compares it with the reference and
+writes ``output_dir/report.html`` + ``report.json``. Publishes ``mesh`` (visualization_msgs/Marker
+TRIANGLE_LIST coloured by deviation, or by image colour without a reference; decimated to
+``marker_faces``), ``inspection/report`` (wing_inspection_msgs/InspectionReport) and ``inspection/status``.
+A stage that fails (empty cloud, reference that does not overlap) is an error in the report, never a crash.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rclpy.node import Node
+
+from wing_inspection.core.deviation import DeviationConfig
+from wing_inspection.core.inspection import InspectionConfig, inspect_cloud, load_reference
+from wing_inspection.core.mesh import LabelledMesh
+from wing_inspection.core.parts import Part
+from wing_inspection.core.render_views import deviation_colors
+from wing_inspection.core.report import SCHEMA_VERSION, Report
+from wing_inspection.core.surface import MeshConfig
+from wing_inspection.errors import WingInspectionError
+from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud
+from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
+from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+
+
+@dataclass(frozen=True)
+class InspectionNodeConfig:
+    """Parameters of inspection_node besides the inspection, mesh and deviation configs."""
+
+    output_dir: str = field(default="inspection", metadata={"help": "report folder (report.html, report.json, mesh/)"})
+    settle_s: float = field(default=5.0, metadata={"help": "inspect once the cloud has not changed for this long"})
+    marker_faces: int = field(default=40000, metadata={"help": "triangles of the published mesh marker"})
+    report_at_shutdown: bool = field(default=True, metadata={"help": "inspect the latest cloud when stopped"})
+    frame_id: str = field(default="aircraft", metadata={"help": "frame of the marker and the report"})
+
+
+class InspectionNode(Node):
+    """See the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__("inspection_node")
+        self.node_cfg = declare_config(self, InspectionNodeConfig)
+        self.cfg = declare_config(self, InspectionConfig)
+        self.mesh_cfg = declare_config(self, MeshConfig)
+        self.dev_cfg = declare_config(self, DeviationConfig)
+        self.kit = RclpyKit()
+        k = self.kit
+        self.reference = None
+        self.reference_error = ""
+        if self.cfg.reference_path:
+            try:
+                self.reference = load_reference(self.cfg.reference_path)
+            except WingInspectionError as err:  # reported in every report, the node keeps running
+                self.reference_error = str(err)
+                self.get_logger().error(self.reference_error)
+        self.cloud = None
+        self.cloud_stamp = 0
+        self.cloud_time = 0.0
+        self.reported_stamp = -1
+        self.reports = 0
+        self._request = threading.Event()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.pub_mesh = self.create_publisher(k.cls("visualization_msgs/msg/Marker"), "mesh", reliable_qos(1, True))
+        self.pub_report = self.create_publisher(k.cls("wing_inspection_msgs/msg/InspectionReport"),
+                                                "inspection/report", reliable_qos(5, True))
+        self.pub_status = self.create_publisher(k.cls("std_msgs/msg/String"), "inspection/status",
+                                                reliable_qos(20, True))
+        self.create_subscription(k.cls("sensor_msgs/msg/PointCloud2"), "dense_points", self._on_cloud,
+                                 reliable_qos(1, True))
+        self.create_subscription(k.cls("std_msgs/msg/Empty"), "inspection/request", lambda m: self._request.set(),
+                                 reliable_qos(5))
+        self._worker = threading.Thread(target=self._work, name="inspection", daemon=True)
+        self._worker.start()
+        self._status(f"waiting for dense_points; reference "
+                     f"{self.cfg.reference_path or 'none'}{' (' + self.reference_error + ')' if self.reference_error else ''}")
+
+    def _status(self, text: str) -> None:
+        self.get_logger().info(text)
+        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": text}))
+
+    def _on_cloud(self, msg) -> None:
+        try:
+            cloud = pointcloud2_to_cloud(msg)
+        except MessageConversionError as err:
+            self.get_logger().warning(f"skipping dense_points: {err}")
+            return
+        with self._lock:
+            self.cloud, self.cloud_stamp, self.cloud_time = cloud, stamp_to_ns(msg.header.stamp), time.monotonic()
+            self._version = getattr(self, "_version", 0) + 1
+
+    def _work(self) -> None:
+        done_version = 0
+        while not self._stop.is_set():
+            asked = self._request.wait(0.3)
+            with self._lock:
+                version = getattr(self, "_version", 0)
+                settled = self.cloud is not None and time.monotonic() - self.cloud_time > self.node_cfg.settle_s
+            if (asked or (settled and version != done_version)) and self.cloud is not None:
+                self._request.clear()
+                done_version = version
+                self.inspect()
+
+    def inspect(self) -> None:
+        """Mesh + deviation + report of the latest cloud; publishes marker and report."""
+        with self._lock:
+            cloud, stamp = self.cloud, self.cloud_stamp
+        if cloud is None:
+            return
+        out = Path(self.node_cfg.output_dir)
+        report = Report(self.cfg.aircraft_id)
+        report.add_section("dense", {"points": len(cloud), "stamp_ns": stamp})
+        if self.reference_error:
+            report.add_error("reference", self.reference_error)
+        t0 = time.perf_counter()
+        try:
+            res = inspect_cloud(cloud, out, report, self.reference, self.cfg, self.mesh_cfg, self.dev_cfg)
+        except Exception as err:  # a failing stage must not take the node down; the report says what happened
+            report.add_error("inspection", f"{type(err).__name__}: {err}")
+            res = {"mesh": None, "deviation": None, "findings": []}
+        paths = report.write(out)
+        self.reported_stamp = stamp
+        self.reports += 1
+        mesh = res["deviation"].mesh if res["deviation"] is not None else res["mesh"]
+        if mesh is not None:
+            cols = deviation_colors(res["deviation"].deviation_m * 1000, self.cfg.heatmap_limit_mm) \
+                if res["deviation"] is not None else mesh.vertex_colors
+            self.pub_mesh.publish(self._marker(mesh, cols, stamp))
+        self.pub_report.publish(self.kit.new("wing_inspection_msgs/msg/InspectionReport", {
+            "header": header_dict(stamp, self.node_cfg.frame_id), "schema_version": SCHEMA_VERSION,
+            "aircraft_id": self.cfg.aircraft_id, "report_dir": str(out.resolve()),
+            "findings": [{"part": int(Part.from_label(f["part"])), "kind": f["kind"],
+                          "center": {"x": f["center_m"][0], "y": f["center_m"][1], "z": f["center_m"][2]},
+                          "area_mm2": f["area_mm2"], "depth_mm": f["depth_mm"], "extent_mm": f["extent_mm"],
+                          "confidence": f["confidence"]} for f in res["findings"]]}))
+        errs = "; ".join(f"{e['stage']}: {e['message']}" for e in report.errors)
+        self._status(f"report {self.reports}: {len(res['findings'])} findings from {len(cloud)} points in "
+                     f"{time.perf_counter() - t0:.1f} s -> {paths['html']}{' | errors: ' + errs if errs else ''}")
+
+    def _marker(self, mesh: LabelledMesh, colors, stamp: int):
+        from geometry_msgs.msg import Point
+        from std_msgs.msg import ColorRGBA
+
+        m = mesh
+        if len(m.faces) > self.node_cfg.marker_faces:
+            import open3d as o3d
+
+            o = m.to_open3d()
+            if colors is not None:
+                o.vertex_colors = o3d.utility.Vector3dVector(np.asarray(colors, float) / 255.0)
+            o = o.simplify_quadric_decimation(self.node_cfg.marker_faces)
+            V, F = np.asarray(o.vertices), np.asarray(o.triangles)
+            C = (np.asarray(o.vertex_colors) * 255) if o.has_vertex_colors() else None
+        else:
+            V, F, C = m.vertices, m.faces, (None if colors is None else np.asarray(colors, float))
+        marker = self.kit.new("visualization_msgs/msg/Marker", {
+            "header": header_dict(stamp, self.node_cfg.frame_id), "ns": "inspection", "id": 0, "type": 11,
+            "action": 0, "scale": {"x": 1.0, "y": 1.0, "z": 1.0}, "color": {"r": 0.8, "g": 0.8, "b": 0.8, "a": 1.0},
+            "pose": {"orientation": {"w": 1.0}}})
+        tri = V[F.reshape(-1)]
+        marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in tri]
+        if C is not None:
+            cc = np.clip(C[F.reshape(-1)] / 255.0, 0, 1)
+            marker.colors = [ColorRGBA(r=float(r), g=float(g), b=float(b), a=1.0) for r, g, b in cc]
+        return marker
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=120)
+        if self.node_cfg.report_at_shutdown and self.cloud is not None and self.reported_stamp != self.cloud_stamp:
+            self.inspect()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """``inspection_node --ros-args -p reference_path:=reference.ply -p output_dir:=run/report``"""
+    return run_node(InspectionNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

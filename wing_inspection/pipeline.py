@@ -1,0 +1,233 @@
+"""The offline path through the core functions: a flight bag in, a report folder out.
+
+Stages, each writing under ``out/`` and each a section of the report:
+
+1. calibration: chessboard topics (``/<drone>/calibration/image_raw``) calibrated per drone, else the bag's
+   ``camera_info``, else a camera_info YAML given per drone;
+2. features + poses (modules 2 + 3): ALIKED + LightGlue, COLMAP incremental mapping, ``sparse/``;
+3. segmentation (module 4): the part segmenter on every flight image, overlays (Fig. 15);
+4. dense (module 5): masked plane-sweep MVS + fusion, ``dense/dense_points.ply``; an unmasked run on a few
+   views for Fig. 17;
+5. inspection (module 6): Poisson mesh, alignment to the reference, deviation, findings;
+6. ``report.html`` + ``report.json``.
+
+The graph (:mod:`wing_inspection.graph`) runs the same stages as ROS nodes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wing_inspection.errors import WingInspectionError
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Options of ``wing-inspect inspect`` (the offline pipeline)."""
+
+    reference_path: str = field(default="", metadata={"help": "reference mesh (PLY/OBJ/STL); empty: no deviation"})
+    segmenter_path: str = field(default="", metadata={"help": "part segmenter .pt (empty: the shipped one)"})
+    use_truth_masks: bool = field(default=False, metadata={"help": "simulation only: masks from OUT/truth"})
+    max_images: int = field(default=500, metadata={"help": "images per camera at most"})
+    dense_views: int = field(default=0, metadata={"help": "views used by the dense stage (0: all registered)"})
+    fig17_views: int = field(default=8, metadata={"help": "views of the unmasked dense run for Fig. 17 (0: skip)"})
+    aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: default)"})
+
+
+def _stage(report, name: str, fn, *args, **kw):
+    t0 = time.perf_counter()
+    try:
+        out = fn(*args, **kw)
+    except WingInspectionError as err:
+        report.add_error(name, str(err))
+        print(f"  {name}: ERROR {err}")
+        return None
+    report.add_section(name, {"seconds": round(time.perf_counter() - t0, 1)})
+    return out
+
+
+def load_flight(bag: Path, max_images: int = 500) -> dict[str, Any]:
+    """Images per drone (time order), camera_info per drone and chessboard topics of a flight bag."""
+    from wing_inspection.io.bag import BagReader
+    from wing_inspection.io.convert import camera_info_to_model
+    from wing_inspection.io.info import camera_info_topic_for
+
+    images, cams, seqs, stamps, calib = {}, {}, {}, {}, {}
+    with BagReader(bag) as reader:
+        topics = reader.image_topics()
+        have = {t.name for t in reader.topics()}
+        for topic in topics:
+            drone = topic.strip("/").split("/")[0]
+            if "calibration" in topic:
+                calib[drone] = topic
+                continue
+            info_topic = camera_info_topic_for(topic)
+            if info_topic in have:
+                cams[drone] = camera_info_to_model(next(reader.messages([info_topic])).msg, drone)
+            for k, (stamp, rgb) in enumerate(reader.images(topic)):
+                if k >= max_images:
+                    break
+                image_id = f"{drone}/{k:06d}"
+                images[image_id] = rgb
+                stamps[image_id] = stamp
+                seqs.setdefault(drone, []).append(image_id)
+    if not images:
+        raise WingInspectionError(f"{bag} has no flight image topic (camera/image_raw)")
+    return {"images": images, "cameras": cams, "sequences": seqs, "stamps": stamps, "calibration_topics": calib}
+
+
+def calibrate_from_bag(bag: Path, topics: dict[str, str], out: Path, board: tuple[int, int, float]) -> dict:
+    """Module 1 per drone from its chessboard topic; returns {drone: CameraModel}."""
+    from wing_inspection.core.calibration import CalibrationConfig, calibrate_from_chessboard, check_quality, select_views
+    from wing_inspection.core.calibration_output import write_calibration
+    from wing_inspection.io.bag import BagReader
+
+    cams = {}
+    for drone, topic in sorted(topics.items()):
+        cfg = CalibrationConfig(board_cols=board[0], board_rows=board[1], square_size_m=board[2], camera_name=drone)
+        with BagReader(bag) as reader:
+            frames = ((f"{drone}@{stamp}", rgb) for stamp, rgb in reader.images(topic))
+            views = select_views(frames, cfg, min_distance=0.0)
+        result = calibrate_from_chessboard(views, cfg)
+        check_quality(result)
+        write_calibration(result, out / drone)
+        cams[drone] = result.camera
+        print(f"  {drone}: {len(result.used_views)} views, RMS {result.rms_px:.3f} px")
+    return cams
+
+
+def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = PipelineConfig(),
+                 board: tuple[int, int, float] | None = None, truth_dir: Path | None = None) -> dict[str, Any]:
+    """All stages on ``bag`` into ``out`` (see the module doc); returns the report paths and results."""
+    import cv2
+    import torch
+
+    from wing_inspection.core.report import Report
+
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    bag, out = Path(bag), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = Report(cfg.aircraft_id)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    print(f"[pipeline] reading {bag}")
+    flight = load_flight(bag, cfg.max_images)
+    images, seqs = flight["images"], flight["sequences"]
+
+    # 1. calibration
+    t0 = time.perf_counter()
+    cams = dict(flight["cameras"])
+    if flight["calibration_topics"] and board is not None:
+        print("[pipeline] module 1: chessboard calibration per drone")
+        got = _stage(report, "calibration", calibrate_from_bag, bag, flight["calibration_topics"], out / "calibration",
+                     board)
+        if got:
+            cams.update(got)
+            calib = {}
+            for d in got:
+                cj = json.loads((out / "calibration" / d / "calibration.json").read_text())
+                calib[d] = {"rms_px": cj.get("rms_px"), "views": len(cj.get("views", []))}
+                for png in ("per_view_errors.png", "board_poses.png"):
+                    report.add_figure("calibration", f"{d}: {png[:-4].replace('_', ' ')} (Fig. 10)",
+                                      out / "calibration" / d / png)
+            report.add_section("calibration", calib)
+    missing = [d for d in seqs if d not in cams]
+    if missing:
+        raise WingInspectionError(f"no camera_info and no chessboard topic for {', '.join(missing)}: "
+                                  "calibrate first (wing-inspect calibrate)")
+    timings["calibration"] = time.perf_counter() - t0
+
+    # 2+3. features and poses
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
+
+    print("[pipeline] modules 2+3: features, matches, poses")
+    t0 = time.perf_counter()
+    per_image_cam = {i: cams[i.split("/")[0]] for i in images}
+    model = run_sparse(images, per_image_cam, seqs, out / "sparse", FeatureConfig(resize_long_edge=0),
+                       pair_cfg=PairConfig(mode="sequential", window=4, retrieval_k=2))
+    timings["poses"] = time.perf_counter() - t0
+    report.add_section("poses", {"registered": len(model.registered), "images": len(images),
+                                 "points": int(len(model.points)),
+                                 "mean_reprojection_px": round(model.mean_reproj_error_px, 3),
+                                 "seconds": round(timings["poses"], 1)})
+    report.add_figure("poses", "camera poses around the sparse cloud (Fig. 14)", out / "sparse" / "poses.png")
+    print(f"  registered {len(model.registered)}/{len(images)}, {len(model.points)} points")
+
+    # 4. segmentation
+    print("[pipeline] module 4: part segmentation")
+    t0 = time.perf_counter()
+    masks = {}
+    if cfg.use_truth_masks and truth_dir is not None:
+        truth = json.loads((truth_dir / "poses.json").read_text())
+        for t in truth["images"]:
+            if t["image_id"] in images:
+                masks[t["image_id"]] = cv2.imread(str(truth_dir / t["mask"]), cv2.IMREAD_UNCHANGED)
+    else:
+        from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, overlay
+
+        seg = PartSegmenter(SegmentationConfig(model_path=cfg.segmenter_path))
+        from tqdm import tqdm
+
+        for i in tqdm(sorted(images), desc="segment", unit="img"):
+            masks[i] = seg.segment(images[i]).label
+        (out / "masks").mkdir(exist_ok=True)
+        for i in sorted(masks)[:: max(1, len(masks) // 4)][:4]:
+            report.add_figure("segmentation", f"{i}: parts (Fig. 15)", overlay(images[i], masks[i]))
+        for i, m in masks.items():
+            cv2.imwrite(str(out / "masks" / (i.replace("/", "_") + ".png")), m)
+    timings["segmentation"] = time.perf_counter() - t0
+    report.add_section("segmentation", {"images": len(masks), "seconds": round(timings["segmentation"], 1),
+                                        "source": "truth masks" if cfg.use_truth_masks else "Mask R-CNN"})
+
+    # 5. dense
+    from wing_inspection.core.cloud import write_cloud_ply
+    from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
+
+    print("[pipeline] module 5: dense MVS inside the part masks")
+    t0 = time.perf_counter()
+    ids = sorted(model.cam_from_world)
+    if cfg.dense_views and len(ids) > cfg.dense_views:
+        ids = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, cfg.dense_views).round()]
+    views = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in ids]
+    dense = dense_reconstruct(views, model.points, DenseConfig(), progress=True)
+    timings["dense"] = time.perf_counter() - t0
+    write_cloud_ply(out / "dense" / "dense_points.ply", dense.cloud)
+    report.add_section("dense", {"points": len(dense.cloud), "views": len(views), "skipped": dense.skipped,
+                                 "voxel_m": dense.voxel_m, "seconds": round(timings["dense"], 1)})
+    print(f"  {len(dense.cloud)} points from {len(views)} views")
+    unmasked = None
+    if cfg.fig17_views > 0:
+        sub = [views[int(k)] for k in np.linspace(0, len(views) - 1, min(cfg.fig17_views, len(views))).round()]
+        sub_masked = dense_reconstruct(sub, model.points, DenseConfig()).cloud
+        unmasked = dense_reconstruct(sub, model.points, DenseConfig(use_masks=False)).cloud
+        report.add_section("dense", {"fig17_views": len(sub), "fig17_points_with_masks": len(sub_masked),
+                                     "fig17_points_without_masks": len(unmasked)})
+        from wing_inspection.core.inspection import cloud_figures
+
+        cloud_figures(sub_masked, unmasked, report)
+
+    # 6. inspection
+    from wing_inspection.core.inspection import inspect_cloud, load_reference
+
+    print("[pipeline] module 6: mesh, deviation, findings")
+    t0 = time.perf_counter()
+    reference = None
+    if cfg.reference_path:
+        reference = _stage(report, "reference", load_reference, cfg.reference_path)
+    res = inspect_cloud(dense.cloud, out, report, reference)
+    timings["inspection"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_all
+    report.add_section("timings_s", {k: round(v, 1) for k, v in timings.items()})
+    paths = report.write(out)
+    print(f"[pipeline] {len(res['findings'])} findings; report {paths['html']} ({timings['total']:.0f} s)")
+    return {"paths": paths, "model": model, "dense": dense, "inspection": res, "report": report, "masks": masks,
+            "timings": timings}
