@@ -13,19 +13,22 @@ dense_node:
     frame_id: world
     use_masks: true
     max_image_size: 1280
-    num_sources: 5
+    num_sources: 6
     min_sources: 2
     min_angle_deg: 2.0
     max_angle_deg: 40.0
     best_angle_deg: 10.0
-    depth_samples: 96
-    levels: 3
+    depth_samples: 64
+    levels: 2
     refine_radius: 3
+    slanted_sweeps: true
+    refine_iters: 1
+    propagation_iters: 1
     window: 7
     min_ncc: 0.5
     min_texture: 1.0
     fill_radius_px: 32
-    min_consistent: 2
+    min_consistent: 3
     geo_px: 1.0
     geo_rel_depth: 0.01
     voxel_m: 0.0

@@ -8,6 +8,7 @@ feature_node:
     use_mask: false
     mask_wait_s: 1.0
     image_id_prefix: ''
+    cameras: []
     extractor: aliked
     matcher: lightglue
     max_keypoints: 2048

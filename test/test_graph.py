@@ -17,7 +17,7 @@ from wing_inspection.io.bag import BagReader
 from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
-# dents deep enough to see at 480 px (about 2.3 mm per pixel on the 1 m model)
+# dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
           DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
 
@@ -25,8 +25,8 @@ DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0
 @pytest.fixture(scope="module")
 def small_flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("graph") / "sim"
-    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=18, width=480, height=360,
-                                calib_views=14, seg_images=0, damage=DAMAGE)
+    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=24, width=640, height=480,
+                                calib_views=14, seg_images=0, damage=DAMAGE, depression_deg=(40.0, 22.0))
     simulate_to_folder(cfg, out, progress=False)
     return out, cfg
 
@@ -34,7 +34,7 @@ def small_flight(tmp_path_factory):
 def _graph_cmd(sim, out, *extra):
     return [sys.executable, "-m", "wing_inspection.cli", "graph", "--bag", str(bag_path_for(sim, "mcap")),
             "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
-            "--timeout", "900", "--set", "dense_node.max_image_size=480", "--set", "feature_node.resize_long_edge=0",
+            "--timeout", "900", "--set", "feature_node.resize_long_edge=0",
             "--set", "inspection_node.settle_s=3.0", "--set", "pose_node.update_every=6", *extra]
 
 
@@ -64,7 +64,7 @@ def test_graph_end_to_end(small_flight, tmp_path):
                   "/drone2/camera/features"):
         assert names.get(topic, 0) >= 1, names
     assert names["/drone1/camera/parts/mask"] == cfg.images_per_drone
-    for node in ("pose_node", "dense_node", "inspection_node", "feature_node_drone1", "segmentation_node_drone2"):
+    for node in ("pose_node", "dense_node", "inspection_node", "feature_node", "segmentation_node_drone2"):
         assert (out / "logs" / f"{node}.log").stat().st_size > 0
 
 

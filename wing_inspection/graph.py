@@ -1,9 +1,9 @@
 """The node graph: every module as its own process, fed by the bag player, watched by the launcher.
 
 ``wing-inspect graph --bag BAG --out DIR`` (there is no ``ros2 launch`` in the wheels) starts, per drone
-``dK``: ``calibration_node`` (``/dK/calibration``, calibrate mode, publishing ``/dK/camera/camera_info``),
-``segmentation_node`` and ``feature_node`` (``/dK/camera``); then one ``pose_node``, ``dense_node`` and
-``inspection_node``. Parameters come from ``config/<node>.yaml`` (``ros__parameters``) with the run's
+``dK``: ``calibration_node`` (``/dK/calibration``, calibrate mode, publishing ``/dK/camera/camera_info``) and
+``segmentation_node`` (``/dK/camera``); then one ``feature_node`` serving every drone's ``image_raw`` as one
+time-ordered stream (cross-drone pairs), one ``pose_node``, ``dense_node`` and ``inspection_node``. Parameters come from ``config/<node>.yaml`` (``ros__parameters``) with the run's
 overrides, written to ``DIR/params/`` so each run says exactly what it used. Logs go to
 ``DIR/logs/<node>.log``. Once every node is up the ``bag_player`` plays the flight; the launcher records
 every output topic into ``DIR/outputs.mcap``, waits until the bag is played and the graph has been quiet
@@ -123,7 +123,8 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], 
                  "min_view_distance": 0.0, "views_needed": 12},
                 ns=f"/{d}/calibration", remaps=(f"camera_info:=/{d}/camera/camera_info",))
         add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False}, ns=f"/{d}/camera")
-        add(f"feature_node_{d}", "feature_node", {}, ns=f"/{d}/camera")
+    # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
+    add("feature_node", "feature_node", {"cameras": cams})
     add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses")})
     add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense")})
     add("inspection_node", "inspection_node", {"reference_path": cfg.reference_path, "aircraft_id": cfg.aircraft_id,

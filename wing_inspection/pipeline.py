@@ -152,7 +152,9 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     print("[pipeline] modules 2+3: features, matches, poses")
     t0 = time.perf_counter()
     per_image_cam = {i: cams[i.split("/")[0]] for i in images}
-    model = run_sparse(images, per_image_cam, seqs, out / "sparse", FeatureConfig(resize_long_edge=0),
+    # one time-ordered stream: drones flying together interleave, so neighbours in time are cross-drone pairs
+    stream = {"flight": sorted(images, key=lambda i: (flight["stamps"][i], i))}
+    model = run_sparse(images, per_image_cam, stream, out / "sparse", FeatureConfig(resize_long_edge=0),
                        pair_cfg=PairConfig(mode="sequential", window=4, retrieval_k=2))
     timings["poses"] = time.perf_counter() - t0
     report.add_section("poses", {"registered": len(model.registered), "images": len(images),

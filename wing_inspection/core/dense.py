@@ -45,21 +45,27 @@ class DenseConfig:
 
     use_masks: bool = field(default=True, metadata={"help": "estimate depth inside the part masks only (paper Fig. 17b)"})
     max_image_size: int = field(default=1280, metadata={"help": "long edge the views are processed at (px)"})
-    num_sources: int = field(default=5, metadata={"help": "source views per reference view"})
+    num_sources: int = field(default=6, metadata={"help": "source views per reference view"})
     min_sources: int = field(default=2, metadata={"help": "skip a reference view with fewer usable sources"})
     min_angle_deg: float = field(default=2.0, metadata={"help": "smallest triangulation angle of a source"})
     max_angle_deg: float = field(default=40.0, metadata={"help": "largest triangulation angle of a source"})
     best_angle_deg: float = field(default=10.0, metadata={"help": "preferred triangulation angle"})
-    depth_samples: int = field(default=96, metadata={"help": "planes of the coarse sweep (inverse depth)"})
-    levels: int = field(default=3, metadata={"help": "pyramid levels (coarse sweep on the smallest)"})
+    depth_samples: int = field(default=64, metadata={"help": "planes of the coarse sweep (inverse depth)"})
+    levels: int = field(default=2, metadata={"help": "pyramid levels (coarse sweep on the smallest)"})
     refine_radius: int = field(default=3, metadata={"help": "per-pixel hypotheses either side on finer levels"})
+    slanted_sweeps: bool = field(default=True, metadata={
+        "help": "also sweep planes tilted about the camera axes on the coarse level (oblique skins)"})
+    refine_iters: int = field(default=1, metadata={
+        "help": "extra re-searches at full size around the median-smoothed surface"})
+    propagation_iters: int = field(default=1, metadata={
+        "help": "jump-flooding rounds at full size: pixels try their neighbours' depths (0: off)"})
     window: int = field(default=7, metadata={"help": "NCC window (odd, px)"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
     fill_radius_px: int = field(default=32, metadata={
         "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
                 "filled depths must pass the same multi-view consistency check"})
-    min_consistent: int = field(default=2, metadata={"help": "source depth maps that must agree with a depth"})
+    min_consistent: int = field(default=3, metadata={"help": "source depth maps that must agree with a depth"})
     geo_px: float = field(default=1.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
     geo_rel_depth: float = field(default=0.01, metadata={"help": "relative depth tolerance of the check"})
     voxel_m: float = field(default=0.0, metadata={"help": "fusion voxel (m); 0: the median ground sample distance"})
@@ -309,7 +315,9 @@ class DenseReconstructor:
                                     f"{self.cfg.min_sources})")
             return None
         t0 = time.perf_counter()
-        depth, score = _plane_sweep(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device)
+        seen = self._seen_points(i)
+        depth, score = _plane_sweep(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device,
+                                    seen @ v.R.T + v.t if len(seen) >= 10 else None)
         depth[~roi] = np.nan
         measured = np.isfinite(depth)
         conf = np.where(measured, score, 0).astype(np.float32)
@@ -363,6 +371,10 @@ class DenseReconstructor:
             uvr, zr = v.project(Xj)
             err = np.hypot(uvr[:, 0] - xs, uvr[:, 1] - ys)
             good = ok & (err < self.cfg.geo_px) & (np.abs(zr - d) < self.cfg.geo_rel_depth * d)
+            src_measured = self.depth_maps[j].measured
+            if src_measured is not None and dm.measured is not None:
+                # a filled depth must be confirmed by measured depths, not by other views' fills
+                good &= dm.measured[ys, xs] | src_measured[vi, ui]
             count += good
             acc[good] += Xj[good]
         keep = count >= self.cfg.min_consistent
@@ -436,7 +448,7 @@ def dense_reconstruct(views: list[DenseView], points: np.ndarray | None, cfg: De
 def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_residual: float = 0.008) -> np.ndarray:
     """Fill NaN holes of ``depth`` inside each part of ``label`` from a local plane fit of inverse depth.
 
-    Inverse depth is linear in the pixel coordinates on a plane, so a Gaussian-weighted least-squares
+    Inverse depth is linear in the pixel coordinates on a plane, so a (box-)weighted least-squares
     plane through the measured pixels around a hole (radius ``radius_px``) interpolates wing skins
     exactly and curved skins closely; a fill is refused where the fit's weighted residual exceeds
     ``max_residual`` (relative), where too few pixels support it, and never crosses parts (the wing root
@@ -465,7 +477,8 @@ def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_r
         wgt = valid.astype(np.float64)
         z = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
         basis = [np.ones_like(xx), xx, yy]
-        G = (lambda a: cv2.GaussianBlur(a, (0, 0), sigma)[todo])
+        ksize = 2 * int(sigma) + 1
+        G = (lambda a: cv2.boxFilter(a, -1, (ksize, ksize), normalize=True, borderType=cv2.BORDER_CONSTANT)[todo])
         A = np.empty((int(todo.sum()), 3, 3))
         b = np.empty((int(todo.sum()), 3))
         for i in range(3):
@@ -512,8 +525,13 @@ def _box(x, k: int):
     return F.avg_pool2d(x, k, stride=1, padding=k // 2, count_include_pad=False)
 
 
+SLANT_NORMALS = [(0.0, 0.0, 1.0)] + [(0.0, float(np.sin(np.radians(a))), float(np.cos(np.radians(a))))
+                                     for a in (35.0, 60.0, 78.0)] + \
+    [(float(np.sin(np.radians(a))), 0.0, float(np.cos(np.radians(a)))) for a in (-45.0, 45.0)]
+
+
 def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, depth_range: tuple[float, float],
-                 cfg: DenseConfig, device: str) -> tuple[np.ndarray, np.ndarray]:
+                 cfg: DenseConfig, device: str, points_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Coarse-to-fine NCC sweep; returns (depth, score) at the reference's size."""
     import torch
     import torch.nn.functional as F
@@ -568,33 +586,71 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             hyps = torch.linspace(inv_lo, inv_hi, cfg.depth_samples, device=device)[:, None, None].expand(
                 -1, hh, ww)
             step = step0
+            if cfg.slanted_sweeps and points_cam is not None:
+                # multi-direction sweep (Gallup et al. 2007): planes tilted about the camera axes as well, so
+                # skins seen at a grazing angle (wings from an oblique orbit) are matched with warped windows
+                extra = []
+                for n in SLANT_NORMALS[1:]:
+                    nv = torch.tensor(n, dtype=torch.float32, device=device)
+                    rho = points_cam @ np.asarray(n)
+                    lo, hi = np.percentile(rho, [1, 99])
+                    m = cfg.depth_margin * (hi - lo) + 1e-6
+                    ndr = torch.einsum("c,chw->hw", nv, rays)
+                    for r_ in torch.linspace(float(lo - m), float(hi + m), max(cfg.depth_samples // 2, 8),
+                                             device=device):
+                        d = torch.where(ndr > 0.05, r_ / ndr.clamp_min(0.05), torch.full_like(ndr, far * 10))
+                        extra.append((1.0 / d.clamp(near * 0.5, far * 10)))
+                hyps = torch.cat([hyps, torch.stack(extra)], 0)
         else:
-            inv = F.interpolate(inv[None, None], size=(hh, ww), mode="bilinear", align_corners=False)[0, 0]
+            inv = F.interpolate(_median(inv, 5)[None, None], size=(hh, ww), mode="bilinear", align_corners=False)[0, 0]
             step = step0 * 0.5 ** level * 2 / max(cfg.refine_radius, 1)
             offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
             hyps = (inv[None] + offs[:, None, None] * step).clamp(inv_lo * 0.9, inv_hi * 1.1)
-        costs = torch.empty((len(hyps), hh, ww), device=device)
-        chunk = max(1, int(4e6 // (hh * ww)))
-        for c0 in range(0, len(hyps), chunk):
-            hc = hyps[c0:c0 + chunk]
-            per_src = []
-            for sg, (R, t), s in zip(srcs, rel, sources, strict=True):
-                per_src.append(_ncc_for_hypotheses(rg, mr, vr, sg, rays, 1.0 / hc, R, t, s.K, f, k))
-            stack = torch.stack(per_src, 0)                      # S x D x h x w
-            best = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best else stack.mean(0)
-            costs[c0:c0 + chunk] = best
-        sc, idx = costs.max(0)
-        # parabola through the neighbours of the best hypothesis (sub-sample)
-        D = len(hyps)
-        im = (idx - 1).clamp(0, D - 1)
-        ip = (idx + 1).clamp(0, D - 1)
-        s_m = costs.gather(0, im[None])[0]
-        s_p = costs.gather(0, ip[None])[0]
-        denom = s_m - 2 * sc + s_p
-        off = torch.where((denom < -1e-6) & (idx > 0) & (idx < D - 1), 0.5 * (s_m - s_p) / denom,
-                          torch.zeros_like(sc)).clamp(-0.5, 0.5)
-        inv = hyps.gather(0, idx[None])[0] + off * step
-        score = sc
+        def cost(hyps_inv):
+            """Aggregated NCC [D x h x w] of inverse-depth hypotheses: mean of the best half of the sources."""
+            out = torch.empty((len(hyps_inv), hh, ww), device=device)
+            chunk = max(1, int(4e6 // (hh * ww)))
+            for c0 in range(0, len(hyps_inv), chunk):
+                hc = hyps_inv[c0:c0 + chunk]
+                per_src = [_ncc_for_hypotheses(rg, mr, vr, sg, rays, 1.0 / hc, R, t, s.K, f, k)
+                           for sg, (R, t), s in zip(srcs, rel, sources, strict=True)]
+                stack = torch.stack(per_src, 0)                      # S x D x h x w
+                out[c0:c0 + chunk] = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best \
+                    else stack.mean(0)
+            return out
+
+        if level == 0 and len(hyps) > cfg.depth_samples:
+            c = cost(hyps)
+            score, idx = c.max(0)
+            inv = hyps.gather(0, idx[None])[0]
+        else:
+            inv, score = _best_with_parabola(hyps, cost(hyps), step)
+        if level == L - 1:
+            # the window follows the current surface (each neighbour at its own depth + a common offset), so a
+            # few smoothed re-searches settle slanted skins that fronto-parallel planes only approximate
+            fine = step
+            for _ in range(cfg.refine_iters):
+                fine = fine / 2
+                offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
+                hyps = (_median(inv, 5)[None] + offs[:, None, None] * fine * 2).clamp(inv_lo * 0.9, inv_hi * 1.1)
+                inv, score = _best_with_parabola(hyps, cost(hyps), fine * 2)
+        if level == L - 1 and cfg.propagation_iters > 0:
+            # jump-flooding propagation: every pixel tries its neighbours' depths at 16, 4 and 1 px, so good
+            # depths from textured areas flow into regions where the coarse levels picked a wrong basin
+            # (thin wings against the floor); then a sub-sample refinement around the winner
+            for _ in range(cfg.propagation_iters):
+                for jump in (16, 4, 1):
+                    cands = torch.stack([torch.roll(inv, shifts=sh, dims=(0, 1)) for sh in
+                                         ((0, jump), (0, -jump), (jump, 0), (-jump, 0))])
+                    sc = cost(cands)
+                    best_sc, best_i = sc.max(0)
+                    better = best_sc > score
+                    inv = torch.where(better, cands.gather(0, best_i[None])[0], inv)
+                    score = torch.where(better, best_sc, score)
+            fine = step / 2
+            offs = torch.arange(-2, 3, device=device, dtype=torch.float32)
+            hyps = (inv[None] + offs[:, None, None] * fine).clamp(inv_lo * 0.9, inv_hi * 1.1)
+            inv, score = _best_with_parabola(hyps, cost(hyps), fine)
         tex = vr[0, 0].sqrt()
         score = torch.where(tex >= cfg.min_texture, score, torch.full_like(score, -1.0))
     depth = torch.where(score >= cfg.min_ncc, 1.0 / inv, torch.full_like(inv, float("nan")))
@@ -603,6 +659,31 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
     out_d[y0:y1, x0:x1] = depth.cpu().numpy()
     out_s[y0:y1, x0:x1] = score.clamp_min(0).cpu().numpy()
     return out_d, out_s
+
+
+def _median(x, k: int):
+    """k x k median filter of a 2-D tensor (edges replicated)."""
+    import torch.nn.functional as F
+
+    pad = k // 2
+    xp = F.pad(x[None, None], (pad, pad, pad, pad), mode="replicate")
+    return F.unfold(xp, k).median(dim=1).values.reshape(x.shape)
+
+
+def _best_with_parabola(hyps, costs, step: float):
+    """Per-pixel best hypothesis of ``costs`` [D x h x w], refined by a parabola through its neighbours."""
+    import torch
+
+    sc, idx = costs.max(0)
+    D = len(hyps)
+    im = (idx - 1).clamp(0, D - 1)
+    ip = (idx + 1).clamp(0, D - 1)
+    s_m = costs.gather(0, im[None])[0]
+    s_p = costs.gather(0, ip[None])[0]
+    denom = s_m - 2 * sc + s_p
+    off = torch.where((denom < -1e-6) & (idx > 0) & (idx < D - 1), 0.5 * (s_m - s_p) / denom,
+                      torch.zeros_like(sc)).clamp(-0.5, 0.5)
+    return hyps.gather(0, idx[None])[0] + off * step, sc
 
 
 def _ncc_for_hypotheses(rg, mr, vr, sg, rays, depths, R, t, Ks: np.ndarray, f: float, k: int):

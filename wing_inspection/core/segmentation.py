@@ -243,7 +243,7 @@ def as_rgb(image: np.ndarray) -> np.ndarray:
 def to_tensor(rgb: np.ndarray, device: str = "cpu") -> Any:
     import torch
 
-    return torch.from_numpy(np.ascontiguousarray(rgb)).to(device).permute(2, 0, 1).float().div_(255.0)
+    return torch.from_numpy(np.require(rgb, requirements=["C", "W"])).to(device).permute(2, 0, 1).float().div_(255.0)
 
 
 def label_from_output(output: dict, shape: tuple[int, int], score_threshold: float = 0.5,

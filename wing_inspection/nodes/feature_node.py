@@ -33,6 +33,9 @@ class FeatureNodeConfig:
     use_mask: bool = field(default=False, metadata={"help": "drop keypoints outside parts/mask (same stamp)"})
     mask_wait_s: float = field(default=1.0, metadata={"help": "how long to wait for the mask of an image"})
     image_id_prefix: str = field(default="", metadata={"help": "prefix of image ids (default: the node namespace)"})
+    cameras: tuple[str, ...] = field(default=(), metadata={
+        "help": "serve these namespaces from one node as one time-ordered stream, so drones flying together get "
+                "cross-drone pairs (e.g. ['drone1/camera','drone2/camera']); empty: this node's own image_raw"})
 
 
 def _global_descriptor(f: Features) -> np.ndarray:
@@ -55,17 +58,23 @@ class FeatureNode(Node):
         if self.cfg.matcher == "lightglue":
             match_features(Features.empty((1, 1), self.extractor.dim, self.cfg.extractor),
                            Features.empty((1, 1), self.extractor.dim, self.cfg.extractor), self.cfg)
-        prefix = self.node_cfg.image_id_prefix or self.get_namespace().strip("/") or "camera"
-        self.prefix = prefix
-        self.pub_features = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Features"), "features",
-                                                  reliable_qos(depth=50))
-        self.pub_matches = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Matches"), "matches",
-                                                 reliable_qos(depth=200))
-        self.create_subscription(self.kit.cls("sensor_msgs/msg/Image"), "image_raw", self._on_image, reliable_qos(50))
-        self.masks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
-        if self.node_cfg.use_mask:
-            self.create_subscription(self.kit.cls("sensor_msgs/msg/Image"), "parts/mask", self._on_mask,
+        own = self.node_cfg.image_id_prefix or self.get_namespace().strip("/") or "camera"
+        streams = [ns.strip("/") for ns in self.node_cfg.cameras] or [""]
+        self.prefix = {ns: (ns or own) for ns in streams}
+        self.pub_features, self.pub_matches = {}, {}
+        self.masks: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
+        image_cls = self.kit.cls("sensor_msgs/msg/Image")
+        for ns in streams:
+            rel = (lambda name, ns=ns: f"{ns}/{name}" if ns else name)
+            self.pub_features[ns] = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Features"),
+                                                          rel("features"), reliable_qos(depth=50))
+            self.pub_matches[ns] = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Matches"),
+                                                         rel("matches"), reliable_qos(depth=200))
+            self.create_subscription(image_cls, rel("image_raw"), lambda m, ns=ns: self._on_image(m, ns),
                                      reliable_qos(50))
+            if self.node_cfg.use_mask:
+                self.create_subscription(image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
+                                         reliable_qos(50))
         self.cache: collections.deque = collections.deque(maxlen=self.node_cfg.cache_size)
         self.queue: collections.deque = collections.deque(maxlen=self.node_cfg.queue_size)
         self.dropped = 0
@@ -77,16 +86,16 @@ class FeatureNode(Node):
         self.get_logger().info(f"{self.cfg.extractor} + {self.cfg.matcher}, window {self.node_cfg.window}, "
                                f"retrieval {self.node_cfg.retrieval_k}")
 
-    def _on_image(self, msg) -> None:
+    def _on_image(self, msg, ns: str = "") -> None:
         if len(self.queue) == self.queue.maxlen:
             self.dropped += 1
             self.get_logger().warning(f"worker behind: dropped the oldest image ({self.dropped} so far)")
-        self.queue.append(msg)
+        self.queue.append((ns, msg))
         self._wake.set()
 
-    def _on_mask(self, msg) -> None:
+    def _on_mask(self, msg, ns: str = "") -> None:
         try:
-            self.masks[stamp_to_ns(msg.header.stamp)] = image_to_numpy(msg).copy()
+            self.masks[(ns, stamp_to_ns(msg.header.stamp))] = image_to_numpy(msg).copy()
         except MessageConversionError as err:
             self.get_logger().warning(f"bad parts/mask: {err}")
             return
@@ -99,25 +108,25 @@ class FeatureNode(Node):
                 continue
             self._wake.clear()
             while self.queue and not self._stop.is_set():
-                msg = self.queue.popleft()
+                ns, msg = self.queue.popleft()
                 try:
-                    self._process(msg)
+                    self._process(msg, ns)
                 except (MessageConversionError, FeatureError) as err:
                     self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
 
-    def _process(self, msg) -> None:
+    def _process(self, msg, ns: str = "") -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         rgb = image_msg_to_rgb8(msg)
         mask = None
         if self.node_cfg.use_mask:
             deadline = time.monotonic() + self.node_cfg.mask_wait_s
-            while stamp not in self.masks and time.monotonic() < deadline and not self._stop.is_set():
+            while (ns, stamp) not in self.masks and time.monotonic() < deadline and not self._stop.is_set():
                 time.sleep(0.01)
-            mask = self.masks.get(stamp)
+            mask = self.masks.get((ns, stamp))
         feats = self.extractor.extract(rgb, mask)
-        image_id = f"{self.prefix}/{stamp}"
+        image_id = f"{self.prefix[ns]}/{stamp}"
         frame = msg.header.frame_id
-        self.pub_features.publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
+        self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
         partners = list(self.cache)[-self.node_cfg.window:] if self.node_cfg.window > 0 else []
         older = list(self.cache)[:-self.node_cfg.window] if self.node_cfg.window > 0 else list(self.cache)
         if older and self.node_cfg.retrieval_k > 0 and len(feats):
@@ -126,7 +135,7 @@ class FeatureNode(Node):
             partners += [older[i] for i in np.argsort(sims)[::-1][: self.node_cfg.retrieval_k]]
         for other_id, other_stamp, other_feats, _ in partners:
             m = match_features(other_feats, feats, self.cfg)
-            self.pub_matches.publish(matches_to_msg(m, self.kit, image_id0=other_id, image_id1=image_id,
+            self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other_id, image_id1=image_id,
                                                     stamp0_ns=other_stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
                                                     frame_id=frame))
         self.cache.append((image_id, stamp, feats, _global_descriptor(feats)))

@@ -107,8 +107,8 @@ class SimConfig:
         cfg = cls(preset=name, **values)
         if cfg.drones < 1 or cfg.drones > len(_DRONE_CAMERAS):
             raise SimulationError(f"drones must be 1..{len(_DRONE_CAMERAS)}, got {cfg.drones}")
-        if cfg.images_per_drone < 3:
-            raise SimulationError("images_per_drone must be at least 3 (one per orbit)")
+        if cfg.images_per_drone < len(cfg.depression_deg):
+            raise SimulationError(f"images_per_drone must be at least {len(cfg.depression_deg)} (one per orbit)")
         return cfg
 
     def damage_specs(self) -> list[DamageSpec]:
@@ -146,7 +146,8 @@ class FlightImage:
 
 
 def plan_flight(cfg: SimConfig, scene: Scene) -> list[FlightImage]:
-    """Each drone flies the three orbits in turn; drones are phase-shifted so their views interleave."""
+    """Each drone flies the orbits (one per depression angle) in turn; drones are phase-shifted so their
+    views interleave."""
     rng = np.random.default_rng([cfg.seed, 1])
     b = cfg.aircraft.span_m
     center = scene.aircraft_center
@@ -156,11 +157,12 @@ def plan_flight(cfg: SimConfig, scene: Scene) -> list[FlightImage]:
         half_fov = math.atan(cam.width / 2 / cam.fx)
         dist = 0.5 * b / math.tan(half_fov * cfg.orbit_fill)
         n = cfg.images_per_drone
-        per_orbit = [n // 3 + (1 if o < n % 3 else 0) for o in range(3)]
+        n_orbits = len(cfg.depression_deg)
+        per_orbit = [n // n_orbits + (1 if o < n % n_orbits else 0) for o in range(n_orbits)]
         i = 0
         for orbit, count in enumerate(per_orbit):
             dep = cfg.depression_deg[orbit]
-            phase = 360.0 / count * (k / cfg.drones + 0.5 * orbit / 3)
+            phase = 360.0 / count * (k / cfg.drones + 0.5 * orbit / n_orbits)
             for j in range(count):
                 az = (phase + 360.0 * j / count) % 360
                 d = dist * rng.uniform(0.95, 1.05) * (1.0 + 0.12 * (orbit == 2))
