@@ -11,6 +11,7 @@ calibration_node:
     output_dir: ""
     force: false
     frame_id: ""
+    queue_size: 2
     board_cols: 9
     board_rows: 6
     square_size_m: 0.022

@@ -18,12 +18,12 @@ dense_node:
     min_angle_deg: 2.0
     max_angle_deg: 40.0
     best_angle_deg: 10.0
-    depth_samples: 64
+    depth_samples: 48
     levels: 2
     refine_radius: 3
-    slanted_sweeps: true
+    slanted_sweeps: false
     refine_iters: 1
-    propagation_iters: 1
+    propagation_iters: 0
     window: 7
     min_ncc: 0.5
     min_texture: 1.0

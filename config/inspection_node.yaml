@@ -18,6 +18,7 @@ inspection_node:
     min_points: 500
     normal_neighbors: 20
     tolerance_mm: 1.2
+    noise_factor: 3.0
     min_area_mm2: 150.0
     min_vertices: 12
     smooth_iterations: 2

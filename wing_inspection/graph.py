@@ -75,19 +75,20 @@ class NodeProc:
     proc: subprocess.Popen | None = None
 
 
-def _drones_in(bag: Path) -> tuple[list[str], set[str]]:
+def _drones_in(bag: Path) -> tuple[list[str], dict[str, int]]:
+    """Drones with a ``/<drone>/camera/image_raw`` topic, and the message count of every topic."""
     from wing_inspection.io.bag import BagReader
 
     with BagReader(bag) as reader:
         topics = reader.image_topics()
-        names = {t.name for t in reader.topics()}
+        counts = {t.name: t.count for t in reader.topics()}
     drones = sorted({t.strip("/").split("/")[0] for t in topics if t.endswith("camera/image_raw")})
-    return drones, names
+    return drones, counts
 
 
 def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], list[str]]:
     """The node processes (params files written) and the drones."""
-    drones, topics = _drones_in(bag)
+    drones, topics = _drones_in(bag)  # topics: name -> message count
     if cfg.drones:
         drones = drones[: cfg.drones]
     if not drones:
@@ -120,11 +121,13 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], 
             add(f"calibration_node_{d}", "calibration_node",
                 {"mode": "calibrate", "output_dir": str(out / "calibration" / d), "board_cols": cfg.board[0],
                  "board_rows": cfg.board[1], "square_size_m": cfg.square_m, "camera_name": d,
-                 "min_view_distance": 0.0, "views_needed": 12},
+                 "min_view_distance": 0.0, "views_needed": 12, "queue_size": 1000},
                 ns=f"/{d}/calibration", remaps=(f"camera_info:=/{d}/camera/camera_info",))
-        add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False}, ns=f"/{d}/camera")
+        # a bag at full speed outruns the networks: queues as long as the bag, nothing dropped
+        add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False, "queue_size": 2000},
+            ns=f"/{d}/camera")
     # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
-    add("feature_node", "feature_node", {"cameras": cams})
+    add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000})
     add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses")})
     add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense")})
     add("inspection_node", "inspection_node", {"reference_path": cfg.reference_path, "aircraft_id": cfg.aircraft_id,
@@ -160,6 +163,8 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
     bag, out = Path(bag), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     procs, drones = plan_graph(bag, out, cfg)
+    counts = _drones_in(bag)[1]
+    total_images = sum(counts.get(f"/{d}/camera/image_raw", 0) for d in drones)
     configure_ros_environment()
     env = dict(os.environ)
     env.setdefault("ROS_LOG_DIR", str(out / "logs" / "ros"))
@@ -174,13 +179,14 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
     rclpy.init(args=[])
     client = rclpy.create_node("graph_launcher")
     kit = RclpyKit()
-    state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "features": 0,
+    state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "counts": {},
              "status": {}}
     writer = BagWriter(out / "outputs.mcap") if cfg.record else None
 
     def recorder(topic: str, typ: str):
         def cb(raw: bytes) -> None:
             state["last_activity"] = time.monotonic()
+            state["counts"][topic] = state["counts"].get(topic, 0) + 1
             if writer is not None:
                 writer.write_raw(topic, typ, bytes(raw), time.time_ns())
         return cb
@@ -200,9 +206,16 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
         state["last_dense_ns"] = stamp_to_ns(msg.header.stamp)
         state["last_dense_t"] = time.monotonic()
 
+    import re
+
     def on_status(topic):
         def cb(msg) -> None:
             state["status"][topic] = msg.data
+            m = re.search(r"registered (\d+)/(\d+)", msg.data)
+            if topic == "/poses/status" and m and int(m.group(2)) >= total_images:
+                state["pose_done_t"] = time.monotonic()
+            if topic == "/dense/status" and "(all fused)" in msg.data:
+                state["dense_done_t"] = time.monotonic()
         return cb
 
     client.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report", on_report,
@@ -260,11 +273,16 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
                 log(f"[graph] {now - t0:5.0f} s: registered {state['registered']}; "
                     + " | ".join(v for v in state["status"].values()))
             quiet = now - state["last_activity"] > cfg.settle_s
+            # done: every image has its features, the pose node has seen them all, the dense node fused after
+            # that, and a report came after the last cloud
+            feats = sum(state["counts"].get(f"/{d}/camera/features", 0) for d in drones)
+            pose_t = state.get("pose_done_t", 0.0)
             dense_t = state.get("last_dense_t", 0.0)
-            fresh = [r for r in state["reports"] if r[0] > dense_t]
-            if played and quiet and fresh and dense_t:
+            dense_done = state.get("dense_done_t", 0.0) > pose_t > 0
+            fresh = [r for r in state["reports"] if r[0] > max(dense_t, state.get("dense_done_t", 0.0))]
+            if played and quiet and feats >= total_images and dense_done and fresh:
                 break
-            if played and quiet and not fresh and dense_t and now - asked > cfg.settle_s:
+            if played and quiet and dense_done and not fresh and now - asked > cfg.settle_s:
                 request.publish(kit.new("std_msgs/msg/Empty", {}))  # the node reports on demand
                 asked = now
             if now - t0 > cfg.timeout_s:

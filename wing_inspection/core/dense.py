@@ -50,14 +50,14 @@ class DenseConfig:
     min_angle_deg: float = field(default=2.0, metadata={"help": "smallest triangulation angle of a source"})
     max_angle_deg: float = field(default=40.0, metadata={"help": "largest triangulation angle of a source"})
     best_angle_deg: float = field(default=10.0, metadata={"help": "preferred triangulation angle"})
-    depth_samples: int = field(default=64, metadata={"help": "planes of the coarse sweep (inverse depth)"})
+    depth_samples: int = field(default=48, metadata={"help": "planes of the coarse sweep (inverse depth)"})
     levels: int = field(default=2, metadata={"help": "pyramid levels (coarse sweep on the smallest)"})
     refine_radius: int = field(default=3, metadata={"help": "per-pixel hypotheses either side on finer levels"})
-    slanted_sweeps: bool = field(default=True, metadata={
+    slanted_sweeps: bool = field(default=False, metadata={
         "help": "also sweep planes tilted about the camera axes on the coarse level (oblique skins)"})
     refine_iters: int = field(default=1, metadata={
         "help": "extra re-searches at full size around the median-smoothed surface"})
-    propagation_iters: int = field(default=1, metadata={
+    propagation_iters: int = field(default=0, metadata={
         "help": "jump-flooding rounds at full size: pixels try their neighbours' depths (0: off)"})
     window: int = field(default=7, metadata={"help": "NCC window (odd, px)"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})

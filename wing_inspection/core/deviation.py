@@ -36,6 +36,8 @@ class DeviationConfig:
     """Options of alignment, deviation and findings (ROS parameters of inspection_node, CLI options)."""
 
     tolerance_mm: float = field(default=1.2, metadata={"help": "departures beyond this are damage candidates"})
+    noise_factor: float = field(default=3.0, metadata={
+        "help": "... and beyond this many robust standard deviations (1.4826 MAD) of the measured deviation"})
     min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
     min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
@@ -294,11 +296,17 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
             num = adj @ np.where(fin, dev, 0) + np.where(fin, dev, 0)
             cnt = adj @ fin.astype(float) + fin
             dev = np.where(fin, num / np.maximum(cnt, 1), np.nan)
-    tol = cfg.tolerance_mm / 1000.0
+    fin = dev[np.isfinite(dev)]
+    sigma = 1.4826 * float(np.median(np.abs(fin - np.median(fin)))) if len(fin) else 0.0
+    tol = max(cfg.tolerance_mm / 1000.0, cfg.noise_factor * sigma)
     findings = []
     for sign, kind in ((-1, "dent"), (1, "bump")):
-        for region in find_regions(aligned, np.nan_to_num(sign * dev, nan=0.0) > tol, adj):
-            if len(region) < cfg.min_vertices or areas[region].sum() * 1e6 < cfg.min_area_mm2:
+        signed = np.nan_to_num(sign * dev, nan=0.0)
+        # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
+        # (beyond the tolerance) is big enough; one damage stays one finding instead of fragments
+        for region in find_regions(aligned, signed > 0.5 * tol, adj):
+            core = region[signed[region] > tol]
+            if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
                 continue
             findings.append(_finding(aligned, region, dev, areas, kind, support, views))
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
@@ -314,5 +322,5 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         raise DeviationError("no mesh vertex has enough dense points around it to measure a deviation")
     stats = {"vertices": int(len(V)), "measured_vertices": int(len(absd)), "median_abs_mm": float(np.median(absd)), "p90_abs_mm": float(np.percentile(absd, 90)),
              "p99_abs_mm": float(np.percentile(absd, 99)), "beyond_tolerance": float(np.mean(absd > cfg.tolerance_mm)),
-             "tolerance_mm": cfg.tolerance_mm}
+             "tolerance_mm": cfg.tolerance_mm, "noise_sigma_mm": sigma * 1000, "effective_tolerance_mm": tol * 1000}
     return DeviationResult(aligned, dev, findings, al, stats)

@@ -45,6 +45,8 @@ class CalibrationNodeConfig:
     output_dir: str = field(default="", metadata={"help": "write camera_info.yaml, calibration.json and plots here"})
     force: bool = field(default=False, metadata={"help": "accept a calibration that fails the quality gate"})
     frame_id: str = field(default="", metadata={"help": "frame_id of the published camera_info (default: the image's)"})
+    queue_size: int = field(default=2, metadata={
+        "help": "images waiting for detection, the oldest dropped (live: 2; a bag played at full speed: its length)"})
 
 
 class CalibrationNode(Node):
@@ -60,7 +62,7 @@ class CalibrationNode(Node):
         self.pub = self.create_publisher(self.kit.cls("sensor_msgs/msg/CameraInfo"), "camera_info",
                                          reliable_qos(depth=1, transient_local=True))
         self.views: list[tuple[str, np.ndarray, np.ndarray]] = []  # name, grey image, descriptor
-        self._queue: collections.deque = collections.deque(maxlen=2)  # drop-oldest
+        self._queue: collections.deque = collections.deque(maxlen=max(1, self.cfg.queue_size))  # drop-oldest
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
