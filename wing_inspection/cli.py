@@ -322,7 +322,7 @@ def _cmd_graph(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 
-    return run_demo(Path(args.out))
+    return run_demo(Path(args.out), graph=args.graph)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -505,6 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="The main job with no arguments: simulate, then run every stage that is "
                                    "available, writing everything under --out.")
     p.add_argument("--out", default="demo_run", help="run folder (default ./demo_run)")
+    p.add_argument("--graph", action="store_true", help="run the ROS 2 node graph instead of the offline path")
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -63,8 +63,30 @@ def grade(result: dict, sim_dir: Path, cfg: SimConfig) -> dict:
     return out
 
 
-def run_demo(out: Path, seed: int = 0) -> int:
-    """Run the demo into ``out``; returns an exit code."""
+def _demo_graph(bag: Path, sim_dir: Path, out: Path, board: dict) -> int:
+    """The same flight through the ROS 2 graph (one process per node); findings graded from report.json."""
+    from wing_inspection.core.evaluation import evaluate_findings
+    from wing_inspection.graph import GraphConfig, GraphError, run_graph
+    from wing_inspection.sim.flight import load_truth
+
+    cfg = GraphConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), board=(board["cols"], board["rows"]),
+                      square_m=board["square_m"], aircraft_id="sim-demo",
+                      overrides=("feature_node.resize_long_edge=0",))
+    try:
+        res = run_graph(bag, out / "graph", cfg)
+    except GraphError as err:
+        print(f"graph failed: {err}")
+        return err.code
+    report = json.loads((out / "graph" / "report" / "report.json").read_text())
+    fm = evaluate_findings(report["findings"], load_truth(sim_dir)["damage"]["damages"], 0.01)
+    print(f"  graph: {res['registered']} poses, {len(report['findings'])} findings; truth dents/bumps matched "
+          f"{len(fm.matched)}, missed {fm.missed}, false {len(fm.false)}")
+    print(f"report: {res['report']}")
+    return 0
+
+
+def run_demo(out: Path, seed: int = 0, graph: bool = False) -> int:
+    """Run the demo into ``out`` (the offline path, or the ROS 2 graph with ``graph``); returns an exit code."""
     from wing_inspection.pipeline import PipelineConfig, run_pipeline
     from wing_inspection.sim.flight import load_truth
 
@@ -83,6 +105,9 @@ def run_demo(out: Path, seed: int = 0) -> int:
     print(format_summary(summary))
     (out / "bag_info.json").write_text(json.dumps(summary, indent=2))
     board = load_truth(sim_dir)["calibration"]["board"]
+    if graph:
+        print("[3/3] the six modules as ROS 2 nodes, one process each, fed by the bag player")
+        return _demo_graph(bag, sim_dir, out, board)
     print("[3/4] the six modules on the bag (reference: the undamaged aircraft's surface)")
     pcfg = PipelineConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), aircraft_id="sim-demo")
     result = run_pipeline(bag, out / "report", pcfg, board=(board["cols"], board["rows"], board["square_m"]))
@@ -92,7 +117,7 @@ def run_demo(out: Path, seed: int = 0) -> int:
     p = g["poses"]
     print(f"  poses: {p['registered']}/{p['total']} registered, centre error {p['center_error_median_pct_span']:.2f} % "
           f"of span, rotation {p['rotation_error_median_deg']:.2f} deg")
-    print(f"  segmentation IoU: " + ", ".join(f"{k} {v:.3f}" for k, v in g["segmentation_iou"].items()))
+    print("  segmentation IoU: " + ", ".join(f"{k} {v:.3f}" for k, v in g["segmentation_iou"].items()))
     if "dense" in g:
         d = g["dense"]
         print(f"  dense: median {d['median_pct_span']:.3f} % of span, p90 {d['p90_pct_span']:.3f} %, off the "

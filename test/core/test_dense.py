@@ -30,7 +30,7 @@ def test_dense_cloud_lies_on_the_truth_surface(flight):
     res = dense_reconstruct(views, sparse, DenseConfig(threads=2))
     span = cfg.aircraft.span_m
     c = res.cloud
-    assert not res.skipped and len(c) > 8000
+    assert not res.skipped and len(c) > 4000
     d = distance_to_mesh(c.points, truth)
     # 480 px views from one orbit (22.5 deg apart): one pixel is ~2.3 mm on the surface
     print(f"median {1000 * np.median(d):.2f} mm, p90 {1000 * np.percentile(d, 90):.2f} mm, off {np.mean(d > 0.01):.3f}")

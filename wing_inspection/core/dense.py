@@ -459,7 +459,6 @@ def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_r
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     xx = (xx - w / 2) / 100.0
     yy = (yy - h / 2) / 100.0
-    sigma = max(radius_px / 2.0, 1.0)
     for part in np.unique(label):
         if part == 0:
             continue
@@ -477,7 +476,7 @@ def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_r
         wgt = valid.astype(np.float64)
         z = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
         basis = [np.ones_like(xx), xx, yy]
-        ksize = 2 * int(sigma) + 1
+        ksize = 2 * int(radius_px) + 1
         G = (lambda a: cv2.boxFilter(a, -1, (ksize, ksize), normalize=True, borderType=cv2.BORDER_CONSTANT)[todo])
         A = np.empty((int(todo.sum()), 3, 3))
         b = np.empty((int(todo.sum()), 3))
@@ -512,10 +511,13 @@ def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
     dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
     dy[1:-1] = P[2:] - P[:-2]
     n = np.cross(dx, dy)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    flip = np.sum(n * P, -1) > 0
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    bad = ~np.isfinite(norm[..., 0]) | (norm[..., 0] < 1e-12)
+    n = n / np.where(bad[..., None], 1.0, norm)
+    # no two measured neighbours (borders of holes): face the camera
+    n[bad] = -rays[bad] / np.linalg.norm(rays[bad], axis=-1, keepdims=True)
+    flip = np.sum(n * np.nan_to_num(P), -1) > 0
     n[flip] *= -1
-    n = np.nan_to_num(n)
     return (n.reshape(-1, 3) @ v.R).reshape(h, w, 3).astype(np.float32)
 
 
