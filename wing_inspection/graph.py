@@ -124,7 +124,8 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], 
                  "min_view_distance": 0.0, "views_needed": 12, "queue_size": 1000},
                 ns=f"/{d}/calibration", remaps=(f"camera_info:=/{d}/camera/camera_info",))
         # a bag at full speed outruns the networks: queues as long as the bag, nothing dropped
-        add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False, "queue_size": 2000},
+        add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False, "queue_size": 2000,
+                                                             "threads": 1},
             ns=f"/{d}/camera")
     # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
     add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000})
@@ -253,6 +254,20 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             if time.monotonic() > deadline:
                 raise GraphError(f"nodes not up after {cfg.startup_timeout_s:.0f} s: "
                                  f"{', '.join(sorted(expected - have))}")
+        # a node's name shows before its subscriptions exist (models load first): wait for every consumer of
+        # the played topics, or a bag played at full speed is gone before the last one listens
+        consumers = {f"/{d}/camera/image_raw": 3 for d in drones}   # segmentation, feature and dense nodes
+        consumers.update({f"/{d}/calibration/image_raw": 1 for d in drones
+                          if any(p.name == f"calibration_node_{d}" for p in nodes)})
+        while True:
+            spin(0.3)
+            check_alive(nodes)
+            waiting = {t: n for t, n in consumers.items() if client.count_subscribers(t) < n}
+            if not waiting:
+                break
+            if time.monotonic() > deadline:
+                raise GraphError(f"subscribers missing after {cfg.startup_timeout_s:.0f} s on "
+                                 + ", ".join(f"{t} ({client.count_subscribers(t)}/{n})" for t, n in waiting.items()))
         log(f"[graph] all nodes up in {time.monotonic() - t0:.0f} s; playing {bag}")
         spin(2.0)
         player.proc = subprocess.Popen(player.argv, stdout=open(player.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115

@@ -113,6 +113,9 @@ class FeatureNode(Node):
                     self._process(msg, ns)
                 except (MessageConversionError, FeatureError) as err:
                     self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
+                except Exception as err:  # the worker must never die silently
+                    self.get_logger().error(f"features failed on image at {stamp_to_ns(msg.header.stamp)} ns "
+                                            f"({type(err).__name__}: {err}); skipped")
 
     def _process(self, msg, ns: str = "") -> None:
         stamp = stamp_to_ns(msg.header.stamp)

@@ -69,6 +69,9 @@ class SegmentationNode(Node):
                     self._process(msg)
                 except (MessageConversionError, SegmentationError) as err:
                     self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
+                except Exception as err:  # the worker must never die silently
+                    self.get_logger().error(f"segmentation failed on image at {stamp_to_ns(msg.header.stamp)} ns "
+                                            f"({type(err).__name__}: {err}); skipped")
 
     def _process(self, msg) -> None:
         rgb = image_msg_to_rgb8(msg)
