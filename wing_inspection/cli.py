@@ -493,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--board", type=_parse_board, help="chessboard inner corners (default 9x6)")
     p.add_argument("--square-mm", type=float, default=22.0)
     p.add_argument("--no-calibrate", action="store_true", help="use the bag's camera_info instead of the chessboard")
-    p.add_argument("--rate", type=float, default=0.0, help="bag playback rate (0: as fast as the nodes take it)")
+    p.add_argument("--rate", type=float, default=1.0, help="bag playback rate (1: as recorded; 0: as fast as DDS takes it)")
     p.add_argument("--settle", type=float, default=20.0, help="quiet seconds after the bag that end the run")
     p.add_argument("--timeout", type=float, default=1800.0)
     p.add_argument("--no-record", action="store_true", help="do not record outputs.mcap")

@@ -109,7 +109,8 @@ def run_demo(out: Path, seed: int = 0, graph: bool = False) -> int:
         print("[3/3] the six modules as ROS 2 nodes, one process each, fed by the bag player")
         return _demo_graph(bag, sim_dir, out, board)
     print("[3/4] the six modules on the bag (reference: the undamaged aircraft's surface)")
-    pcfg = PipelineConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), aircraft_id="sim-demo")
+    pcfg = PipelineConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), aircraft_id="sim-demo",
+                          dense_views=36)
     result = run_pipeline(bag, out / "report", pcfg, board=(board["cols"], board["rows"], board["square_m"]))
     print("[4/4] grading against the simulator's ground truth")
     g = grade(result, sim_dir, cfg)

@@ -47,7 +47,8 @@ class GraphConfig:
     square_m: float = field(default=0.022, metadata={"help": "chessboard square size (m)"})
     calibrate: bool = field(default=True, metadata={
         "help": "calibrate each drone from its chessboard topic (else play the bag's camera_info)"})
-    rate: float = field(default=0.0, metadata={"help": "bag playback rate (0: as fast as the nodes take it)"})
+    rate: float = field(default=1.0, metadata={
+        "help": "bag playback rate: 1 as recorded (live-like), 0 as fast as DDS takes it (nodes may then miss images)"})
     settle_s: float = field(default=20.0, metadata={"help": "quiet time after the bag that ends the run"})
     timeout_s: float = field(default=1800.0, metadata={"help": "give up after this long"})
     startup_timeout_s: float = field(default=120.0, metadata={"help": "longest wait for the nodes to come up"})
@@ -296,6 +297,10 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             dense_done = state.get("dense_done_t", 0.0) > pose_t > 0
             fresh = [r for r in state["reports"] if r[0] > max(dense_t, state.get("dense_done_t", 0.0))]
             if played and quiet and feats >= total_images and dense_done and fresh:
+                break
+            if played and now - state["last_activity"] > 3 * cfg.settle_s and dense_done and fresh:
+                log(f"[graph] WARNING: only {feats}/{total_images} images got features (messages lost upstream); "
+                    "finishing with what arrived")
                 break
             if played and quiet and dense_done and not fresh and now - asked > cfg.settle_s:
                 request.publish(kit.new("std_msgs/msg/Empty", {}))  # the node reports on demand
