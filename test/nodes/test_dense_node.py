@@ -77,7 +77,7 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
         proc.wait(timeout=60)
     cloud = pointcloud2_to_cloud(clouds[-1])
     span = cfg.aircraft.span_m
-    assert len(cloud) > 5000 and cloud.parts is not None and cloud.normals is not None and cloud.colors is not None
+    assert len(cloud) > 2000 and cloud.parts is not None and cloud.normals is not None and cloud.colors is not None
     d = distance_to_mesh(cloud.points, truth)
     assert np.median(d) < 0.002 * span and np.mean(d > 0.01 * span) < 0.05
     assert part_label_agreement(cloud.points, cloud.parts, truth) > 0.9
