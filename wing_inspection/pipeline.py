@@ -208,7 +208,9 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     print(f"  {len(dense.cloud)} points from {len(views)} views")
     unmasked = None
     if cfg.fig17_views > 0:
-        sub = [views[int(k)] for k in np.linspace(0, len(views) - 1, min(cfg.fig17_views, len(views))).round()]
+        # consecutive images in time (neighbouring viewpoints), so each has sources for the sweep
+        near = sorted(model.cam_from_world, key=lambda i: (flight["stamps"][i], i))[: cfg.fig17_views]
+        sub = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in near]
         sub_masked = dense_reconstruct(sub, model.points, DenseConfig()).cloud
         unmasked = dense_reconstruct(sub, model.points, DenseConfig(use_masks=False)).cloud
         report.add_section("dense", {"fig17_views": len(sub), "fig17_points_with_masks": len(sub_masked),
