@@ -5,23 +5,16 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from helpers.ros import spin_until
 from wing_inspection.core.cloud import read_cloud_ply
-from wing_inspection.core.evaluation import camera_center, distance_to_mesh, part_label_agreement, sample_surface
+from wing_inspection.core.evaluation import distance_to_mesh, part_label_agreement, sample_surface
 from wing_inspection.io.convert import (
-    model_to_camera_info, numpy_to_image, numpy_to_pointcloud2, pointcloud2_to_cloud, points_to_fields)
+    cam_from_world_to_pose, model_to_camera_info, numpy_to_image, numpy_to_pointcloud2, pointcloud2_to_cloud, points_to_fields)
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import reliable_qos
 from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
-
-
-def _pose(T):
-    c = camera_center(T)
-    x, y, z, w = Rotation.from_matrix(T[:3, :3].T).as_quat()
-    return {"position": {"x": c[0], "y": c[1], "z": c[2]}, "orientation": {"x": x, "y": y, "z": z, "w": w}}
 
 
 def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
@@ -67,9 +60,10 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
             mask_pub.publish(numpy_to_image(r.part, "mono8", kit, stamp_ns=f_.stamp_ns, frame_id=ns))
         path_pub.publish(kit.new("nav_msgs/msg/Path", {
             "header": header_dict(flight[-1][0].stamp_ns, "world"),
-            "poses": [{"header": header_dict(f_.stamp_ns, "world"), "pose": _pose(f_.cam_from_world)}
+            "poses": [{"header": header_dict(f_.stamp_ns, "world"), "pose": cam_from_world_to_pose(f_.cam_from_world)}
                       for f_, _, _ in flight]}))
-        done = lambda: any("all fused" in s for s in status) and clouds  # noqa: E731
+        # the node fuses whatever it has after settle_s without news; wait for the pass that holds all 12 views
+        done = lambda: any("12/12 keyframes (all fused)" in s for s in status) and clouds  # noqa: E731
         assert spin_until(node, done, 240), log.read_text()[-3000:]
         spin_until(node, lambda: False, 0.5)
     finally:

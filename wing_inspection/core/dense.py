@@ -32,6 +32,7 @@ import numpy as np
 
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.cloud import LabelledCloud, voxel_fuse
+from wing_inspection.core.device import resolve_device
 from wing_inspection.errors import WingInspectionError
 
 
@@ -182,16 +183,6 @@ class DenseResult:
     voxel_m: float
 
 
-def _resolve_device(device: str) -> str:
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise DenseError(f"device {device!r} asked for but torch sees no CUDA device")
-    return device
-
-
 class DenseReconstructor:
     """Holds views and their depth maps; incremental: add views, compute depths, fuse what is ready."""
 
@@ -203,7 +194,7 @@ class DenseReconstructor:
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.cfg = cfg
-        self.device = _resolve_device(cfg.device)
+        self.device = resolve_device(cfg.device, DenseError)
         self.views: list[DenseView] = []
         self.depth_maps: dict[int, DepthMap] = {}
         self.skipped: dict[str, str] = {}

@@ -8,23 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from wing_inspection.core.camera import look_at
 from wing_inspection.core.mesh import LabelledMesh
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """4x4 ``cam_from_world`` (x right, y down, z forward)."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, np.array([1.0, 0, 0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ np.asarray(eye, float)
-    return T
 
 
 def standard_views(points: np.ndarray) -> dict[str, np.ndarray]:
@@ -37,7 +22,7 @@ def standard_views(points: np.ndarray) -> dict[str, np.ndarray]:
     out = {}
     for name, d in dirs.items():
         d = np.asarray(d, float) / np.linalg.norm(d)
-        out[name] = look_at(c + 2.2 * r * d, c, up=(1.0, 0, 0) if name == "top" else (0, 0, 1.0))
+        out[name] = look_at(c + 2.2 * r * d, c, up=np.array([1.0, 0, 0] if name == "top" else [0, 0, 1.0]))
     return out
 
 

@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from wing_inspection.core.device import resolve_device
 from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
 from wing_inspection.errors import WingInspectionError
 
@@ -66,18 +67,6 @@ def shipped_model_path() -> Path:
     from wing_inspection.paths import share_dir
 
     return share_dir("models") / "segmenter_sim.pt"
-
-
-def resolve_device(device: str) -> str:
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise SegmentationError(f"device {device!r} asked for but torch sees no CUDA device; use device:=cpu")
-    if device != "cpu" and not device.startswith("cuda"):
-        raise SegmentationError(f"unknown device {device!r}; use cpu, cuda or auto")
-    return device
 
 
 # ----------------------------------------------------------------------------------------------- model
@@ -281,7 +270,7 @@ class PartSegmenter:
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.cfg = cfg
-        self.device = resolve_device(cfg.device)
+        self.device = resolve_device(cfg.device, SegmentationError)
         path = Path(cfg.model_path) if cfg.model_path else shipped_model_path()
         self.model, self.spec, self.metadata = load_model(path, self.device)
         self.path = path

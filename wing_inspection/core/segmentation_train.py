@@ -22,8 +22,9 @@ import numpy as np
 
 from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
 from wing_inspection.core.segmentation import (
-    ModelSpec, SegmentationError, build_model, label_from_output, load_model, local_pretrained_weights,
-    resolve_device, save_model, to_tensor)
+    ModelSpec, SegmentationError, build_model, label_from_output, load_model, local_pretrained_weights, save_model,
+    to_tensor)
+from wing_inspection.core.device import resolve_device
 
 
 @dataclass(frozen=True)
@@ -391,7 +392,7 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    device = resolve_device(cfg.device)
+    device = resolve_device(cfg.device, SegmentationError)
     samples = load_coco(coco_json, images_dir)
     train, val = split(samples, cfg.val_fraction, cfg.seed)
     spec = ModelSpec(arch=cfg.arch, min_size=cfg.min_size, max_size=cfg.max_size)

@@ -312,3 +312,25 @@ def pointcloud2_to_cloud(msg: Any) -> Any:
     one = (lambda k, t: np.asarray(arr[k]).astype(t)[ok] if k in names else None)
     return LabelledCloud(pts[ok], col, nrm, one("part", np.uint8), one("views", np.int32),
                          one("confidence", np.float32))
+
+
+def cam_from_world_to_pose(T: np.ndarray) -> dict[str, Any]:
+    """geometry_msgs/Pose (as a dict) of the camera in the world: its centre and ``world_from_cam`` rotation."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T, float)
+    c = -T[:3, :3].T @ T[:3, 3]
+    x, y, z, w = Rotation.from_matrix(T[:3, :3].T).as_quat()
+    return {"position": {"x": c[0], "y": c[1], "z": c[2]}, "orientation": {"x": x, "y": y, "z": z, "w": w}}
+
+
+def pose_to_cam_from_world(pose: Any) -> np.ndarray:
+    """4x4 ``cam_from_world`` from a geometry_msgs/Pose written by :func:`cam_from_world_to_pose`."""
+    from scipy.spatial.transform import Rotation
+
+    q, p = pose.orientation, pose.position
+    R_wc = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ np.array([p.x, p.y, p.z])
+    return T

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
-from scipy.spatial.transform import Rotation
 
 from wing_inspection.core.cloud import LabelledCloud, write_cloud_ply
 from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, prepare_view
 from wing_inspection.io.convert import (
     MessageConversionError, camera_info_to_model, cloud_to_pointcloud2, image_msg_to_rgb8, image_to_numpy,
-    pointcloud2_to_numpy)
+    pointcloud2_to_numpy, pose_to_cam_from_world)
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
 
@@ -47,16 +46,6 @@ class DenseNodeConfig:
     settle_s: float = field(default=3.0, metadata={"help": "fuse everything after this long without news"})
     output_dir: str = field(default="", metadata={"help": "write dense_points.ply here"})
     frame_id: str = field(default="world", metadata={"help": "frame of the cloud (the pose node's frame)"})
-
-
-def _pose_to_cam_from_world(p) -> np.ndarray:
-    q = p.orientation
-    R_wc = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    c = np.array([p.position.x, p.position.y, p.position.z])
-    T = np.eye(4)
-    T[:3, :3] = R_wc.T
-    T[:3, 3] = -R_wc.T @ c
-    return T
 
 
 class DenseNode(Node):
@@ -151,7 +140,7 @@ class DenseNode(Node):
     def _on_path(self, ns: str, msg) -> None:
         with self._lock:
             for ps in msg.poses:
-                self.poses[(ns, stamp_to_ns(ps.header.stamp))] = _pose_to_cam_from_world(ps.pose)
+                self.poses[(ns, stamp_to_ns(ps.header.stamp))] = pose_to_cam_from_world(ps.pose)
         self._touch()
 
     def _on_sparse(self, msg) -> None:

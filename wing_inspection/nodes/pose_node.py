@@ -16,12 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rclpy.node import Node
-from scipy.spatial.transform import Rotation
 
-from wing_inspection.core.evaluation import camera_center
 from wing_inspection.core.poses import PoseConfig, SparseModel, extend, reconstruct
 from wing_inspection.errors import WingInspectionError
-from wing_inspection.io.convert import MessageConversionError, camera_info_to_model, numpy_to_pointcloud2, points_to_fields
+from wing_inspection.io.convert import (
+    MessageConversionError, cam_from_world_to_pose, camera_info_to_model, numpy_to_pointcloud2, points_to_fields)
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
@@ -176,11 +175,7 @@ class PoseNode(Node):
         ids = sorted(model.cam_from_world, key=lambda i: self.stamps.get(i, 0))
         last = max((self.stamps.get(i, 0) for i in ids), default=0)
 
-        def pose(T):
-            c = camera_center(T)
-            x, y, z, w = Rotation.from_matrix(T[:3, :3].T).as_quat()
-            return {"position": {"x": c[0], "y": c[1], "z": c[2]},
-                    "orientation": {"x": x, "y": y, "z": z, "w": w}}
+        pose = cam_from_world_to_pose
 
         self.pub_poses.publish(self.kit.new("geometry_msgs/msg/PoseArray", {
             "header": header_dict(last, frame), "poses": [pose(model.cam_from_world[i]) for i in ids]}))

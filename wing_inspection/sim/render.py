@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.camera import CameraModel, look_at  # noqa: F401 - look_at is part of sim.render
 from wing_inspection.core.parts import Part
 from wing_inspection.sim.scene import M_BOOK, M_COIN, M_FLOOR, M_SKIN, M_STAND, M_WOOD, Scene, part_of_faces
 
@@ -32,23 +32,6 @@ class Render:
     depth: np.ndarray
     part: np.ndarray
     face: np.ndarray
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]),
-            roll_rad: float = 0.0) -> np.ndarray:
-    """4x4 ``cam_from_world`` of a camera at ``eye`` looking at ``target`` (optical frame: x right, y down)."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    if roll_rad:
-        c, s = math.cos(roll_rad), math.sin(roll_rad)
-        x, y = c * x + s * y, -s * x + c * y
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ eye
-    return T
 
 
 @functools.lru_cache(maxsize=8)
