@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -37,3 +38,19 @@ def finish(proc: subprocess.Popen, log: Path, timeout_s: float = 60.0) -> int:
         proc.kill()
         proc.wait()
         raise AssertionError(f"{proc.args} did not finish; log:\n{log.read_text()[-3000:]}") from None
+
+
+def stop_node(proc: subprocess.Popen, log: Path, timeout_s: float = 30.0) -> int:
+    """SIGTERM a node (as ``ros2 launch`` does) and wait; on a hang dump its threads (SIGUSR1), kill, and fail."""
+    if proc.poll() is not None:
+        return proc.returncode
+    proc.terminate()
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"{proc.args[0]} did not stop {timeout_s:.0f} s after SIGTERM; log:\n"
+                             f"{log.read_text()[-6000:]}") from None

@@ -6,7 +6,7 @@ import subprocess
 
 import numpy as np
 
-from helpers.ros import spin_until
+from helpers.ros import spin_until, stop_node
 from wing_inspection.core.calibration import camera_info_yaml, read_camera_info_yaml
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.convert import numpy_to_image
@@ -23,14 +23,6 @@ def start(venv_bin, log, ns, *params):
         args += ["-p", p]
     out = open(log, "w")  # noqa: SIM115
     return subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT)
-
-
-def stop(proc):
-    proc.terminate()
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
 
 
 def test_load_mode_latches_and_follows_image_stamps(node, tmp_path, venv_bin):
@@ -51,7 +43,7 @@ def test_load_mode_latches_and_follows_image_stamps(node, tmp_path, venv_bin):
         pub.publish(img)
         assert spin_until(node, lambda: any(i.header.stamp.sec == 1234 for i in infos), 30), log.read_text()
     finally:
-        stop(proc)
+        stop_node(proc, log)
     stamped = [i for i in infos if i.header.stamp.sec == 1234][0]
     assert stamped.header.stamp.nanosec == 567 and stamped.header.frame_id == "drone1/camera"
     assert np.allclose(np.asarray(stamped.k).reshape(3, 3), CAM.K) and stamped.distortion_model == "plumb_bob"
@@ -76,7 +68,7 @@ def test_calibrate_mode_from_image_stream(node, tmp_path, venv_bin):
             spin_until(node, lambda: False, 0.4)  # a drone's frame rate; the node keeps at most 2 queued
         assert spin_until(node, lambda: len(infos) >= 1, 60), log.read_text()
     finally:
-        stop(proc)
+        stop_node(proc, log)
     est = np.asarray(infos[0].k).reshape(3, 3)
     assert abs(est[0, 0] / CAM.fx - 1) < 0.005 and abs(est[0, 2] - CAM.cx) < 2.0
     assert (out / "camera_info.yaml").is_file() and (out / "calibration.json").is_file()

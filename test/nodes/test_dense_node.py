@@ -6,7 +6,7 @@ import subprocess
 
 import numpy as np
 
-from helpers.ros import spin_until
+from helpers.ros import spin_until, stop_node
 from wing_inspection.core.cloud import read_cloud_ply
 from wing_inspection.core.evaluation import distance_to_mesh, part_label_agreement, sample_surface
 from wing_inspection.io.convert import (
@@ -62,12 +62,15 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
             "header": header_dict(flight[-1][0].stamp_ns, "world"),
             "poses": [{"header": header_dict(f_.stamp_ns, "world"), "pose": cam_from_world_to_pose(f_.cam_from_world)}
                       for f_, _, _ in flight]}))
+        # the first "all fused" must already hold every view: the node may not call a pass final while posed
+        # images still wait to become keyframes
         done = lambda: any("all fused" in s for s in status) and clouds  # noqa: E731
-        assert spin_until(node, done, 240), log.read_text()[-3000:]
+        assert spin_until(node, done, 300), log.read_text()[-3000:]
+        first = next(s for s in status if "all fused" in s)
+        assert "from 12/12 keyframes" in first, status
         spin_until(node, lambda: False, 0.5)
     finally:
-        proc.terminate()
-        proc.wait(timeout=60)
+        stop_node(proc, log, 60)
     cloud = pointcloud2_to_cloud(clouds[-1])
     span = cfg.aircraft.span_m
     assert len(cloud) > 2000 and cloud.parts is not None and cloud.normals is not None and cloud.colors is not None

@@ -6,7 +6,7 @@ import subprocess
 
 import numpy as np
 
-from helpers.ros import spin_until
+from helpers.ros import spin_until, stop_node
 from wing_inspection.io.convert import numpy_to_image
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit
@@ -47,8 +47,7 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
             pub.publish(numpy_to_image(img, "rgb8", kit, stamp_ns=(10 + k) * 10**9, frame_id="drone1/camera"))
         assert spin_until(node, lambda: len(feats) == 4 and len(matches) >= 6, 90), log.read_text()
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+        stop_node(proc, log, 30)
     ids = [msg_to_features(f)[0] for f in feats]
     assert ids == [f"drone1/camera/{(10 + k) * 10**9}" for k in range(4)]
     _, _, f0 = msg_to_features(feats[0])

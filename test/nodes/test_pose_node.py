@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from helpers.ros import spin_until
+from helpers.ros import spin_until, stop_node
 from wing_inspection.core.evaluation import evaluate_poses
 from wing_inspection.io.convert import model_to_camera_info
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
@@ -61,8 +61,7 @@ def test_pose_node_builds_one_model_from_two_drones(node, tmp_path, venv_bin):
         assert spin_until(node, lambda: bool(got) and len(got[-1].poses) >= len(feats), 120), log.read_text()
         spin_until(node, lambda: any(s.startswith("registered") for s in status), 10)
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        stop_node(proc, log, 30)
     assert any("no camera_info yet for drone2/camera" in s for s in status), status
     assert any(s.startswith("registered 20/20 images") for s in status), status
     assert (out / "sparse").is_dir() and (out / "poses.json").is_file()

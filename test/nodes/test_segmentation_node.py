@@ -6,7 +6,7 @@ import subprocess
 
 import numpy as np
 
-from helpers.ros import spin_until
+from helpers.ros import spin_until, stop_node
 from wing_inspection.core.evaluation import mask_iou
 from wing_inspection.io.convert import image_to_numpy, numpy_to_image
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
@@ -40,8 +40,7 @@ def test_segmentation_node_masks_every_image(node, tmp_path, venv_bin):
             pub.publish(numpy_to_image(r.rgb, "rgb8", kit, stamp_ns=(5 + k) * 10**9, frame_id="drone2/camera"))
         assert spin_until(node, lambda: len(masks) == 3 and len(masked) == 3, 120), log.read_text()
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+        stop_node(proc, log, 30)
     assert [stamp_to_ns(m.header.stamp) for m in masks] == [(5 + k) * 10**9 for k in range(3)]
     assert all(m.encoding == "mono8" and m.header.frame_id == "drone2/camera" for m in masks)
     labels = [image_to_numpy(m) for m in masks]

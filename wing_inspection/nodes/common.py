@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import faulthandler
 import os
+import signal
 import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -67,17 +69,21 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     (bad bag, bad parameter) is reported in one line and gives exit code 2.
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from wing_inspection.errors import WingInspectionError
 
     configure_ros_environment()
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID` prints every thread's stack: how to see where a node hangs
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     code = 0
     try:
         node = factory()
-        executor = MultiThreadedExecutor(num_threads=2)
+        # callbacks only store messages and wake each node's worker thread, so one executor thread is enough;
+        # the multi-threaded executor's pool could keep a node alive after SIGTERM (rclpy issues 893, 1724)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

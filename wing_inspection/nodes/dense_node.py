@@ -161,12 +161,16 @@ class DenseNode(Node):
             return float(np.linalg.norm(hi - lo))
         return 1.0
 
+    def _ready_keys(self) -> list:
+        """Images that have everything a keyframe needs (pose, camera, mask) and are not keyframes yet; under lock."""
+        return [key for key in self.images if key in self.poses and key[0] in self.cams
+                and (not self.cfg.use_masks or key in self.masks) and key not in self.keys]
+
     def _new_keyframes(self) -> list:
         """(key, rgb, label, camera, pose) of candidates that pass the keyframe test."""
         out = []
         with self._lock:
-            ready = [key for key in self.images if key in self.poses and key[0] in self.cams
-                     and (not self.cfg.use_masks or key in self.masks) and key not in self.keys]
+            ready = self._ready_keys()
             size = self._scene_size()
             existing = [self.poses[key] if key in self.poses else None for key in self.keys]
             for key in ready:
@@ -223,7 +227,9 @@ class DenseNode(Node):
                 computed += 1
                 if computed % 4 == 0:
                     self._fuse_publish(final=False)
-        settled = time.monotonic() - self._news > self.node_cfg.settle_s
+        with self._lock:  # "all fused" only when no posed image is still waiting to become a keyframe
+            pending = bool(self._ready_keys())
+        settled = time.monotonic() - self._news > self.node_cfg.settle_s and not pending
         if computed or added or (settled and self._dirty):
             self._fuse_publish(final=settled)
             if settled:
