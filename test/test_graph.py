@@ -31,18 +31,25 @@ def small_flight(tmp_path_factory):
     return out, cfg
 
 
-def _graph_cmd(sim, out, *extra):
-    return [sys.executable, "-m", "wing_inspection.cli", "graph", "--bag", str(bag_path_for(sim, "mcap")),
-            "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
+def _graph_cmd(sim, out, *extra, verb="graph"):
+    bag = ["--bag", str(bag_path_for(sim, "mcap"))] if verb == "graph" else [str(bag_path_for(sim, "mcap"))]
+    return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
             "--timeout", "900", "--set", "feature_node.resize_long_edge=0",
             "--set", "inspection_node.settle_s=3.0", "--set", "pose_node.update_every=6", *extra]
 
 
-def test_graph_end_to_end(small_flight, tmp_path):
-    sim, cfg = small_flight
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def graph_run(small_flight, tmp_path_factory):
+    sim, _ = small_flight
+    out = tmp_path_factory.mktemp("graph_run") / "run"
     proc = subprocess.run(_graph_cmd(sim, out), capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out
+
+
+def test_graph_end_to_end(small_flight, graph_run):
+    sim, cfg = small_flight
+    out = graph_run
     result = json.loads((out / "graph_result.json").read_text())
     assert result["registered"] == cfg.drones * cfg.images_per_drone
     assert all(c in (0, -signal.SIGINT, 130) for c in result["exit_codes"].values()), result["exit_codes"]
@@ -81,3 +88,72 @@ def test_killed_node_is_named_with_its_exit_code(small_flight, tmp_path):
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 3, stdout[-2000:] + stderr[-2000:]
     assert "node dense_node exited with code -9" in stderr
+
+
+def _poses_by_index(poses_json):
+    """image id -> cam_from_world, ids made path-independent: '<drone>/<k>' for the k-th image in time order."""
+    poses = json.loads(poses_json.read_text())["cam_from_world"]
+    out = {}
+    for drone in sorted({i.split("/")[0] for i in poses}):
+        mine = sorted((i for i in poses if i.split("/")[0] == drone), key=lambda i: int(i.rsplit("/", 1)[1]))
+        out.update({f"{drone}/{k}": np.asarray(poses[i]) for k, i in enumerate(mine)})
+    return out
+
+
+def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
+    """`graph` (a process per node), `run` (every node on one executor) and `inspect` (core functions, no ROS)
+    on the same bag: same poses, same cloud, the same damages found."""
+    from wing_inspection.core.cloud import read_cloud_ply
+    from wing_inspection.core.evaluation import evaluate_findings, evaluate_poses, umeyama
+
+    sim, cfg = small_flight
+    span = cfg.aircraft.span_m
+    inproc = tmp_path / "inproc"
+    proc = subprocess.run(_graph_cmd(sim, inproc, verb="run"), capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert json.loads((inproc / "graph_result.json").read_text())["in_process"] is True
+    offline = tmp_path / "offline"
+    proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "inspect", str(bag_path_for(sim, "mcap")),
+                           "--out", str(offline), "--reference", str(sim / "truth" / "aircraft_reference.ply"),
+                           "--board", "9x6"], capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+    runs = {"graph": (graph_run / "poses" / "poses.json", graph_run / "dense" / "dense_points.ply",
+                      graph_run / "report" / "report.json"),
+            "run": (inproc / "poses" / "poses.json", inproc / "dense" / "dense_points.ply",
+                    inproc / "report" / "report.json"),
+            "offline": (offline / "sparse" / "poses.json", offline / "dense" / "dense_points.ply",
+                        offline / "report.json")}
+    base = _poses_by_index(runs["graph"][0])
+    base_cloud = read_cloud_ply(runs["graph"][1]).points
+    truth = load_truth(sim)["damage"]["damages"]
+    found = {}
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(base_cloud)
+    for name, (poses_path, cloud_path, report_path) in runs.items():
+        poses = _poses_by_index(poses_path)
+        assert len(poses) == cfg.drones * cfg.images_per_drone, name
+        # poses agree with the graph's up to the similarity that SfM leaves free
+        e = evaluate_poses(poses, base, span)
+        assert e.center_median_frac < 0.005 and e.rotation_max_deg < 1.0, (name, e)
+        # the dense clouds lie on the same surface once in one frame
+        ids = sorted(base)
+        from wing_inspection.core.evaluation import camera_center
+
+        s, R, t = umeyama(np.array([camera_center(poses[i]) for i in ids]),
+                          np.array([camera_center(base[i]) for i in ids]))
+        pts = (s * (R @ read_cloud_ply(cloud_path).points.T)).T + t
+        d, _ = tree.query(pts)
+        assert np.median(d) < 0.002 * span, (name, np.median(d))
+        report = json.loads(report_path.read_text())
+        m = evaluate_findings(report["findings"], truth, match_radius_m=0.02)
+        found[name] = {did: report["findings"][fi] for fi, did in m.matched}
+    assert set(found["run"]) == set(found["graph"]) == set(found["offline"]) == {d["id"] for d in truth if d["kind"] in ("dent", "bump")}, \
+        found
+    for did in found["graph"]:
+        c = [np.asarray(found[n][did]["center_m"]) for n in found]
+        depth = [found[n][did]["depth_mm"] for n in found]
+        assert max(np.linalg.norm(a - b) for a in c for b in c) < 0.02 * span, (did, c)
+        assert len({np.sign(x) for x in depth}) == 1 and max(depth) - min(depth) < 0.3 * max(abs(x) for x in depth), \
+            (did, depth)

@@ -303,7 +303,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0 if not res["report"].errors else 4
 
 
-def _cmd_graph(args: argparse.Namespace) -> int:
+def _cmd_graph(args: argparse.Namespace, in_process: bool = False) -> int:
     from wing_inspection.graph import GraphConfig, GraphError, run_graph
 
     cfg = GraphConfig(drones=args.drones, reference_path=args.reference or "", rate=args.rate,
@@ -311,18 +311,37 @@ def _cmd_graph(args: argparse.Namespace) -> int:
                       board=tuple(args.board) if args.board else (9, 6), square_m=args.square_mm / 1000.0,
                       record=not args.no_record, aircraft_id=args.aircraft_id, overrides=tuple(args.set or ()))
     try:
-        res = run_graph(args.bag, Path(args.out), cfg)
+        res = run_graph(args.bag, Path(args.out), cfg, in_process=in_process)
     except GraphError as err:
-        print(f"wing-inspect graph: {err}", file=sys.stderr)
+        print(f"wing-inspect {'run' if in_process else 'graph'}: {err}", file=sys.stderr)
         return err.code
     print(f"report: {res['report']}; outputs recorded in {Path(args.out) / 'outputs.mcap'}")
     return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    return _cmd_graph(args, in_process=True)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 
     return run_demo(Path(args.out), graph=args.graph)
+
+
+def _graph_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``graph`` and ``run``."""
+    p.add_argument("--drones", type=int, default=0, help="drones to run (0: all in the bag)")
+    p.add_argument("--reference", help="reference mesh for the deviation")
+    p.add_argument("--board", type=_parse_board, help="chessboard inner corners (default 9x6)")
+    p.add_argument("--square-mm", type=float, default=22.0)
+    p.add_argument("--no-calibrate", action="store_true", help="use the bag's camera_info instead of the chessboard")
+    p.add_argument("--rate", type=float, default=1.0, help="bag playback rate (1: as recorded; 0: as fast as DDS takes it)")
+    p.add_argument("--settle", type=float, default=20.0, help="quiet seconds after the bag that end the run")
+    p.add_argument("--timeout", type=float, default=1800.0)
+    p.add_argument("--no-record", action="store_true", help="do not record outputs.mcap")
+    p.add_argument("--aircraft-id", default="aircraft")
+    p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a node parameter")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -488,18 +507,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "A node that fails is named with its exit code (exit 3).")
     p.add_argument("--bag", required=True)
     p.add_argument("--out", required=True)
-    p.add_argument("--drones", type=int, default=0, help="drones to run (0: all in the bag)")
-    p.add_argument("--reference", help="reference mesh for the deviation")
-    p.add_argument("--board", type=_parse_board, help="chessboard inner corners (default 9x6)")
-    p.add_argument("--square-mm", type=float, default=22.0)
-    p.add_argument("--no-calibrate", action="store_true", help="use the bag's camera_info instead of the chessboard")
-    p.add_argument("--rate", type=float, default=1.0, help="bag playback rate (1: as recorded; 0: as fast as DDS takes it)")
-    p.add_argument("--settle", type=float, default=20.0, help="quiet seconds after the bag that end the run")
-    p.add_argument("--timeout", type=float, default=1800.0)
-    p.add_argument("--no-record", action="store_true", help="do not record outputs.mcap")
-    p.add_argument("--aircraft-id", default="aircraft")
-    p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a node parameter")
+    _graph_options(p)
     p.set_defaults(func=_cmd_graph)
+
+    p = sub.add_parser("run", help="the same nodes as `graph`, all in this process on one executor",
+                       description="The graph's nodes, parameters and completion rule, but every node in this one "
+                                   "process spun by one executor (no child processes): for embedding, debugging "
+                                   "and machines where many processes are unwelcome. Same outputs as `graph`.")
+    p.add_argument("bag")
+    p.add_argument("--out", required=True)
+    _graph_options(p)
+    p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", help="simulate a 2-drone flight with dents and run the pipeline on it",
                        description="The main job with no arguments: simulate, then run every stage that is "

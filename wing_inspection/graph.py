@@ -87,8 +87,12 @@ def _drones_in(bag: Path) -> tuple[list[str], dict[str, int]]:
     return drones, counts
 
 
-def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], list[str]]:
-    """The node processes (params files written) and the drones."""
+def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False) -> tuple[list[NodeProc], list[str]]:
+    """The node processes (params files written) and the drones.
+
+    ``in_process``: torch's thread count is one per process, so no node pins it (``threads`` 0), and the
+    player does not shut the shared context down when the bag ends.
+    """
     drones, topics = _drones_in(bag)  # topics: name -> message count
     if cfg.drones:
         drones = drones[: cfg.drones]
@@ -126,7 +130,7 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], 
                 ns=f"/{d}/calibration", remaps=(f"camera_info:=/{d}/camera/camera_info",))
         # a bag at full speed outruns the networks: queues as long as the bag, nothing dropped
         add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False, "queue_size": 2000,
-                                                             "threads": 1},
+                                                             "threads": 0 if in_process else 1},
             ns=f"/{d}/camera")
     # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
     add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000})
@@ -139,7 +143,7 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig) -> tuple[list[NodeProc], 
     if not cfg.calibrate:
         play += [f"/{d}/camera/camera_info" for d in drones if f"/{d}/camera/camera_info" in topics]
     add("bag_player", "bag_player", {"bag": str(bag), "rate": float(cfg.rate), "topics": play,
-                                     "wait_for_subscribers": 1, "exit_when_done": True})
+                                     "wait_for_subscribers": 1, "exit_when_done": not in_process})
     return procs, drones
 
 
@@ -154,8 +158,125 @@ PER_DRONE_TOPICS = [("camera/parts/mask", "sensor_msgs/msg/Image"),
                     ("camera/camera_info", "sensor_msgs/msg/CameraInfo")]
 
 
-def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig(), log=print) -> dict[str, Any]:
-    """Run the graph on ``bag`` (see the module doc); raises :class:`GraphError` when a node fails."""
+NODE_CLASSES = {"calibration_node": "calibration_node:CalibrationNode",
+                "segmentation_node": "segmentation_node:SegmentationNode", "feature_node": "feature_node:FeatureNode",
+                "pose_node": "pose_node:PoseNode", "dense_node": "dense_node:DenseNode",
+                "inspection_node": "inspection_node:InspectionNode", "bag_player": "bag_player:BagPlayerNode"}
+
+
+class _Processes:
+    """Every node its own process (``wing-inspect graph``)."""
+
+    def __init__(self, out: Path, log) -> None:
+        from wing_inspection.nodes.common import configure_ros_environment
+
+        configure_ros_environment()
+        self.env = dict(os.environ)
+        self.env.setdefault("ROS_LOG_DIR", str(out / "logs" / "ros"))
+        self.env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+        self.out, self.procs, self.player = out, [], None
+        self.client = None
+
+    def attach(self, client) -> None:
+        self.client = client
+
+    def start(self, nodes: list[NodeProc]) -> None:
+        for p in nodes:
+            p.proc = subprocess.Popen(p.argv, stdout=open(p.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
+                                      env=self.env)
+            self.procs.append(p)
+        (self.out / "pids.json").write_text(json.dumps({p.name: p.proc.pid for p in nodes}))
+
+    def start_player(self, player: NodeProc) -> None:
+        self.player = player
+        player.proc = subprocess.Popen(player.argv, stdout=open(player.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
+                                       env=self.env)
+        self.procs.append(player)
+
+    def check(self) -> None:
+        for p in self.procs:
+            code = p.proc.poll() if p.proc else None
+            if code is not None and not (p is self.player and code == 0):
+                tail = p.log.read_text(errors="replace")[-1500:] if p.log.exists() else ""
+                raise GraphError(f"node {p.name} exited with code {code} (log {p.log}):\n{tail}")
+
+    def played(self) -> bool:
+        return self.player is not None and self.player.proc.poll() == 0
+
+    def spin_once(self, timeout: float) -> None:
+        import rclpy
+
+        rclpy.spin_once(self.client, timeout_sec=timeout)
+
+    def stop(self) -> dict[str, int | None]:
+        return _stop_all(self.procs)
+
+
+class _InProcess:
+    """Every node in this process, all on one executor (``wing-inspect run``)."""
+
+    def __init__(self, out: Path, log) -> None:
+        self.out, self.log, self.nodes, self.player = out, log, [], None
+        self.executor = None
+
+    def attach(self, client) -> None:  # after rclpy.init: the executor belongs to the default context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(client)
+
+    def _make(self, p: NodeProc):
+        import importlib
+
+        mod, cls = NODE_CLASSES[_exe_name(p)].split(":")
+        factory = getattr(importlib.import_module(f"wing_inspection.nodes.{mod}"), cls)
+        try:
+            node = factory(cli_args=p.argv[1:], use_global_arguments=False)
+        except WingInspectionError as err:
+            raise GraphError(f"node {p.name} could not start: {err}", 2) from err
+        self.nodes.append((p, node))
+        self.executor.add_node(node)
+        return node
+
+    def start(self, nodes: list[NodeProc]) -> None:
+        for p in nodes:
+            self.log(f"[run] starting {p.name}")
+            self._make(p)
+
+    def start_player(self, player: NodeProc) -> None:
+        self.player = self._make(player)
+
+    def check(self) -> None:
+        if self.player is not None and self.player.error:
+            raise GraphError(f"node bag_player failed: {self.player.error}")
+
+    def played(self) -> bool:
+        return self.player is not None and self.player.done.is_set() and not self.player.error
+
+    def spin_once(self, timeout: float) -> None:
+        self.executor.spin_once(timeout_sec=timeout)
+
+    def stop(self) -> dict[str, int | None]:
+        codes: dict[str, int | None] = {}
+        for p, node in reversed(self.nodes):  # the player first, the inspection node (its last report) late
+            try:
+                self.executor.remove_node(node)
+                node.destroy_node()
+                codes[p.name] = 0
+            except Exception as err:  # report every node, not only the first that fails
+                self.log(f"[run] {p.name} failed at shutdown: {type(err).__name__}: {err}")
+                codes[p.name] = 1
+        self.executor.shutdown()
+        return codes
+
+
+def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig(), log=print,
+              in_process: bool = False) -> dict[str, Any]:
+    """Run the graph on ``bag`` (see the module doc); raises :class:`GraphError` when a node fails.
+
+    ``in_process``: the same nodes with the same parameters, all in this process on one executor
+    (``wing-inspect run``) instead of one process each.
+    """
     import rclpy
 
     from wing_inspection.io.bag import BagWriter
@@ -164,22 +285,21 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
 
     bag, out = Path(bag), Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    procs, drones = plan_graph(bag, out, cfg)
+    procs, drones = plan_graph(bag, out, cfg, in_process=in_process)
     counts = _drones_in(bag)[1]
     total_images = sum(counts.get(f"/{d}/camera/image_raw", 0) for d in drones)
     configure_ros_environment()
-    env = dict(os.environ)
-    env.setdefault("ROS_LOG_DIR", str(out / "logs" / "ros"))
-    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+    tag = "[run]" if in_process else "[graph]"
     t0 = time.monotonic()
     player = next(p for p in procs if p.name == "bag_player")
     nodes = [p for p in procs if p is not player]
-    for p in nodes:
-        p.proc = subprocess.Popen(p.argv, stdout=open(p.log, "w"), stderr=subprocess.STDOUT, env=env)  # noqa: SIM115
-    (out / "pids.json").write_text(json.dumps({p.name: p.proc.pid for p in nodes}))
-    log(f"[graph] {len(nodes)} nodes for {', '.join(drones)}; logs in {out / 'logs'}")
+    backend = _InProcess(out, log) if in_process else _Processes(out, log)
+    if not in_process:
+        backend.start(nodes)
+        log(f"{tag} {len(nodes)} nodes for {', '.join(drones)}; logs in {out / 'logs'}")
     rclpy.init(args=[])
     client = rclpy.create_node("graph_launcher")
+    backend.attach(client)
     kit = RclpyKit()
     state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "counts": {},
              "status": {}}
@@ -229,26 +349,23 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
         client.create_subscription(kit.cls("std_msgs/msg/String"), t, on_status(t), reliable_qos(20, True))
     request = client.create_publisher(kit.cls("std_msgs/msg/Empty"), "/inspection/request", reliable_qos(5))
 
-    def check_alive(ps: list[NodeProc]) -> None:
-        for p in ps:
-            code = p.proc.poll() if p.proc else None
-            if code is not None and not (p is player and code == 0):
-                tail = p.log.read_text(errors="replace")[-1500:] if p.log.exists() else ""
-                raise GraphError(f"node {p.name} exited with code {code} (log {p.log}):\n{tail}")
-
     def spin(seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            rclpy.spin_once(client, timeout_sec=0.05)
+            backend.spin_once(0.05)
 
-    result: dict[str, Any] = {"drones": drones, "out": str(out)}
+    result: dict[str, Any] = {"drones": drones, "out": str(out), "in_process": in_process}
+    codes: dict[str, int | None] = {}
     try:
+        if in_process:
+            backend.start(nodes)
+            log(f"{tag} {len(nodes)} nodes for {', '.join(drones)} in this process, one executor")
         expected = {(p.argv[p.argv.index("-r") + 1].split(":=")[1].rstrip("/") + "/" + _exe_name(p)).replace("//", "/")
                     for p in nodes}
         deadline = time.monotonic() + cfg.startup_timeout_s
         while True:
             spin(0.5)
-            check_alive(nodes)
+            backend.check()
             have = {f"{ns.rstrip('/')}/{n}" for n, ns in client.get_node_names_and_namespaces()}
             if expected <= have:
                 break
@@ -262,31 +379,30 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
                           if any(p.name == f"calibration_node_{d}" for p in nodes)})
         while True:
             spin(0.3)
-            check_alive(nodes)
+            backend.check()
             waiting = {t: n for t, n in consumers.items() if client.count_subscribers(t) < n}
             if not waiting:
                 break
             if time.monotonic() > deadline:
                 raise GraphError(f"subscribers missing after {cfg.startup_timeout_s:.0f} s on "
                                  + ", ".join(f"{t} ({client.count_subscribers(t)}/{n})" for t, n in waiting.items()))
-        log(f"[graph] all nodes up in {time.monotonic() - t0:.0f} s; playing {bag}")
+        log(f"{tag} all nodes up in {time.monotonic() - t0:.0f} s; playing {bag}")
         spin(2.0)
-        player.proc = subprocess.Popen(player.argv, stdout=open(player.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
-                                       env=env)
+        backend.start_player(player)
         t_play = time.monotonic()
         played = False
         asked = 0.0
         last_print = 0.0
         while True:
             spin(0.5)
-            check_alive(procs)
+            backend.check()
             now = time.monotonic()
-            if not played and player.proc.poll() == 0:
+            if not played and backend.played():
                 played = True
-                log(f"[graph] bag played in {now - t_play:.0f} s")
+                log(f"{tag} bag played in {now - t_play:.0f} s")
             if now - last_print > 15:
                 last_print = now
-                log(f"[graph] {now - t0:5.0f} s: registered {state['registered']}; "
+                log(f"{tag} {now - t0:5.0f} s: registered {state['registered']}; "
                     + " | ".join(v for v in state["status"].values()))
             quiet = now - state["last_activity"] > cfg.settle_s
             # done: every image has its features, the pose node has seen them all, the dense node fused after
@@ -299,7 +415,7 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             if played and quiet and feats >= total_images and dense_done and fresh:
                 break
             if played and now - state["last_activity"] > 3 * cfg.settle_s and dense_done and fresh:
-                log(f"[graph] WARNING: only {feats}/{total_images} images got features (messages lost upstream); "
+                log(f"{tag} WARNING: only {feats}/{total_images} images got features (messages lost upstream); "
                     "finishing with what arrived")
                 break
             if played and quiet and dense_done and not fresh and now - asked > cfg.settle_s:
@@ -308,9 +424,9 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             if now - t0 > cfg.timeout_s:
                 raise GraphError(f"no final report after {cfg.timeout_s:.0f} s; status: {state['status']}")
         result.update(registered=state["registered"], findings=state["reports"][-1][2], seconds=now - t0)
-        log(f"[graph] done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
+        log(f"{tag} done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
     finally:
-        codes = _stop_all(procs)
+        codes = backend.stop()
         result["exit_codes"] = codes
         if writer is not None:
             writer.close()

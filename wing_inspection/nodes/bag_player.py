@@ -23,8 +23,8 @@ from wing_inspection.nodes.common import best_effort_qos, declare_config, reliab
 class BagPlayerNode(Node):
     """Plays one bag; see :class:`~wing_inspection.io.playback.PlayerConfig` for its parameters."""
 
-    def __init__(self) -> None:
-        super().__init__("bag_player")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("bag_player", **node_kwargs)
         self.config = declare_config(self, PlayerConfig)
         if not self.config.bag:
             raise BagError("parameter 'bag' is empty: give the bag to play (-p bag:=PATH)")

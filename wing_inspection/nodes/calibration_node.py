@@ -52,8 +52,8 @@ class CalibrationNodeConfig:
 class CalibrationNode(Node):
     """See the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("calibration_node")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("calibration_node", **node_kwargs)
         self.cfg = declare_config(self, CalibrationNodeConfig)
         self.calib_cfg = declare_config(self, CalibrationConfig)
         self.kit = RclpyKit()

@@ -68,15 +68,27 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     ``factory`` builds the node; a :class:`~wing_inspection.errors.WingInspectionError` raised there
     (bad bag, bad parameter) is reported in one line and gives exit code 2.
     """
+    import threading
+
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from wing_inspection.errors import WingInspectionError
 
     configure_ros_environment()
     if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID` prints every thread's stack: how to see where a node hangs
         faulthandler.register(signal.SIGUSR1, all_threads=True)
-    rclpy.init(args=args if args is not None else sys.argv)
+    # SIGINT/SIGTERM only set a flag that the spin loop polls. rclpy's own handler shuts the context down from
+    # a signal-handling thread that can deadlock with a worker thread that is logging at that moment (seen
+    # here: a node kept spinning after SIGTERM; rclcpp issue 2982 has the same lock-in-handler pattern).
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:  # noqa: ARG001
+        stop.set()
+
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     code = 0
     try:
@@ -85,7 +97,8 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
         # the multi-threaded executor's pool could keep a node alive after SIGTERM (rclpy issues 893, 1724)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except WingInspectionError as err:
@@ -97,4 +110,6 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
                 code = code or after_spin(node)
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code

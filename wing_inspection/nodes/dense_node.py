@@ -51,8 +51,8 @@ class DenseNodeConfig:
 class DenseNode(Node):
     """See the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("dense_node")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("dense_node", **node_kwargs)
         self.node_cfg = declare_config(self, DenseNodeConfig)
         self.cfg = declare_config(self, DenseConfig)
         self.kit = RclpyKit()

@@ -49,8 +49,8 @@ def _global_descriptor(f: Features) -> np.ndarray:
 class FeatureNode(Node):
     """See the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("feature_node")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("feature_node", **node_kwargs)
         self.node_cfg = declare_config(self, FeatureNodeConfig)
         self.cfg = declare_config(self, FeatureConfig)
         self.kit = RclpyKit()

@@ -45,8 +45,8 @@ class InspectionNodeConfig:
 class InspectionNode(Node):
     """See the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("inspection_node")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("inspection_node", **node_kwargs)
         self.node_cfg = declare_config(self, InspectionNodeConfig)
         self.cfg = declare_config(self, InspectionConfig)
         self.mesh_cfg = declare_config(self, MeshConfig)

@@ -43,8 +43,8 @@ class PoseNodeConfig:
 class PoseNode(Node):
     """See the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("pose_node")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("pose_node", **node_kwargs)
         self.node_cfg = declare_config(self, PoseNodeConfig)
         self.cfg = declare_config(self, PoseConfig)
         self.kit = RclpyKit()

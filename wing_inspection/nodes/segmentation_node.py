@@ -30,8 +30,8 @@ class SegmentationNodeConfig:
 class SegmentationNode(Node):
     """See the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__("segmentation_node")
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("segmentation_node", **node_kwargs)
         self.node_cfg = declare_config(self, SegmentationNodeConfig)
         self.cfg = declare_config(self, SegmentationConfig)
         self.kit = RclpyKit()
