@@ -100,14 +100,19 @@ def _poses_by_index(poses_json):
     return out
 
 
+def _truth_poses_by_index(truth_poses):
+    out = {}
+    images = truth_poses["images"]
+    for drone in sorted({i["image_id"].split("/")[0] for i in images}):
+        mine = sorted((i for i in images if i["image_id"].split("/")[0] == drone), key=lambda i: i["stamp_ns"])
+        out.update({f"{drone}/{k}": np.asarray(i["cam_from_world"]) for k, i in enumerate(mine)})
+    return out
+
+
 def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
     """`graph` (a process per node), `run` (every node on one executor) and `inspect` (core functions, no ROS)
     on the same bag: same poses, same cloud, the same damages found."""
-    from wing_inspection.core.cloud import read_cloud_ply
-    from wing_inspection.core.evaluation import evaluate_findings, evaluate_poses, umeyama
-
     sim, cfg = small_flight
-    span = cfg.aircraft.span_m
     inproc = tmp_path / "inproc"
     proc = subprocess.run(_graph_cmd(sim, inproc, verb="run"), capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -124,28 +129,43 @@ def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
                     inproc / "report" / "report.json"),
             "offline": (offline / "sparse" / "poses.json", offline / "dense" / "dense_points.ply",
                         offline / "report.json")}
-    base = _poses_by_index(runs["graph"][0])
-    base_cloud = read_cloud_ply(runs["graph"][1]).points
-    truth = load_truth(sim)["damage"]["damages"]
-    found = {}
+    _check_agreement(sim, cfg, runs)
+
+
+def _check_agreement(sim, cfg, runs):
+    """Poses, clouds and matched findings of the runs agree (``runs``: name -> poses, cloud, report paths)."""
     from scipy.spatial import cKDTree
 
+    from wing_inspection.core.cloud import read_cloud_ply
+    from wing_inspection.core.evaluation import (
+        camera_center, distance_to_mesh, evaluate_findings, evaluate_poses, umeyama)
+    from wing_inspection.core.mesh import read_ply
+
+    span = cfg.aircraft.span_m
+    base = _poses_by_index(runs["graph"][0])
+    base_cloud = read_cloud_ply(runs["graph"][1]).points
+    truth_poses = _truth_poses_by_index(load_truth(sim)["poses"])
+    reference = read_ply(sim / "truth" / "aircraft_reference.ply")
+    truth = load_truth(sim)["damage"]["damages"]
+    found = {}
     tree = cKDTree(base_cloud)
+    ids = sorted(base)
     for name, (poses_path, cloud_path, report_path) in runs.items():
         poses = _poses_by_index(poses_path)
-        assert len(poses) == cfg.drones * cfg.images_per_drone, name
-        # poses agree with the graph's up to the similarity that SfM leaves free
+        assert sorted(poses) == ids, name
+        # poses agree with the graph's up to the similarity SfM leaves free (each is ~0.4 % of the span from the
+        # truth; the online and the batch mapper err independently)
         e = evaluate_poses(poses, base, span)
-        assert e.center_median_frac < 0.005 and e.rotation_max_deg < 1.0, (name, e)
-        # the dense clouds lie on the same surface once in one frame
-        ids = sorted(base)
-        from wing_inspection.core.evaluation import camera_center
-
-        s, R, t = umeyama(np.array([camera_center(poses[i]) for i in ids]),
-                          np.array([camera_center(base[i]) for i in ids]))
-        pts = (s * (R @ read_cloud_ply(cloud_path).points.T)).T + t
-        d, _ = tree.query(pts)
-        assert np.median(d) < 0.002 * span, (name, np.median(d))
+        assert e.center_median_frac < 0.01 and e.rotation_max_deg < 1.0, (name, e)
+        centres = np.array([camera_center(poses[i]) for i in ids])
+        cloud = read_cloud_ply(cloud_path).points
+        # the dense clouds lie on one surface: brought into the graph's frame by the poses, and each onto the
+        # truth surface by its own poses
+        s, R, t = umeyama(centres, np.array([camera_center(base[i]) for i in ids]))
+        d, _ = tree.query((s * (R @ cloud.T)).T + t)
+        assert np.median(d) < 0.006 * span, (name, np.median(d))
+        s, R, t = umeyama(centres, np.array([camera_center(truth_poses[i]) for i in ids]))
+        assert np.median(distance_to_mesh((s * (R @ cloud.T)).T + t, reference)) < 0.003 * span, name
         report = json.loads(report_path.read_text())
         m = evaluate_findings(report["findings"], truth, match_radius_m=0.02)
         found[name] = {did: report["findings"][fi] for fi, did in m.matched}

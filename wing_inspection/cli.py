@@ -294,7 +294,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
     cfg = PipelineConfig(reference_path=args.reference or "", segmenter_path=args.segmenter or "",
                          max_images=args.max_images, dense_views=args.dense_views, fig17_views=args.fig17_views,
-                         aircraft_id=args.aircraft_id)
+                         aircraft_id=args.aircraft_id, use_masks=not args.no_masks)
     board = (args.board[0], args.board[1], args.square_mm / 1000.0) if args.board else None
     res = run_pipeline(args.bag, Path(args.out), cfg, board=board)
     for i, f in enumerate(res["inspection"]["findings"]):
@@ -316,6 +316,23 @@ def _cmd_graph(args: argparse.Namespace, in_process: bool = False) -> int:
         print(f"wing-inspect {'run' if in_process else 'graph'}: {err}", file=sys.stderr)
         return err.code
     print(f"report: {res['report']}; outputs recorded in {Path(args.out) / 'outputs.mcap'}")
+    return 0
+
+
+def _cmd_pack(args: argparse.Namespace) -> int:
+    import cv2
+
+    from wing_inspection.io.pack import IMAGE_SUFFIXES, pack_images
+
+    folder = Path(args.folder)
+    first = next((p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES), None) \
+        if folder.is_dir() else None
+    img = cv2.imread(str(first)) if first else None
+    if img is None:
+        raise WingInspectionError(f"{folder}: no readable image to pack")
+    cam = _read_camera(args.camera, img.shape[1], img.shape[0])
+    n = pack_images(folder, args.out, cam, drone=args.drone, fps=args.fps, long_edge=args.long_edge)
+    print(f"packed {n} images of {folder} into {args.out} (/{args.drone}/camera/image_raw + camera_info)")
     return 0
 
 
@@ -496,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-images", type=int, default=500)
     p.add_argument("--dense-views", type=int, default=0, help="views of the dense stage (0: all)")
     p.add_argument("--fig17-views", type=int, default=8, help="views of the unmasked comparison run (0: skip)")
+    p.add_argument("--no-masks", action="store_true",
+                   help="no part segmentation; dense on whole images (scenes that are not aircraft)")
     p.add_argument("--aircraft-id", default="aircraft")
     p.set_defaults(func=_cmd_inspect)
 
@@ -509,6 +528,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     _graph_options(p)
     p.set_defaults(func=_cmd_graph)
+
+    p = sub.add_parser("pack", help="a folder of photos into a flight bag (image_raw + camera_info)",
+                       description="Packs the photos of FOLDER (file-name order) into BAG as one drone's camera, "
+                                   "so stills from any camera run through `inspect`, `graph` and `run`.")
+    p.add_argument("folder")
+    p.add_argument("--camera", required=True, help="camera_info YAML or a 3x3 K matrix file (openMVG K.txt)")
+    p.add_argument("--out", required=True, help="bag to write (.mcap)")
+    p.add_argument("--drone", default="drone1")
+    p.add_argument("--fps", type=float, default=1.0, help="frame rate of the stamps")
+    p.add_argument("--long-edge", type=int, default=0, help="shrink to this long edge (px; 0: as they are)")
+    p.set_defaults(func=_cmd_pack)
 
     p = sub.add_parser("run", help="the same nodes as `graph`, all in this process on one executor",
                        description="The graph's nodes, parameters and completion rule, but every node in this one "

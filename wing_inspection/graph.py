@@ -208,6 +208,18 @@ class _Processes:
 
         rclpy.spin_once(self.client, timeout_sec=timeout)
 
+    def peak_memory(self) -> dict[str, float]:
+        """Each running node's peak resident memory (VmHWM, MiB), read before it is stopped."""
+        out = {}
+        for p in self.procs:
+            try:
+                for line in Path(f"/proc/{p.proc.pid}/status").read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        out[p.name] = round(int(line.split()[1]) / 1024, 1)
+            except (OSError, ValueError, AttributeError):
+                continue
+        return out
+
     def stop(self) -> dict[str, int | None]:
         return _stop_all(self.procs)
 
@@ -255,6 +267,13 @@ class _InProcess:
 
     def spin_once(self, timeout: float) -> None:
         self.executor.spin_once(timeout_sec=timeout)
+
+    def peak_memory(self) -> dict[str, float]:
+        import resource
+
+        from wing_inspection.profiling import rss_mib
+
+        return {"this process": round(max(rss_mib(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024), 1)}
 
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}
@@ -399,6 +418,7 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             now = time.monotonic()
             if not played and backend.played():
                 played = True
+                state["played_t"] = now
                 log(f"{tag} bag played in {now - t_play:.0f} s")
             if now - last_print > 15:
                 last_print = now
@@ -423,9 +443,14 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
                 asked = now
             if now - t0 > cfg.timeout_s:
                 raise GraphError(f"no final report after {cfg.timeout_s:.0f} s; status: {state['status']}")
-        result.update(registered=state["registered"], findings=state["reports"][-1][2], seconds=now - t0)
+        result.update(registered=state["registered"], findings=state["reports"][-1][2], seconds=now - t0,
+                      images=total_images, startup_s=t_play - t0, play_s=state.get("played_t", now) - t_play,
+                      poses_done_s=state.get("pose_done_t", now) - t_play,
+                      dense_done_s=state.get("dense_done_t", now) - t_play,
+                      counts=dict(state["counts"]))
         log(f"{tag} done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
     finally:
+        result["peak_rss_mib"] = backend.peak_memory()
         codes = backend.stop()
         result["exit_codes"] = codes
         if writer is not None:

@@ -39,6 +39,9 @@ class PipelineConfig:
     fig17_views: int = field(default=8, metadata={"help": "views of the unmasked dense run for Fig. 17 (0: skip)"})
     aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: default)"})
+    use_masks: bool = field(default=True, metadata={
+        "help": "segment the parts and densify inside them; off: no segmentation, dense on whole images "
+                "(scenes that are not aircraft, Fig. 17a)"})
 
 
 def _stage(report, name: str, fn, *args, **kw):
@@ -117,9 +120,15 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     out.mkdir(parents=True, exist_ok=True)
     report = Report(cfg.aircraft_id)
     timings: dict[str, float] = {}
+    from wing_inspection.profiling import PeakMemory
+
+    meter = PeakMemory()
+    memory: dict[str, float] = {}
     t_all = time.perf_counter()
     print(f"[pipeline] reading {bag}")
     flight = load_flight(bag, cfg.max_images)
+    timings["read"] = time.perf_counter() - t_all
+    memory["read"] = meter.take()
     images, seqs = flight["images"], flight["sequences"]
 
     # 1. calibration
@@ -144,6 +153,7 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         raise WingInspectionError(f"no camera_info and no chessboard topic for {', '.join(missing)}: "
                                   "calibrate first (wing-inspect calibrate)")
     timings["calibration"] = time.perf_counter() - t0
+    memory["calibration"] = meter.take()
 
     # 2+3. features and poses
     from wing_inspection.core.features import FeatureConfig
@@ -157,6 +167,7 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     model = run_sparse(images, per_image_cam, stream, out / "sparse", FeatureConfig(resize_long_edge=0),
                        pair_cfg=PairConfig(mode="sequential", window=4, retrieval_k=2))
     timings["poses"] = time.perf_counter() - t0
+    memory["poses"] = meter.take()
     report.add_section("poses", {"registered": len(model.registered), "images": len(images),
                                  "points": int(len(model.points)),
                                  "mean_reprojection_px": round(model.mean_reproj_error_px, 3),
@@ -168,7 +179,9 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     print("[pipeline] module 4: part segmentation")
     t0 = time.perf_counter()
     masks = {}
-    if cfg.use_truth_masks and truth_dir is not None:
+    if not cfg.use_masks:
+        print("  skipped (use_masks off): dense on whole images")
+    elif cfg.use_truth_masks and truth_dir is not None:
         truth = json.loads((truth_dir / "poses.json").read_text())
         for t in truth["images"]:
             if t["image_id"] in images:
@@ -187,27 +200,31 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         for i, m in masks.items():
             cv2.imwrite(str(out / "masks" / (i.replace("/", "_") + ".png")), m)
     timings["segmentation"] = time.perf_counter() - t0
+    memory["segmentation"] = meter.take()
     report.add_section("segmentation", {"images": len(masks), "seconds": round(timings["segmentation"], 1),
-                                        "source": "truth masks" if cfg.use_truth_masks else "Mask R-CNN"})
+                                        "source": "none (use_masks off)" if not cfg.use_masks else
+                                        "truth masks" if cfg.use_truth_masks else "Mask R-CNN"})
 
     # 5. dense
     from wing_inspection.core.cloud import write_cloud_ply
     from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
 
-    print("[pipeline] module 5: dense MVS inside the part masks")
+    print(f"[pipeline] module 5: dense MVS {'inside the part masks' if cfg.use_masks else 'on whole images'}")
     t0 = time.perf_counter()
     ids = sorted(model.cam_from_world)
     if cfg.dense_views and len(ids) > cfg.dense_views:
         ids = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, cfg.dense_views).round()]
     views = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in ids]
-    dense = dense_reconstruct(views, model.points, DenseConfig(), progress=True)
+    dense = dense_reconstruct(views, model.points, DenseConfig(use_masks=cfg.use_masks), progress=True)
     timings["dense"] = time.perf_counter() - t0
+    memory["dense"] = meter.take()
     write_cloud_ply(out / "dense" / "dense_points.ply", dense.cloud)
     report.add_section("dense", {"points": len(dense.cloud), "views": len(views), "skipped": dense.skipped,
                                  "voxel_m": dense.voxel_m, "seconds": round(timings["dense"], 1)})
     print(f"  {len(dense.cloud)} points from {len(views)} views")
     unmasked = None
-    if cfg.fig17_views > 0:
+    t0 = time.perf_counter()
+    if cfg.fig17_views > 0 and cfg.use_masks:
         # consecutive images in time (neighbouring viewpoints), so each has sources for the sweep
         near = sorted(model.cam_from_world, key=lambda i: (flight["stamps"][i], i))[: cfg.fig17_views]
         sub = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in near]
@@ -218,6 +235,8 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         from wing_inspection.core.inspection import cloud_figures
 
         cloud_figures(sub_masked, unmasked, report)
+        timings["fig17"] = time.perf_counter() - t0
+        memory["fig17"] = meter.take()
 
     # 6. inspection
     from wing_inspection.core.inspection import inspect_cloud, load_reference
@@ -229,9 +248,13 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         reference = _stage(report, "reference", load_reference, cfg.reference_path)
     res = inspect_cloud(dense.cloud, out, report, reference)
     timings["inspection"] = time.perf_counter() - t0
+    memory["inspection"] = meter.take()
     timings["total"] = time.perf_counter() - t_all
     report.add_section("timings_s", {k: round(v, 1) for k, v in timings.items()})
+    memory["total"] = max(memory.values())
+    report.add_section("peak_rss_mib", memory)
+    meter.close()
     paths = report.write(out)
     print(f"[pipeline] {len(res['findings'])} findings; report {paths['html']} ({timings['total']:.0f} s)")
     return {"paths": paths, "model": model, "dense": dense, "inspection": res, "report": report, "masks": masks,
-            "timings": timings}
+            "timings": timings, "memory": memory}
