@@ -66,7 +66,11 @@ class DenseConfig:
     fill_radius_px: int = field(default=32, metadata={
         "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
                 "filled depths must pass the same multi-view consistency check"})
-    min_consistent: int = field(default=3, metadata={"help": "source depth maps that must agree with a depth"})
+    min_consistent: int = field(default=3, metadata={"help": "other views' depth maps that must agree with a depth"})
+    cross_view: bool = field(default=False, metadata={
+        "help": "before fusing a view, re-score its depths against its neighbours' depth maps warped into it"})
+    check_views: int = field(default=6, metadata={
+        "help": "views whose depth maps are asked to confirm a depth: the sources, then the next best overlapping"})
     geo_px: float = field(default=1.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
     geo_rel_depth: float = field(default=0.01, metadata={"help": "relative depth tolerance of the check"})
     voxel_m: float = field(default=0.0, metadata={"help": "fusion voxel (m); 0: the median ground sample distance"})
@@ -199,6 +203,8 @@ class DenseReconstructor:
         self.depth_maps: dict[int, DepthMap] = {}
         self.skipped: dict[str, str] = {}
         self.fused: set[int] = set()
+        self._ranked: dict[int, list[int]] = {}
+        self.refined: set[int] = set()
         self.points: np.ndarray | None = None
         self.log = log or (lambda msg: None)
 
@@ -208,11 +214,13 @@ class DenseReconstructor:
         if self.cfg.use_masks and view.label is None:
             raise DenseError(f"view {view.name}: use_masks is on but the view has no mask")
         self.views.append(view)
+        self._ranked.clear()
         return len(self.views) - 1
 
     def set_points(self, points: np.ndarray) -> None:
         """Scene points (the sparse cloud) for depth ranges and source selection."""
         self.points = np.asarray(points, float).reshape(-1, 3)
+        self._ranked.clear()
 
     def _roi(self, view: DenseView) -> np.ndarray:
         if self.cfg.use_masks and view.label is not None:
@@ -252,6 +260,20 @@ class DenseReconstructor:
 
     def select_sources(self, i: int) -> list[int]:
         """Best ``num_sources`` views for reference ``i`` (overlap x angle preference)."""
+        return [j for s, j in self._ranked_views(i)[: self.cfg.num_sources] if s > 0.02]
+
+    def check_views(self, i: int) -> list[int]:
+        """Views whose depth maps may confirm view ``i``'s depths: its sources, then the next best ranked."""
+        dm = self.depth_maps.get(i)
+        out = list(dm.sources) if dm is not None else []
+        if self.cfg.check_views > len(out):
+            if i not in self._ranked:
+                self._ranked[i] = [j for s, j in self._ranked_views(i) if s > 0.02]
+            out += [j for j in self._ranked[i] if j not in out][: self.cfg.check_views - len(out)]
+        return out
+
+    def _ranked_views(self, i: int) -> list[tuple[float, int]]:
+        """(score, j) of every view overlapping ``i`` within the angle limits, best first."""
         ref = self.views[i]
         pts = self._seen_points(i)
         if len(pts) < 10:
@@ -284,7 +306,7 @@ class DenseReconstructor:
                 else math.exp(-((ang - self.cfg.best_angle_deg) ** 2) / (2 * 15.0 ** 2))
             scores.append((float(inside.mean()) * pref, j))
         scores.sort(reverse=True)
-        return [j for s, j in scores[: self.cfg.num_sources] if s > 0.02]
+        return scores
 
     # ------------------------------------------------------------------ depth estimation
 
@@ -309,6 +331,62 @@ class DenseReconstructor:
         seen = self._seen_points(i)
         depth, score = _plane_sweep(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device,
                                     seen @ v.R.T + v.t if len(seen) >= 10 else None)
+        dm = self._finish_depth(v, roi, depth, score, sources, time.perf_counter() - t0)
+        self.depth_maps[i] = dm
+        self.skipped.pop(v.name, None)
+        self.log(f"depth {v.name}: {int(np.isfinite(depth).sum())} px from {len(sources)} sources in "
+                 f"{dm.seconds:.1f} s")
+        return dm
+
+    def _warp_depth(self, j: int, i: int, roi: np.ndarray) -> np.ndarray:
+        """View ``j``'s measured depths seen from view ``i`` (forward splat, nearest surface wins; NaN: none)."""
+        v, s, dmj = self.views[i], self.views[j], self.depth_maps[j]
+        sel = dmj.measured if dmj.measured is not None else np.isfinite(dmj.depth)
+        ys, xs = np.nonzero(sel)
+        out = np.full(v.shape, np.nan, np.float32)
+        if not len(ys):
+            return out
+        d = dmj.depth[ys, xs].astype(float)
+        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(s.K).T
+        uv, z = v.project((rays * d[:, None] - s.t) @ s.R)
+        ui, vi = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        h, w = v.shape
+        ok = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        ok[ok] &= roi[vi[ok], ui[ok]]
+        order = np.argsort(-z[ok])                       # far first: the nearest is written last
+        out[vi[ok][order], ui[ok][order]] = z[ok][order]
+        return out
+
+    def refine_depth(self, i: int) -> DepthMap | None:
+        """Cross-view pass: every pixel of view ``i`` re-scores its own depth against the depths its neighbours
+        measured there (their depth maps warped into it), keeps the photometrically best and refines it.
+
+        Where the coarse sweep fell into a wrong basin (a low-texture or grazing patch) a neighbour that saw the
+        patch better hands over the right depth, so more depths agree across views and survive the fusion check.
+        """
+        dm = self.depth_maps.get(i)
+        if dm is None:
+            return None
+        v = self.views[i]
+        roi = self._roi(v)
+        rng = self.depth_range(i)
+        others = [j for j in self.check_views(i) if j in self.depth_maps]
+        if rng is None or not others:
+            return dm
+        t0 = time.perf_counter()
+        own = np.where(dm.measured, dm.depth, np.nan) if dm.measured is not None else dm.depth
+        cands = [own] + [self._warp_depth(j, i, roi) for j in others]
+        depth, score = _plane_sweep(v, [self.views[j] for j in dm.sources], roi, rng, self.cfg, self.device,
+                                    candidates=cands)
+        new = self._finish_depth(v, roi, depth, score, dm.sources, dm.seconds + time.perf_counter() - t0)
+        self.depth_maps[i] = new
+        self.refined.add(i)
+        self.log(f"cross-view {v.name}: {int(new.measured.sum())} measured px (was {int(dm.measured.sum())}) in "
+                 f"{time.perf_counter() - t0:.1f} s")
+        return new
+
+    def _finish_depth(self, v: DenseView, roi: np.ndarray, depth: np.ndarray, score: np.ndarray,
+                      sources: list[int], seconds: float) -> DepthMap:
         depth[~roi] = np.nan
         measured = np.isfinite(depth)
         conf = np.where(measured, score, 0).astype(np.float32)
@@ -316,12 +394,7 @@ class DenseReconstructor:
             depth = fill_depth_holes(depth, v.label if (self.cfg.use_masks and v.label is not None) else
                                      roi.astype(np.uint8), self.cfg.fill_radius_px)
             conf = np.where(measured, conf, np.where(np.isfinite(depth), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
-        dm = DepthMap(depth, _normals_from_depth(depth, v), conf, sources, time.perf_counter() - t0, measured)
-        self.depth_maps[i] = dm
-        self.skipped.pop(v.name, None)
-        self.log(f"depth {v.name}: {int(np.isfinite(depth).sum())} px from {len(sources)} sources in "
-                 f"{dm.seconds:.1f} s")
-        return dm
+        return DepthMap(depth, _normals_from_depth(depth, v), conf, sources, seconds, measured)
 
     # ------------------------------------------------------------------ fusion
 
@@ -333,7 +406,12 @@ class DenseReconstructor:
     def fuse(self, indices: list[int] | None = None) -> LabelledCloud:
         """Consistency-checked points of the given views (default: every fusable one), not yet voxelised."""
         out = []
-        for i in (self.fusable() if indices is None else indices):
+        todo = self.fusable() if indices is None else indices
+        if self.cfg.cross_view:
+            for i in todo:
+                if i not in self.refined:
+                    self.refine_depth(i)
+        for i in todo:
             out.append(self._consistent_points(i))
             self.fused.add(i)
         return LabelledCloud.concatenate(out)
@@ -347,7 +425,7 @@ class DenseReconstructor:
         Xw = (rays * d[:, None] - v.t) @ v.R
         acc = Xw.copy()
         count = np.zeros(len(d), np.int32)
-        for j in dm.sources:
+        for j in self.check_views(i):
             if j not in self.depth_maps:
                 continue
             s, ds = self.views[j], self.depth_maps[j].depth
@@ -513,9 +591,11 @@ def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
 
 
 def _box(x, k: int):
+    """k x k mean of [N x C x h x w] (edges: mean of the pixels inside), as two 1-D passes (2k, not k^2, adds)."""
     import torch.nn.functional as F
 
-    return F.avg_pool2d(x, k, stride=1, padding=k // 2, count_include_pad=False)
+    x = F.avg_pool2d(x, (1, k), stride=1, padding=(0, k // 2), count_include_pad=False)
+    return F.avg_pool2d(x, (k, 1), stride=1, padding=(k // 2, 0), count_include_pad=False)
 
 
 SLANT_NORMALS = [(0.0, 0.0, 1.0)] + [(0.0, float(np.sin(np.radians(a))), float(np.cos(np.radians(a))))
@@ -524,8 +604,13 @@ SLANT_NORMALS = [(0.0, 0.0, 1.0)] + [(0.0, float(np.sin(np.radians(a))), float(n
 
 
 def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, depth_range: tuple[float, float],
-                 cfg: DenseConfig, device: str, points_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Coarse-to-fine NCC sweep; returns (depth, score) at the reference's size."""
+                 cfg: DenseConfig, device: str, points_cam: np.ndarray | None = None,
+                 candidates: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse-to-fine NCC sweep; returns (depth, score) at the reference's size.
+
+    ``candidates`` (full-size depth maps, NaN where none; the first is the view's current depth): skip the
+    sweep, score each candidate per pixel at full size, keep the best, refine it locally.
+    """
     import torch
     import torch.nn.functional as F
 
@@ -557,6 +642,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
     inv = None
     score = None
     for level in range(L):
+        if candidates is not None and level < L - 1:
+            continue
         f = 0.5 ** (L - 1 - level)
         if f < 1:
             rg = F.interpolate(ref_full, scale_factor=f, mode="area", recompute_scale_factor=False)
@@ -575,7 +662,14 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         del Kr
         mr = _box(rg, k)
         vr = (_box(rg * rg, k) - mr * mr).clamp_min(0)
-        if level == 0:
+        rot_rays = [torch.einsum("ij,jhw->ihw", R, rays) for R, _ in rel]
+        tiles = _RoiTiles(roi[y0:y1, x0:x1], hh, ww, k // 2, device)
+        rg_t, mr_t, vr_t = tiles.maps(rg[0]), tiles.maps(mr[0]), tiles.maps(vr[0])   # n x 1 x S x S
+        coefs = [_warp_coefficients(tiles.maps(rr), t.cpu().numpy(), s.K, f, *sg.shape[-2:])
+                 for rr, (_, t), s, sg in zip(rot_rays, rel, sources, srcs, strict=True)]
+        if candidates is not None:
+            pass  # hypotheses are the candidates (below)
+        elif level == 0:
             hyps = torch.linspace(inv_lo, inv_hi, cfg.depth_samples, device=device)[:, None, None].expand(
                 -1, hh, ww)
             step = step0
@@ -600,25 +694,57 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
             hyps = (inv[None] + offs[:, None, None] * step).clamp(inv_lo * 0.9, inv_hi * 1.1)
         def cost(hyps_inv):
-            """Aggregated NCC [D x h x w] of inverse-depth hypotheses: mean of the best half of the sources."""
-            out = torch.empty((len(hyps_inv), hh, ww), device=device)
-            chunk = max(1, int(4e6 // (hh * ww)))
-            for c0 in range(0, len(hyps_inv), chunk):
-                hc = hyps_inv[c0:c0 + chunk]
-                per_src = [_ncc_for_hypotheses(rg, mr, vr, sg, rays, 1.0 / hc, R, t, s.K, f, k)
-                           for sg, (R, t), s in zip(srcs, rel, sources, strict=True)]
-                stack = torch.stack(per_src, 0)                      # S x D x h x w
-                out[c0:c0 + chunk] = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best \
-                    else stack.mean(0)
+            """Aggregated NCC [D x h x w] of inverse-depth hypotheses: mean of the best half of the sources.
+
+            Only the tiles that hold mask pixels are evaluated (the rest stay -1): a wing-and-fuselage cross
+            fills a quarter to a third of its bounding box.
+            """
+            D = len(hyps_inv)
+            out = torch.full((D, hh, ww), -1.0, device=device)
+            chunk = max(1, int(4e6 // max(tiles.pixels, 1)))
+            for c0 in range(0, D, chunk):
+                dep = 1.0 / tiles.hyps(hyps_inv[c0:c0 + chunk])                    # d x n x S x S
+                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k) for sg, cf in zip(srcs, coefs, strict=True)]
+                stack = torch.stack(per_src, 0)                      # S x d x n x S x S
+                agg = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best else stack.mean(0)
+                tiles.scatter(out[c0:c0 + chunk], agg)
             return out
 
-        if level == 0 and len(hyps) > cfg.depth_samples:
+        if candidates is not None:
+            # re-scoring: each pixel keeps the best of its own depth and the neighbours' (warped) depths,
+            # then a local sub-step search around it
+            cand = np.stack([c[y0:y1, x0:x1] for c in candidates]).astype(np.float32)
+            ok = np.isfinite(cand) & (cand > 0)
+            # a window sees its neighbours at their depths: fill each field's holes from the nearest depth of
+            # the view's own map, so a candidate is judged with a coherent window
+            base = cand[0]
+            if ok[0].any() and not ok[0].all():
+                from scipy.ndimage import distance_transform_edt
+
+                _, (iy, ix) = distance_transform_edt(~ok[0], return_indices=True)
+                base = base[iy, ix]
+            elif not ok[0].any():
+                base = np.full_like(base, math.sqrt(near * far))
+            cand = np.where(ok, cand, base[None])
+            have = torch.from_numpy(ok).to(device)
+            hyps = torch.from_numpy(1.0 / cand).to(device).clamp(inv_lo * 0.9, inv_hi * 1.1)
+            c = torch.where(have, cost(hyps), torch.full_like(hyps, -2.0))
+            score, idx = c.max(0)
+            inv = hyps.gather(0, idx[None])[0]
+            fine = step0 * 0.5 ** (L - 1) / max(cfg.refine_radius, 1)
+            offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
+            hyps = (inv[None] + offs[:, None, None] * fine).clamp(inv_lo * 0.9, inv_hi * 1.1)
+            inv2, score2 = _best_with_parabola(hyps, cost(hyps), fine)
+            better = score2 > score
+            inv, score = torch.where(better, inv2, inv), torch.where(better, score2, score)
+            score = torch.where(have.any(0), score, torch.full_like(score, -1.0))
+        elif level == 0 and len(hyps) > cfg.depth_samples:
             c = cost(hyps)
             score, idx = c.max(0)
             inv = hyps.gather(0, idx[None])[0]
         else:
             inv, score = _best_with_parabola(hyps, cost(hyps), step)
-        if level == L - 1:
+        if level == L - 1 and candidates is None:
             # the window follows the current surface (each neighbour at its own depth + a common offset), so a
             # few smoothed re-searches settle slanted skins that fronto-parallel planes only approximate
             fine = step
@@ -627,7 +753,7 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
                 offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
                 hyps = (_median(inv, 5)[None] + offs[:, None, None] * fine * 2).clamp(inv_lo * 0.9, inv_hi * 1.1)
                 inv, score = _best_with_parabola(hyps, cost(hyps), fine * 2)
-        if level == L - 1 and cfg.propagation_iters > 0:
+        if level == L - 1 and cfg.propagation_iters > 0 and candidates is None:
             # jump-flooding propagation: every pixel tries its neighbours' depths at 16, 4 and 1 px, so good
             # depths from textured areas flow into regions where the coarse levels picked a wrong basin
             # (thin wings against the floor); then a sub-sample refinement around the winner
@@ -679,27 +805,113 @@ def _best_with_parabola(hyps, costs, step: float):
     return hyps.gather(0, idx[None])[0] + off * step, sc
 
 
-def _ncc_for_hypotheses(rg, mr, vr, sg, rays, depths, R, t, Ks: np.ndarray, f: float, k: int):
-    """NCC between the reference window and the source warped by per-pixel depth hypotheses [D x h x w]."""
+class _RoiTiles:
+    """The square tiles (with a halo of ``halo`` px) of an h x w grid that hold ROI pixels.
+
+    ``maps`` and ``hyps`` cut [C x h x w] / [d x h x w] tensors into tiles (S = tile + 2 halo, grid edges
+    replicated); ``scatter`` writes tile interiors back. When the tiles would cover most of the grid, one tile
+    is the whole grid (no halo, no copy overhead).
+    """
+
+    TILE = 32
+
+    def __init__(self, roi: np.ndarray, hh: int, ww: int, halo: int, device: str) -> None:
+        import torch
+
+        T = self.TILE
+        small = cv2.resize(roi.astype(np.uint8), (ww, hh), interpolation=cv2.INTER_AREA) > 0 \
+            if roi.shape != (hh, ww) else roi
+        small = cv2.dilate(small.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        nty, ntx = -(-hh // T), -(-ww // T)
+        padded = np.zeros((nty * T, ntx * T), bool)
+        padded[:hh, :ww] = small
+        active = np.argwhere(padded.reshape(nty, T, ntx, T).any(axis=(1, 3)))
+        S = T + 2 * halo
+        self.full = len(active) * S * S > 0.8 * hh * ww
+        self.hh, self.ww = hh, ww
+        if self.full:
+            self.n, self.pixels = 1, hh * ww
+            return
+        self.n, self.S, self.T, self.halo = len(active), S, T, halo
+        self.pixels = self.n * S * S
+        ty = torch.as_tensor(active[:, 0], device=device)[:, None] * T
+        tx = torch.as_tensor(active[:, 1], device=device)[:, None] * T
+        ar = torch.arange(S, device=device)[None] - halo
+        self.iy = (ty + ar).clamp(0, hh - 1)[:, :, None]           # n x S x 1
+        self.ix = (tx + ar).clamp(0, ww - 1)[:, None, :]           # n x 1 x S
+        ai = torch.arange(T, device=device)[None]
+        oy, ox = ty + ai, tx + ai                                   # interiors, n x T (may pass the grid edge)
+        keep = (oy[:, :, None] < hh) & (ox[:, None, :] < ww)       # n x T x T
+        self.oy = oy[:, :, None].expand(-1, -1, T)[keep]
+        self.ox = ox[:, None, :].expand(-1, T, -1)[keep]
+        self.keep = keep
+
+    def maps(self, x):
+        """[C x h x w] -> [n x C x S x S]."""
+        return x[None] if self.full else x[:, self.iy, self.ix].transpose(0, 1)
+
+    def hyps(self, x):
+        """[d x h x w] -> [d x n x S x S]."""
+        return x[:, None] if self.full else x[:, self.iy, self.ix]
+
+    def scatter(self, out, tiles) -> None:
+        """Write the interiors of ``tiles`` [d x n x S x S] into ``out`` [d x h x w]."""
+        if self.full:
+            out.copy_(tiles.reshape(out.shape))
+            return
+        h0 = self.halo
+        inner = tiles[..., h0:h0 + self.T, h0:h0 + self.T]          # d x n x T x T
+        out[:, self.oy, self.ox] = inner[:, self.keep]
+
+
+def _warp_coefficients(Rrays, t, Ks: np.ndarray, f: float, Hs: int, Ws: int):
+    """Per-pixel coefficients of the source sampling position as a function of the reference depth ``d``.
+
+    With ``X = d * Rrays + t`` in the source frame, grid_sample's normalised coordinates are
+    ``gx = (Ax d + Bx) / (Cz d + t_z)`` and ``gy = (Ay d + By) / (Cz d + t_z)``: the intrinsics and the
+    normalisation folded in once per source, so a hypothesis costs a handful of multiply-adds.
+    Returns ``Ax, Bx, Ay, By, Cz, tz`` (tensors broadcastable against [d x n x S x S]).
+    """
+    Ksl = _scaled_K(Ks, f)
+    fx, cx, fy, cy = float(Ksl[0, 0]), float(Ksl[0, 2]), float(Ksl[1, 1]), float(Ksl[1, 2])
+    r0, r1, r2 = Rrays[:, 0], Rrays[:, 1], Rrays[:, 2]                 # n x S x S
+    t0, t1, t2 = float(t[0]), float(t[1]), float(t[2])
+    # u = (fx x + cx z) / z; gx = (2 u + 1) / W - 1 = (2/W) u + (1/W - 1)
+    ax, bx = 2.0 / Ws, 1.0 / Ws - 1.0
+    ay, by = 2.0 / Hs, 1.0 / Hs - 1.0
+    Ax = ax * (fx * r0 + cx * r2) + bx * r2
+    Bx = ax * (fx * t0 + cx * t2) + bx * t2
+    Ay = ay * (fy * r1 + cy * r2) + by * r2
+    By = ay * (fy * t1 + cy * t2) + by * t2
+    return Ax, Bx, Ay, By, r2, t2
+
+
+def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int):
+    """NCC between reference windows and the source warped by per-pixel depth hypotheses.
+
+    ``depths`` [d x n x S x S] (d hypotheses on n tiles); ``rg``, ``mr``, ``vr`` [n x 1 x S x S] the reference
+    grey level and its window mean and variance; ``coef`` from :func:`_warp_coefficients`. A window counts only
+    when it lies inside the source image (its centre half a window in); else -1. Returns [d x n x S x S].
+    """
     import torch
     import torch.nn.functional as F
 
-    D, hh, ww = depths.shape
-    X = rays[None] * depths[:, None]                              # D x 3 x h x w
-    Xs = torch.einsum("ij,djhw->dihw", R, X) + t[None, :, None, None]
-    z = Xs[:, 2].clamp_min(1e-6)
-    Ksl = _scaled_K(Ks, f)
-    u = (Ksl[0, 0] * Xs[:, 0] + Ksl[0, 2] * z) / z
-    v = (Ksl[1, 1] * Xs[:, 1] + Ksl[1, 2] * z) / z
+    d, n, hh, ww = depths.shape
+    Ax, Bx, Ay, By, Cz, tz = coef
     Hs, Ws = sg.shape[-2:]
-    grid = torch.stack([(2 * u + 1) / Ws - 1, (2 * v + 1) / Hs - 1], -1)
-    warped = F.grid_sample(sg.expand(D, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
-                           align_corners=False)                   # D x 1 x h x w
-    valid = ((grid.abs() <= 1).all(-1) & (Xs[:, 2] > 0)).float()[:, None]
-    ms = _box(warped, k)
-    vs = (_box(warped * warped, k) - ms * ms).clamp_min(0)
-    cov = _box(warped * rg, k) - ms * mr
-    ncc = cov / torch.sqrt(vs * vr + 1e-3)
-    frac = _box(valid, k)
-    ncc = torch.where(frac > 0.95, ncc, torch.full_like(ncc, -1.0))
-    return ncc[:, 0]
+    z = Cz * depths + tz
+    zi = 1.0 / z.clamp_min(1e-6)
+    gx = (Ax * depths + Bx) * zi
+    gy = (Ay * depths + By) * zi
+    mx, my = 1.0 - (2 * (k // 2) + 1) / Ws, 1.0 - (2 * (k // 2) + 1) / Hs
+    inside = (z > 0) & (gx.abs() <= mx) & (gy.abs() <= my)
+    grid = torch.stack([gx, gy], -1).reshape(d * n, hh, ww, 2)
+    warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
+                           align_corners=False).reshape(d, n, 1, hh, ww)
+    stacked = torch.cat([warped, warped * warped, warped * rg[None]], 2).reshape(d * n, 3, hh, ww)
+    moments = _box(stacked, k).reshape(d, n, 3, hh, ww)
+    ms = moments[:, :, 0:1]
+    vs = (moments[:, :, 1:2] - ms * ms).clamp_min(0)
+    cov = moments[:, :, 2:3] - ms * mr[None]
+    ncc = cov / torch.sqrt(vs * vr[None] + 1e-3)
+    return torch.where(inside, ncc[:, :, 0], torch.full_like(z, -1.0))
