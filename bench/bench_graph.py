@@ -5,7 +5,7 @@
 2. The demo's flight bag through ``wing-inspect graph`` (a process per node) played as fast as DDS takes it
    (rate 0; the nodes' queues hold the whole bag): images per second through features, masks and poses, messages
    lost (target 0), each node's peak memory.
-3. ``../shared/data/sceaux_castle`` (11 x 2832x2128) packed into a bag (``wing-inspect pack``), then
+3. ``../shared/data/sceaux_castle`` (11 x 2832x2128, shrunk to 1600 px for both pipelines) packed into a bag (``wing-inspect pack``), then
    ``wing-inspect inspect --no-masks`` (a castle has no aircraft parts): wall time and peak memory per stage;
    the same images through the COLMAP command-line pipeline (Debian ``colmap``, CPU: feature_extractor,
    exhaustive_matcher, mapper; its dense PatchMatch needs CUDA) in the same run, ratio printed.
@@ -79,13 +79,25 @@ def sceaux(tmp: Path, with_graph: bool) -> None:
     if not DATA.exists():
         print(f"sceaux: {DATA} missing; skipped")
         return
+    import cv2
+
+    # ALIKED on a 6 MP frame needs gigabytes of feature maps on CPU: both pipelines get the same 1600 px copies
+    photos = tmp / "sceaux_1600"
+    photos.mkdir(exist_ok=True)
+    for f in sorted(DATA.glob("*.JPG")):
+        img = cv2.imread(str(f))
+        s = 1600 / max(img.shape[:2])
+        cv2.imwrite(str(photos / f.name), cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
     bag = tmp / "sceaux.mcap"
-    _run(CLI + ["pack", str(DATA), "--camera", str(DATA / "K.txt"), "--out", str(bag)], tmp / "pack.log")
+    # K.txt is for 2832x2128: pack scales it to the 1600x1202 copies (same lens, same aspect)
+    _run(CLI + ["pack", str(photos), "--camera", str(DATA / "K.txt"), "--camera-size", "2832x2128", "--out", str(bag)],
+         tmp / "pack.log")
     out = tmp / "sceaux_inspect"
     t_ours = _run(CLI + ["inspect", str(bag), "--out", str(out), "--no-masks", "--aircraft-id", "sceaux_castle"],
                   tmp / "sceaux_inspect.log")
     rep = json.loads((out / "report.json").read_text())
-    print(f"sceaux (11 x 2832x2128): wing-inspect inspect --no-masks {t_ours:.0f} s end to end; stages:")
+    print(f"sceaux (11 photos at 1600x1202): wing-inspect inspect --no-masks {t_ours:.0f} s end to end; stages:")
     _stages(out / "report.json")
     sparse = json.loads((out / "sparse" / "sparse_stats.json").read_text())
     print(f"  registered {sparse['registered']}/{sparse['images']}, {sparse['points']} points, "
@@ -94,10 +106,10 @@ def sceaux(tmp: Path, with_graph: bool) -> None:
         work = tmp / "colmap"
         (work / "sparse").mkdir(parents=True)
         t0 = time.perf_counter()
-        for cmd in (["feature_extractor", "--database_path", str(work / "db.db"), "--image_path", str(DATA),
+        for cmd in (["feature_extractor", "--database_path", str(work / "db.db"), "--image_path", str(photos),
                      "--ImageReader.single_camera", "1", "--SiftExtraction.use_gpu", "0"],
                     ["exhaustive_matcher", "--database_path", str(work / "db.db"), "--SiftMatching.use_gpu", "0"],
-                    ["mapper", "--database_path", str(work / "db.db"), "--image_path", str(DATA),
+                    ["mapper", "--database_path", str(work / "db.db"), "--image_path", str(photos),
                      "--output_path", str(work / "sparse")]):
             subprocess.run(["colmap", *cmd], check=True, capture_output=True)
         t_colmap = time.perf_counter() - t0

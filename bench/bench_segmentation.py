@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from wing_inspection.core.evaluation import mask_iou
 from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig

@@ -29,6 +29,8 @@ dense_node:
     min_texture: 1.0
     fill_radius_px: 32
     min_consistent: 3
+    cross_view: false
+    check_views: 6
     geo_px: 1.0
     geo_rel_depth: 0.01
     voxel_m: 0.0

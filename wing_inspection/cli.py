@@ -60,6 +60,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 2832x2128, got {text!r}") from None
+    return w, h
+
+
 def _parse_board(text: str) -> tuple[int, int]:
     try:
         cols, rows = (int(x) for x in text.lower().split("x"))
@@ -330,7 +338,10 @@ def _cmd_pack(args: argparse.Namespace) -> int:
     img = cv2.imread(str(first)) if first else None
     if img is None:
         raise WingInspectionError(f"{folder}: no readable image to pack")
-    cam = _read_camera(args.camera, img.shape[1], img.shape[0])
+    w, h = img.shape[1], img.shape[0]
+    if args.camera_size:
+        w, h = args.camera_size
+    cam = _read_camera(args.camera, w, h)
     n = pack_images(folder, args.out, cam, drone=args.drone, fps=args.fps, long_edge=args.long_edge)
     print(f"packed {n} images of {folder} into {args.out} (/{args.drone}/camera/image_raw + camera_info)")
     return 0
@@ -536,6 +547,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", required=True, help="camera_info YAML or a 3x3 K matrix file (openMVG K.txt)")
     p.add_argument("--out", required=True, help="bag to write (.mcap)")
     p.add_argument("--drone", default="drone1")
+    p.add_argument("--camera-size", type=_parse_size, help="WxH the bare K matrix was calibrated at (default: the "
+                   "photos' size); the intrinsics are scaled to the photos")
     p.add_argument("--fps", type=float, default=1.0, help="frame rate of the stamps")
     p.add_argument("--long-edge", type=int, default=0, help="shrink to this long edge (px; 0: as they are)")
     p.set_defaults(func=_cmd_pack)
