@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from colmap_cli import colmap_sparse
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "sceaux_castle"
 CLI = [sys.executable, "-m", "wing_inspection.cli"]
@@ -102,20 +104,9 @@ def sceaux(tmp: Path, with_graph: bool) -> None:
     sparse = json.loads((out / "sparse" / "sparse_stats.json").read_text())
     print(f"  registered {sparse['registered']}/{sparse['images']}, {sparse['points']} points, "
           f"{sparse['mean_reproj_error_px']:.3f} px; errors in report: {rep.get('errors', [])}")
-    if shutil.which("colmap"):
-        work = tmp / "colmap"
-        (work / "sparse").mkdir(parents=True)
-        t0 = time.perf_counter()
-        for cmd in (["feature_extractor", "--database_path", str(work / "db.db"), "--image_path", str(photos),
-                     "--ImageReader.single_camera", "1", "--SiftExtraction.use_gpu", "0"],
-                    ["exhaustive_matcher", "--database_path", str(work / "db.db"), "--SiftMatching.use_gpu", "0"],
-                    ["mapper", "--database_path", str(work / "db.db"), "--image_path", str(photos),
-                     "--output_path", str(work / "sparse")]):
-            subprocess.run(["colmap", *cmd], check=True, capture_output=True)
-        t_colmap = time.perf_counter() - t0
-        import pycolmap
-
-        rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+    peer = colmap_sparse(photos, tmp / "colmap")
+    if peer is not None:
+        t_colmap, rec = peer
         times = rep["sections"]["timings_s"]
         print(f"  COLMAP CLI sparse (CPU) {t_colmap:.0f} s: {rec.num_reg_images()}/11 registered, "
               f"{rec.num_points3D()} points, {rec.compute_mean_reprojection_error():.3f} px")

@@ -10,13 +10,12 @@ Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap]
 from __future__ import annotations
 
 import argparse
-import shutil
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from colmap_cli import colmap_sparse
 
 from wing_inspection.core.evaluation import camera_center, evaluate_poses
 from wing_inspection.core.features import FeatureConfig
@@ -63,21 +62,11 @@ def sceaux(tmp: Path, run_colmap: bool) -> None:
     t_ours = time.perf_counter() - t0
     print(f"sceaux: wing-inspect {t_ours:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} points, "
           f"{model.mean_reproj_error_px:.3f} px")
-    if not run_colmap or not shutil.which("colmap"):
+    peer = colmap_sparse(DATA, tmp / "colmap") if run_colmap else None
+    if peer is None:
         print("  COLMAP CLI not run (missing or --skip-colmap)")
         return
-    work = tmp / "colmap"
-    (work / "sparse").mkdir(parents=True)
-    t0 = time.perf_counter()
-    for cmd in (["feature_extractor", "--database_path", str(work / "db.db"), "--image_path", str(DATA),
-                 "--ImageReader.single_camera", "1", "--SiftExtraction.use_gpu", "0"],
-                ["exhaustive_matcher", "--database_path", str(work / "db.db"), "--SiftMatching.use_gpu", "0"],
-                ["mapper", "--database_path", str(work / "db.db"), "--image_path", str(DATA),
-                 "--output_path", str(work / "sparse")]):
-        subprocess.run(["colmap", *cmd], check=True, capture_output=True)
-    t_colmap = time.perf_counter() - t0
-    import pycolmap
-    rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+    t_colmap, rec = peer
     print(f"sceaux: COLMAP CLI {t_colmap:6.1f} s, {rec.num_reg_images()}/11 registered, {rec.num_points3D()} points, "
           f"{rec.compute_mean_reprojection_error():.3f} px;  wall-time ratio ours/COLMAP {t_ours / t_colmap:.2f} (target <= 0.33)")
 
