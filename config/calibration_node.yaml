@@ -3,14 +3,14 @@
 calibration_node:
   ros__parameters:
     mode: load
-    camera_info_url: ""
+    camera_info_url: ''
     follow_images: true
     views_needed: 15
     min_view_distance: 0.12
     max_views: 40
-    output_dir: ""
+    output_dir: ''
     force: false
-    frame_id: ""
+    frame_id: ''
     queue_size: 2
     board_cols: 9
     board_rows: 6

@@ -9,6 +9,8 @@ dense_node:
     max_keyframes: 120
     buffer_images: 150
     settle_s: 3.0
+    repose_distance: 0.001
+    repose_angle_deg: 0.1
     output_dir: ''
     frame_id: world
     use_masks: true

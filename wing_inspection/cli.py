@@ -324,7 +324,9 @@ def _cmd_graph(args: argparse.Namespace, in_process: bool = False) -> int:
         print(f"wing-inspect {'run' if in_process else 'graph'}: {err}", file=sys.stderr)
         return err.code
     print(f"report: {res['report']}; outputs recorded in {Path(args.out) / 'outputs.mcap'}")
-    return 0
+    for err in res.get("report_errors", []):
+        print(f"  report error ({err.get('stage')}): {err.get('message')}", file=sys.stderr)
+    return 4 if res.get("report_errors") else 0
 
 
 def _cmd_pack(args: argparse.Namespace) -> int:

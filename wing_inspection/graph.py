@@ -461,6 +461,10 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
     if bad:
         raise GraphError("nodes failed at shutdown: " + ", ".join(f"{n} (exit code {c})" for n, c in bad.items()))
     result["report"] = str(out / "report" / "report.html")
+    try:  # the last report's own errors (no reference overlap, empty cloud...): the caller exits non-zero on them
+        result["report_errors"] = json.loads((out / "report" / "report.json").read_text()).get("errors", [])
+    except (OSError, ValueError) as err:
+        result["report_errors"] = [{"stage": "report", "message": f"cannot read report.json: {err}"}]
     (out / "graph_result.json").write_text(json.dumps(result, indent=2, default=str))
     return result
 

@@ -118,3 +118,51 @@ def test_voxel_fusion_and_ply_round_trip(tmp_path):
     back = read_cloud_ply(p)
     assert np.allclose(back.points, f.points, atol=1e-7) and np.array_equal(back.parts, f.parts)
     assert np.array_equal(back.views, f.views) and np.array_equal(back.colors, f.colors)
+
+
+def _similarity_pose(T: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``cam_from_world`` of the same camera once the world is mapped by ``x -> s R x + t`` (units scale too)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3] @ R.T
+    out[:3, 3] = s * T[:3, 3] - out[:3, :3] @ t
+    return out
+
+
+def test_keyframes_follow_a_change_of_frame_and_a_corrected_pose(flight):
+    """An online solver re-expresses its model (new gauge after global BA) and corrects a bad early pose."""
+    cfg, truth, fl = flight
+    span = cfg.aircraft.span_m
+    sparse, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+    bad = 3
+    T_bad = fl[bad][0].cam_from_world.copy()
+    T_bad[:3, 3] -= T_bad[:3, :3] @ np.array([0.02 * span, 0.0, 0.01 * span])  # centre 22 mm off
+    rec = DenseReconstructor(DenseConfig(threads=2))
+    for i, (f, cam, r) in enumerate(fl):
+        rec.add_view(prepare_view(f.image_id, r.rgb, cam, T_bad if i == bad else f.cam_from_world, r.part))
+    rec.set_points(sparse)
+    rec.run()
+    a = np.radians(30)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    s, t = 1.7, np.array([0.3, -0.2, 0.1])
+    new = {i: _similarity_pose(f.cam_from_world, s, R, t) for i, (f, _, _) in enumerate(fl)}
+    done = rec.update_poses(new, tol_m=0.001 * span * s, tol_deg=0.1)
+    assert abs(done["scale"] - s) < 0.01 * s  # the bad view is left out of the similarity fit
+    assert done["recompute"] == [bad]
+    assert bad not in rec.depth_maps and all(i not in rec.fused for i in done["refuse"])
+    for i in range(len(rec.views)):
+        if i not in rec.depth_maps:
+            rec.compute_depth(i)
+    rec.fuse(sorted(set(rec.depth_maps) - rec.fused))
+    cloud = rec.finish(rec.fused_points(), s * 0.002)
+    back = (cloud.points - t) @ R / s
+    d = distance_to_mesh(back, truth)
+    assert len(cloud) > 3000 and np.median(d) < 0.0025 * span and np.percentile(d, 90) < 0.008 * span
+    # normals moved with the frame: up on the wings' upper skin stays up after the inverse rotation
+    assert np.median((cloud.normals @ R)[cloud.parts == 2, 2]) > 0.8
+    # a pure change of frame recomputes nothing and moves the fused points exactly
+    before = rec.fused_points().points
+    s2, R2, t2 = 0.5, R.T, np.array([-1.0, 0.5, 2.0])
+    done2 = rec.update_poses({i: _similarity_pose(v.cam_from_world, s2, R2, t2) for i, v in enumerate(rec.views)},
+                             tol_m=0.001 * span * s * s2, tol_deg=0.1)
+    assert done2["refuse"] == [] and done2["recompute"] == [] and abs(done2["scale"] - s2) < 1e-9
+    assert np.allclose(rec.fused_points().points, s2 * before @ R2.T + t2, atol=1e-9)

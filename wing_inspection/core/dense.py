@@ -203,6 +203,7 @@ class DenseReconstructor:
         self.depth_maps: dict[int, DepthMap] = {}
         self.skipped: dict[str, str] = {}
         self.fused: set[int] = set()
+        self.view_clouds: dict[int, LabelledCloud] = {}   # consistency-checked points of each fused view
         self._ranked: dict[int, list[int]] = {}
         self.refined: set[int] = set()
         self.points: np.ndarray | None = None
@@ -412,9 +413,89 @@ class DenseReconstructor:
                 if i not in self.refined:
                     self.refine_depth(i)
         for i in todo:
-            out.append(self._consistent_points(i))
+            pts = self._consistent_points(i)
+            self.view_clouds[i] = pts
+            out.append(pts)
             self.fused.add(i)
         return LabelledCloud.concatenate(out)
+
+    def fused_points(self) -> LabelledCloud:
+        """Every fused view's consistency-checked points (before voxel fusion)."""
+        return LabelledCloud.concatenate([self.view_clouds[i] for i in sorted(self.view_clouds)])
+
+    def update_poses(self, poses: dict[int, np.ndarray], tol_m: float, tol_deg: float,
+                     recompute_factor: float = 5.0) -> dict:
+        """Follow a pose solver that keeps refining (online bundle adjustment, re-normalised gauge).
+
+        ``poses`` maps view index -> new ``cam_from_world``. The similarity from the old to the new camera
+        centres (robust Umeyama) moves everything already computed: depths scale with it, normals and the
+        fused points are transformed, so nothing is recomputed for a change of frame. A view whose new pose
+        still differs from its moved old pose by more than ``tol_m`` / ``tol_deg`` is fused again; by more
+        than ``recompute_factor`` times that, its depth map is recomputed too. Returns what was done.
+        """
+        from wing_inspection.core.evaluation import umeyama
+
+        idx = [i for i in sorted(poses) if i < len(self.views)]
+        if not idx:
+            return {"scale": 1.0, "refuse": [], "recompute": []}
+        old_c = np.array([self.views[i].center for i in idx])
+        new_T = {i: np.asarray(poses[i], float) for i in idx}
+        new_c = np.array([-new_T[i][:3, :3].T @ new_T[i][:3, 3] for i in idx])
+        s, Rs, ts = 1.0, np.eye(3), np.zeros(3)
+        if len(idx) >= 3 and np.linalg.matrix_rank(old_c - old_c.mean(0), tol=1e-9) >= 2:
+            keep = np.ones(len(idx), bool)
+            for _ in range(3):  # refit without the views that really moved
+                s, Rs, ts = umeyama(old_c[keep], new_c[keep])
+                res = np.linalg.norm(new_c - (s * old_c @ Rs.T + ts), axis=1)
+                nxt = res <= max(3 * float(np.median(res)), tol_m)
+                if nxt.sum() < 3 or np.array_equal(nxt, keep):
+                    break
+                keep = nxt
+        refuse, recompute = [], []
+        for k, i in enumerate(idx):
+            v = self.views[i]
+            moved_R = v.R @ Rs.T
+            dc = float(np.linalg.norm(new_c[k] - (s * Rs @ v.center + ts)))
+            R_rel = new_T[i][:3, :3] @ moved_R.T
+            da = float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
+            if dc > recompute_factor * tol_m or da > recompute_factor * tol_deg:
+                recompute.append(i)
+            elif dc > tol_m or da > tol_deg:
+                refuse.append(i)
+        for i in range(len(self.views)):  # the change of frame, for every view (posed anew or not)
+            v = self.views[i]
+            if i in new_T:
+                v.cam_from_world = new_T[i].copy()
+            else:
+                T = np.eye(4)
+                T[:3, :3] = v.R @ Rs.T
+                T[:3, 3] = -T[:3, :3] @ (s * Rs @ v.center + ts)
+                v.cam_from_world = T
+            if v.depth_range is not None:
+                v.depth_range = (v.depth_range[0] * s, v.depth_range[1] * s)
+            dm = self.depth_maps.get(i)
+            if dm is not None:
+                dm.depth = dm.depth * s
+                dm.normal = dm.normal @ Rs.T
+            c = self.view_clouds.get(i)
+            if c is not None:
+                self.view_clouds[i] = LabelledCloud(s * c.points @ Rs.T + ts, c.colors,
+                                                    None if c.normals is None else c.normals @ Rs.T, c.parts,
+                                                    c.views, c.confidence)
+        for i in refuse + recompute:
+            self.fused.discard(i)
+            self.view_clouds.pop(i, None)
+        for i in recompute:
+            self.depth_maps.pop(i, None)
+            self.refined.discard(i)
+        self._ranked.clear()
+        if recompute:  # a view confirmed by a recomputed one is fused again once that one is back
+            for i in list(self.fused):
+                if any(j in recompute for j in self.check_views(i)):
+                    self.fused.discard(i)
+                    self.view_clouds.pop(i, None)
+                    refuse.append(i)
+        return {"scale": s, "refuse": sorted(set(refuse)), "recompute": recompute}
 
     def _consistent_points(self, i: int) -> LabelledCloud:
         v, dm = self.views[i], self.depth_maps[i]

@@ -91,7 +91,9 @@ class SparseModel:
             Tn[:3, 3] = -Rn @ c
             poses[k] = Tn
         pts = (s * (R @ self.points.T)).T + t if len(self.points) else self.points
-        return dataclasses.replace(self, cam_from_world=poses, points=pts)
+        scale = self.scale if self.scale is None else ScaleEstimate(
+            self.scale.metres_per_unit / s, self.scale.std / s, self.scale.source)  # units grow by s
+        return dataclasses.replace(self, cam_from_world=poses, points=pts, scale=scale)
 
 
 @dataclass

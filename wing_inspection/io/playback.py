@@ -28,7 +28,8 @@ class PlayerConfig:
         "help": "start only when every played topic has this many subscribers (0: start at once)"})
     wait_timeout_s: float = field(default=30.0, metadata={"help": "give up waiting for subscribers after this"})
     ack_timeout_s: float = field(default=10.0, metadata={
-        "help": "reliable mode: longest wait for subscribers to acknowledge before going on"})
+        "help": "reliable mode: warn when subscribers have not acknowledged within this (the player keeps waiting: "
+                "leaving earlier would lose the samples in flight)"})
     exit_when_done: bool = field(default=True, metadata={"help": "exit (code 0) once the bag has been played"})
 
 

@@ -34,8 +34,12 @@ class BagPlayerNode(Node):
             self.get_logger().warning(self.reader.damage)
         self.topics = playable_topics(self.reader, self.config)
         qos = reliable_qos(self.config.depth) if self.config.reliable else best_effort_qos(self.config.depth)
+        # camera_info is state, not a stream: latched (transient local) as the calibration node publishes it,
+        # so the pose and dense nodes' transient-local subscriptions match and late joiners still get it
+        latched = reliable_qos(self.config.depth, transient_local=True)
         kit = RclpyKit()
-        self.pubs = {topic: self.create_publisher(kit.cls(typ), map_topic(topic, self.config), qos)
+        self.pubs = {topic: self.create_publisher(kit.cls(typ), map_topic(topic, self.config),
+                                                  latched if typ.endswith("/CameraInfo") else qos)
                      for topic, typ in self.topics.items()}
         self.published = 0
         self.error: str | None = None
@@ -59,6 +63,13 @@ class BagPlayerNode(Node):
             time.sleep(0.05)
         return False
 
+    def _wait_acked(self, ack: Duration) -> None:
+        """Block until every subscriber acknowledged every sample (a slow one is waited for, a dead one unmatches)."""
+        for p in self.pubs.values():
+            while not p.wait_for_all_acked(ack) and not self._stop.is_set():
+                self.get_logger().warning(f"{p.topic_name}: a subscriber has not acknowledged after "
+                                          f"{self.config.ack_timeout_s:g} s; still waiting")
+
     def _play(self) -> None:
         try:
             if not self._wait_for_subscribers():
@@ -81,15 +92,13 @@ class BagPlayerNode(Node):
                 pub = self.pubs[topic]
                 if cfg.reliable and in_flight >= max(1, cfg.depth // 2):
                     # never let KEEP_LAST overwrite a sample a subscriber has not acknowledged
-                    for p in self.pubs.values():
-                        p.wait_for_all_acked(ack)
+                    self._wait_acked(ack)
                     in_flight = 0
                 pub.publish(raw)
                 in_flight += 1
                 self.published += 1
-            if cfg.reliable:
-                for p in self.pubs.values():
-                    p.wait_for_all_acked(ack)
+            if cfg.reliable:  # leaving before the acknowledgements would lose what is still in flight
+                self._wait_acked(ack)
             rate = self.published / max(time.monotonic() - start_wall, 1e-9)
             self.get_logger().info(f"played {self.published} messages ({rate:.1f} msg/s)")
         except BagError as err:

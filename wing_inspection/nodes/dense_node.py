@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 
-from wing_inspection.core.cloud import LabelledCloud, write_cloud_ply
+from wing_inspection.core.cloud import write_cloud_ply
 from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, prepare_view
 from wing_inspection.io.convert import (
     MessageConversionError, camera_info_to_model, cloud_to_pointcloud2, image_msg_to_rgb8, image_to_numpy,
@@ -44,6 +44,10 @@ class DenseNodeConfig:
     max_keyframes: int = field(default=120, metadata={"help": "keyframes kept (bounded memory)"})
     buffer_images: int = field(default=150, metadata={"help": "images waiting for their pose (oldest dropped)"})
     settle_s: float = field(default=3.0, metadata={"help": "fuse everything after this long without news"})
+    repose_distance: float = field(default=0.001, metadata={
+        "help": "a keyframe whose refined pose moved this share of the scene size (after the change of frame) "
+                "is fused again; 5x that: its depth is recomputed"})
+    repose_angle_deg: float = field(default=0.1, metadata={"help": "... or whose rotation changed this much"})
     output_dir: str = field(default="", metadata={"help": "write dense_points.ply here"})
     frame_id: str = field(default="world", metadata={"help": "frame of the cloud (the pose node's frame)"})
 
@@ -63,7 +67,7 @@ class DenseNode(Node):
         self.poses: dict = {}                                              # (ns, stamp) -> 4x4
         self.cams: dict = {}
         self.keys: list = []                                               # keyframes, in rec order
-        self.raw: list[LabelledCloud] = []
+        self._pose_news = 0          # Path messages since the keyframes last followed the poses
         self.points: np.ndarray | None = None
         self.published = 0
         self._lock = threading.Lock()
@@ -141,6 +145,7 @@ class DenseNode(Node):
         with self._lock:
             for ps in msg.poses:
                 self.poses[(ns, stamp_to_ns(ps.header.stamp))] = pose_to_cam_from_world(ps.pose)
+            self._pose_news += 1
         self._touch()
 
     def _on_sparse(self, msg) -> None:
@@ -202,8 +207,25 @@ class DenseNode(Node):
             except Exception as err:  # a failing step must not take the node down
                 self._status(f"dense step failed ({type(err).__name__}: {err})")
 
+    def _follow_poses(self) -> bool:
+        """Move the keyframes to the pose node's latest poses (its bundle adjustment keeps refining them)."""
+        with self._lock:
+            if not self._pose_news or not self.keys:
+                return False
+            self._pose_news = 0
+            poses = {i: self.poses[key] for i, key in enumerate(self.keys) if key in self.poses}
+            size = self._scene_size()
+        done = self.rec.update_poses(poses, self.node_cfg.repose_distance * size, self.node_cfg.repose_angle_deg)
+        if done["refuse"] or done["recompute"] or abs(done["scale"] - 1) > 1e-6:
+            self.get_logger().info(f"keyframes follow the refined poses: frame scale x{done['scale']:.4f}, "
+                                   f"{len(done['refuse'])} fused again, {len(done['recompute'])} depth maps recomputed")
+        return bool(done["refuse"] or done["recompute"])
+
     def _step(self) -> None:
         added = 0
+        if self.points is not None:
+            self.rec.set_points(self.points)
+        moved = self._follow_poses()
         for key, rgb, lab, cam, T in self._new_keyframes():
             if len(self.keys) >= self.node_cfg.max_keyframes:
                 self.get_logger().warning(f"max_keyframes {self.node_cfg.max_keyframes} reached: ignoring {key}")
@@ -216,8 +238,6 @@ class DenseNode(Node):
             self.rec.add_view(view)
             self.keys.append(key)
             added += 1
-        if self.points is not None:
-            self.rec.set_points(self.points)
         todo = [i for i in range(len(self.rec.views)) if i not in self.rec.depth_maps]
         computed = 0
         for i in todo:
@@ -230,7 +250,7 @@ class DenseNode(Node):
         with self._lock:  # "all fused" only when no posed image is still waiting to become a keyframe
             pending = bool(self._ready_keys())
         settled = time.monotonic() - self._news > self.node_cfg.settle_s and not pending
-        if computed or added or (settled and self._dirty):
+        if computed or added or moved or (settled and self._dirty):
             self._fuse_publish(final=settled)
             if settled:
                 self._dirty = False
@@ -238,12 +258,10 @@ class DenseNode(Node):
                     self.get_logger().info(f"view {name} skipped: {why}")
 
     def _fuse_publish(self, final: bool) -> None:
-        new = self.rec.fuse(sorted(set(self.rec.depth_maps) - self.rec.fused) if final else None)
-        if len(new):
-            self.raw.append(new)
-        if not self.raw and not final:
+        self.rec.fuse(sorted(set(self.rec.depth_maps) - self.rec.fused) if final else None)
+        allraw = self.rec.fused_points()
+        if not len(allraw) and not final:
             return
-        allraw = LabelledCloud.concatenate(self.raw)
         cloud = self.rec.finish(allraw, self.cfg.voxel_m or self.rec.auto_voxel())
         stamp = max((k[1] for k in self.keys), default=0)
         self.pub.publish(cloud_to_pointcloud2(cloud, self.kit, stamp_ns=stamp, frame_id=self.node_cfg.frame_id))

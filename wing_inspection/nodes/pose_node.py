@@ -53,7 +53,8 @@ class PoseNode(Node):
         self.stamps: dict[str, int] = {}
         self.matches: dict = {}
         self.cameras: dict = {}
-        self.model: SparseModel | None = None
+        self.model: SparseModel | None = None      # the solver's model, in its own (moving) gauge
+        self.published: SparseModel | None = None  # the same in the frame of the first model (what goes out)
         self._pending = 0          # new images since the last update
         self._pending_matches = 0  # new matches since the last update
         self._last_msg = time.monotonic()
@@ -162,13 +163,48 @@ class PoseNode(Node):
         else:
             model = extend(self.model, feats, matches, cams, work / "online", self.cfg)
         self.model = model
-        self._publish(model)
+        out, sim = self._stable_frame(model)
+        self.published = out
+        self._publish(out)
         if self.node_cfg.output_dir:
             from wing_inspection.core.sparse_pipeline import write_model
 
-            write_model(model, Path(self.node_cfg.output_dir))
+            write_model(out, Path(self.node_cfg.output_dir))
+            if sim is not None:  # the COLMAP files in the published frame too
+                import pycolmap
+
+                rec = pycolmap.Reconstruction(str(model.model_dir))
+                rec.transform(pycolmap.Sim3d(sim[0], pycolmap.Rotation3d(sim[1]), sim[2]))
+                rec.write(str(Path(self.node_cfg.output_dir) / "sparse"))
         self._status(f"registered {len(model.registered)}/{len(feats)} images, {len(model.points)} points, "
                      f"mean reprojection error {model.mean_reproj_error_px:.3f} px")
+
+    def _stable_frame(self, model: SparseModel):
+        """``model`` in the frame already published: COLMAP's global adjustment re-normalises the gauge (centre
+        and extent of the cameras), so each update comes in another similarity frame. The similarity from the new
+        to the published camera centres (robust Umeyama over the images both have) keeps ``poses``, the paths and
+        the points in one frame for the whole flight; the dense node then only follows true refinements."""
+        import numpy as np
+
+        from wing_inspection.core.evaluation import camera_center, umeyama
+
+        prev = self.published
+        common = sorted(set(model.cam_from_world) & set(prev.cam_from_world)) if prev is not None else []
+        if len(common) < 3:
+            return model, None
+        src = np.array([camera_center(model.cam_from_world[i]) for i in common])
+        dst = np.array([camera_center(prev.cam_from_world[i]) for i in common])
+        if np.linalg.matrix_rank(src - src.mean(0), tol=1e-9) < 2:
+            return model, None
+        keep = np.ones(len(common), bool)
+        for _ in range(3):  # leave out images the adjustment really moved
+            sim = umeyama(src[keep], dst[keep])
+            res = np.linalg.norm(dst - (sim[0] * src @ sim[1].T + sim[2]), axis=1)
+            nxt = res <= 3 * float(np.median(res)) + 1e-12
+            if nxt.sum() < 3 or np.array_equal(nxt, keep):
+                break
+            keep = nxt
+        return model.transformed(*sim), sim
 
     def _publish(self, model: SparseModel) -> None:
         frame = self.node_cfg.frame_id
