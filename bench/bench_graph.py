@@ -115,8 +115,8 @@ def sceaux(tmp: Path, with_graph: bool) -> None:
     else:
         print("  COLMAP CLI missing (apt install colmap): no ratio")
     if with_graph:
-        graph(tmp, bag, None, "sceaux", "--no-calibrate", "--set", "dense_node.use_masks=false",
-              "--set", "feature_node.resize_long_edge=0")
+        # features at the default 1024 px long edge, as the offline inspect above
+        graph(tmp, bag, None, "sceaux", "--no-calibrate", "--set", "dense_node.use_masks=false")
 
 
 def main() -> None:

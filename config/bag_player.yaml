@@ -9,6 +9,7 @@ bag_player:
     reliable: true
     depth: 50
     wait_for_subscribers: 1
+    latched_subscribers: 0
     wait_timeout_s: 30.0
     ack_timeout_s: 10.0
     exit_when_done: true

@@ -143,7 +143,8 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
     if not cfg.calibrate:
         play += [f"/{d}/camera/camera_info" for d in drones if f"/{d}/camera/camera_info" in topics]
     add("bag_player", "bag_player", {"bag": str(bag), "rate": float(cfg.rate), "topics": play,
-                                     "wait_for_subscribers": 1, "exit_when_done": not in_process})
+                                     "wait_for_subscribers": 1, "exit_when_done": not in_process,
+                                     "latched_subscribers": 2})  # camera_info: pose_node and dense_node
     return procs, drones
 
 

@@ -26,6 +26,9 @@ class PlayerConfig:
     depth: int = field(default=50, metadata={"help": "publisher history depth (messages in flight)"})
     wait_for_subscribers: int = field(default=1, metadata={
         "help": "start only when every played topic has this many subscribers (0: start at once)"})
+    latched_subscribers: int = field(default=0, metadata={
+        "help": "camera_info topics (latched) wait for this many subscribers: a latched sample leaves with the player, "
+                "so a subscriber matched after the player exits never gets it"})
     wait_timeout_s: float = field(default=30.0, metadata={"help": "give up waiting for subscribers after this"})
     ack_timeout_s: float = field(default=10.0, metadata={
         "help": "reliable mode: warn when subscribers have not acknowledged within this (the player keeps waiting: "

@@ -49,12 +49,14 @@ class BagPlayerNode(Node):
         self._thread.start()
 
     def _wait_for_subscribers(self) -> bool:
-        need = self.config.wait_for_subscribers
-        if need <= 0:
+        need = {topic: max(self.config.wait_for_subscribers,
+                           self.config.latched_subscribers if typ.endswith("/CameraInfo") else 0)
+                for topic, typ in self.topics.items()}
+        if max(need.values(), default=0) <= 0:
             return True
         deadline = time.monotonic() + self.config.wait_timeout_s
         while not self._stop.is_set():
-            missing = [p.topic_name for p in self.pubs.values() if p.get_subscription_count() < need]
+            missing = [p.topic_name for topic, p in self.pubs.items() if p.get_subscription_count() < need[topic]]
             if not missing:
                 return True
             if time.monotonic() > deadline:
