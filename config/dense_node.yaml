@@ -29,6 +29,7 @@ dense_node:
     window: 7
     min_ncc: 0.5
     min_texture: 1.0
+    min_detail_snr: 2.5
     fill_radius_px: 32
     min_consistent: 3
     cross_view: false

@@ -30,7 +30,8 @@ def test_dense_cloud_lies_on_the_truth_surface(flight):
     res = dense_reconstruct(views, sparse, DenseConfig(threads=2))
     span = cfg.aircraft.span_m
     c = res.cloud
-    assert not res.skipped and len(c) > 4000
+    # min_detail_snr drops ramp-only windows (their depth is a guess): ~3600 points here, 5700 without it
+    assert not res.skipped and len(c) > 3000
     d = distance_to_mesh(c.points, truth)
     # 480 px views from one orbit (22.5 deg apart): one pixel is ~2.3 mm on the surface
     print(f"median {1000 * np.median(d):.2f} mm, p90 {1000 * np.percentile(d, 90):.2f} mm, off {np.mean(d > 0.01):.3f}")
@@ -158,7 +159,8 @@ def test_keyframes_follow_a_change_of_frame_and_a_corrected_pose(flight):
     d = distance_to_mesh(back, truth)
     assert len(cloud) > 3000 and np.median(d) < 0.0025 * span and np.percentile(d, 90) < 0.008 * span
     # normals moved with the frame: up on the wings' upper skin stays up after the inverse rotation
-    assert np.median((cloud.normals @ R)[cloud.parts == 2, 2]) > 0.8
+    wings = np.isin(cloud.parts, (1, 2))
+    assert wings.sum() > 300 and np.median((cloud.normals @ R)[wings, 2]) > 0.8
     # a pure change of frame recomputes nothing and moves the fused points exactly
     before = rec.fused_points().points
     s2, R2, t2 = 0.5, R.T, np.array([-1.0, 0.5, 2.0])

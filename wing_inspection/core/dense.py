@@ -63,6 +63,10 @@ class DenseConfig:
     window: int = field(default=7, metadata={"help": "NCC window (odd, px)"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
+    min_detail_snr: float = field(default=2.5, metadata={
+        "help": "lowest grey-level std of the window once its best linear ramp is removed, in units of the image "
+                "noise (Immerkaer estimate inside the mask): zero-mean NCC cannot tell shifts of a ramp apart "
+                "(smooth shading, highlights), so such windows match at any depth; 0: off"})
     fill_radius_px: int = field(default=32, metadata={
         "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
                 "filled depths must pass the same multi-view consistency check"})
@@ -852,13 +856,48 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             hyps = (inv[None] + offs[:, None, None] * fine).clamp(inv_lo * 0.9, inv_hi * 1.1)
             inv, score = _best_with_parabola(hyps, cost(hyps), fine)
         tex = vr[0, 0].sqrt()
-        score = torch.where(tex >= cfg.min_texture, score, torch.full_like(score, -1.0))
+        keep = tex >= cfg.min_texture
+        if cfg.min_detail_snr > 0 and level == L - 1:
+            keep &= _window_detail(rg[0, 0], vr[0, 0], k) >= cfg.min_detail_snr * _noise_sigma(
+                rg[0, 0], torch.from_numpy(roi[y0:y1, x0:x1]).to(device))
+        score = torch.where(keep, score, torch.full_like(score, -1.0))
     depth = torch.where(score >= cfg.min_ncc, 1.0 / inv, torch.full_like(inv, float("nan")))
     out_d = np.full((h, w), np.nan, np.float32)
     out_s = np.zeros((h, w), np.float32)
     out_d[y0:y1, x0:x1] = depth.cpu().numpy()
     out_s[y0:y1, x0:x1] = score.clamp_min(0).cpu().numpy()
     return out_d, out_s
+
+
+def _window_detail(g, var, k: int):
+    """Grey-level std of each k x k window after removing the window's least-squares linear ramp.
+
+    A shifted linear ramp is the same ramp plus a constant, which zero-mean NCC ignores: windows whose
+    only structure is a gradient (shading across a curved skin, a specular highlight's flank) score high
+    at every depth. What is left after the ramp is the texture that pins the match down.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    r = k // 2
+    x = torch.arange(-r, r + 1, dtype=g.dtype, device=g.device)
+    kx = x[None, :].expand(k, k) / (k * k)
+    ker = torch.stack([kx, kx.T])[:, None]                               # 2 x 1 x k x k
+    gp = F.pad(g[None, None], (r, r, r, r), mode="replicate")
+    m = F.conv2d(gp, ker)[0]                                             # window means of g*x and g*y
+    sxx = float(k * (x**2).sum()) / (k * k)                              # mean of x^2 over the window
+    return (var - (m[0] ** 2 + m[1] ** 2) / sxx).clamp_min(0).sqrt()
+
+
+def _noise_sigma(g, roi) -> float:
+    """Image noise std (grey levels) inside ``roi`` by Immerkaer's Laplacian-difference estimate (1996)."""
+    import torch
+    import torch.nn.functional as F
+
+    ker = torch.tensor([[1.0, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=g.dtype, device=g.device)[None, None]
+    lap = F.conv2d(g[None, None], ker, padding=1)[0, 0].abs()
+    sel = lap[roi] if bool(roi.any()) else lap.flatten()
+    return float(math.sqrt(math.pi / 2) / 6 * sel.mean())
 
 
 def _median(x, k: int):
