@@ -60,20 +60,20 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_size(text: str) -> tuple[int, int]:
+def _pair(text: str, what: str) -> tuple[int, int]:
     try:
-        w, h = (int(v) for v in text.lower().split("x"))
+        a, b = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 2832x2128, got {text!r}") from None
-    return w, h
+        raise argparse.ArgumentTypeError(f"{what}, got {text!r}") from None
+    return a, b
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    return _pair(text, "expected WxH, e.g. 2832x2128")
 
 
 def _parse_board(text: str) -> tuple[int, int]:
-    try:
-        cols, rows = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"board must look like 9x6 (inner corners), got {text!r}") from None
-    return cols, rows
+    return _pair(text, "board must look like 9x6 (inner corners)")
 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")

@@ -181,18 +181,19 @@ class _Processes:
     def attach(self, client) -> None:
         self.client = client
 
+    def _spawn(self, p: NodeProc) -> None:
+        p.proc = subprocess.Popen(p.argv, stdout=open(p.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
+                                  env=self.env)
+        self.procs.append(p)
+
     def start(self, nodes: list[NodeProc]) -> None:
         for p in nodes:
-            p.proc = subprocess.Popen(p.argv, stdout=open(p.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
-                                      env=self.env)
-            self.procs.append(p)
+            self._spawn(p)
         (self.out / "pids.json").write_text(json.dumps({p.name: p.proc.pid for p in nodes}))
 
     def start_player(self, player: NodeProc) -> None:
         self.player = player
-        player.proc = subprocess.Popen(player.argv, stdout=open(player.log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
-                                       env=self.env)
-        self.procs.append(player)
+        self._spawn(player)
 
     def check(self) -> None:
         for p in self.procs:
@@ -272,9 +273,7 @@ class _InProcess:
     def peak_memory(self) -> dict[str, float]:
         import resource
 
-        from wing_inspection.profiling import rss_mib
-
-        return {"this process": round(max(rss_mib(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024), 1)}
+        return {"this process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}  # peak, KiB
 
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}

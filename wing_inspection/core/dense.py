@@ -13,7 +13,9 @@ this is our own MVS, written for a laptop CPU:
    ``2 * refine_radius + 1`` per-pixel hypotheses around the upsampled estimate. The photometric
    cost is zero-mean NCC over a ``window`` (gain and offset invariant: shadows, exposure), aggregated as
    the mean of the best half of the sources (occlusion robust); parabolic sub-sample refinement; pixels
-   of too little texture or with low NCC get no depth. The score is the per-pixel confidence.
+   of too little texture or with low NCC get no depth; so do windows whose only structure is a linear
+   ramp (smooth shading, the flanks of a highlight), which zero-mean NCC matches at any shift: their
+   ramp-removed std must reach ``min_detail_snr`` times the image noise. The score is the per-pixel confidence.
 4. **Geometric consistency** (:meth:`DenseReconstructor.fuse`): a depth survives if at least
    ``min_consistent`` source depth maps reproject onto it within ``geo_px`` and ``geo_rel_depth``; its
    point is the mean of the agreeing back-projections.
