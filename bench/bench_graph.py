@@ -134,7 +134,8 @@ def main() -> None:
     if not args.skip_graph:
         if demo_out is None:
             demo_out = tmp / "sim_only"
-            _run(CLI + ["simulate", "--preset", "demo", "--out", str(demo_out / "sim")], tmp / "sim.log")
+            if not (demo_out / "sim" / "truth").exists():  # a --keep folder reuses its flight
+                _run(CLI + ["simulate", "--preset", "demo", str(demo_out / "sim")], tmp / "sim.log")
         from wing_inspection.sim.flight import bag_path_for
 
         bag = bag_path_for(demo_out / "sim", "mcap")

@@ -11,6 +11,7 @@ dense_node:
     settle_s: 3.0
     repose_distance: 0.001
     repose_angle_deg: 0.1
+    repose_recompute_factor: 3.0
     output_dir: ''
     frame_id: world
     use_masks: true

@@ -146,9 +146,11 @@ def test_keyframes_follow_a_change_of_frame_and_a_corrected_pose(flight):
     R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     s, t = 1.7, np.array([0.3, -0.2, 0.1])
     new = {i: _similarity_pose(f.cam_from_world, s, R, t) for i, (f, _, _) in enumerate(fl)}
+    used_bad = sorted(i for i, dm in rec.depth_maps.items() if i == bad or bad in dm.sources)
     done = rec.update_poses(new, tol_m=0.001 * span * s, tol_deg=0.1)
     assert abs(done["scale"] - s) < 0.01 * s  # the bad view is left out of the similarity fit
-    assert done["recompute"] == [bad]
+    # the corrected view and every view whose depth was swept with it as a source
+    assert bad in used_bad and len(used_bad) < len(fl) and done["recompute"] == used_bad
     assert bad not in rec.depth_maps and all(i not in rec.fused for i in done["refuse"])
     for i in range(len(rec.views)):
         if i not in rec.depth_maps:

@@ -179,6 +179,7 @@ class DepthMap:
     sources: list[int]
     seconds: float
     measured: np.ndarray | None = None   # True where the depth came from matching, not from hole filling
+    poses: dict[int, np.ndarray] | None = None  # cam_from_world of the view and its sources when computed
 
 
 @dataclass
@@ -339,6 +340,7 @@ class DenseReconstructor:
         depth, score = _plane_sweep(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device,
                                     seen @ v.R.T + v.t if len(seen) >= 10 else None)
         dm = self._finish_depth(v, roi, depth, score, sources, time.perf_counter() - t0)
+        dm.poses = {j: np.array(self.views[j].cam_from_world, float) for j in [i, *sources]}
         self.depth_maps[i] = dm
         self.skipped.pop(v.name, None)
         self.log(f"depth {v.name}: {int(np.isfinite(depth).sum())} px from {len(sources)} sources in "
@@ -386,6 +388,7 @@ class DenseReconstructor:
         depth, score = _plane_sweep(v, [self.views[j] for j in dm.sources], roi, rng, self.cfg, self.device,
                                     candidates=cands)
         new = self._finish_depth(v, roi, depth, score, dm.sources, dm.seconds + time.perf_counter() - t0)
+        new.poses = dm.poses
         self.depth_maps[i] = new
         self.refined.add(i)
         self.log(f"cross-view {v.name}: {int(new.measured.sum())} measured px (was {int(dm.measured.sum())}) in "
@@ -436,8 +439,10 @@ class DenseReconstructor:
         ``poses`` maps view index -> new ``cam_from_world``. The similarity from the old to the new camera
         centres (robust Umeyama) moves everything already computed: depths scale with it, normals and the
         fused points are transformed, so nothing is recomputed for a change of frame. A view whose new pose
-        still differs from its moved old pose by more than ``tol_m`` / ``tol_deg`` is fused again; by more
-        than ``recompute_factor`` times that, its depth map is recomputed too. Returns what was done.
+        still differs from its moved old pose by more than ``tol_m`` / ``tol_deg`` is fused again. A depth map
+        is recomputed once the view or one of its sources has drifted by more than ``recompute_factor`` times
+        that since the map was computed (the drift is summed over updates, so small steps add up). Returns what
+        was done.
         """
         from wing_inspection.core.evaluation import umeyama
 
@@ -457,26 +462,36 @@ class DenseReconstructor:
                 if nxt.sum() < 3 or np.array_equal(nxt, keep):
                     break
                 keep = nxt
-        refuse, recompute = [], []
-        for k, i in enumerate(idx):
-            v = self.views[i]
-            moved_R = v.R @ Rs.T
-            dc = float(np.linalg.norm(new_c[k] - (s * Rs @ v.center + ts)))
-            R_rel = new_T[i][:3, :3] @ moved_R.T
-            da = float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
-            if dc > recompute_factor * tol_m or da > recompute_factor * tol_deg:
-                recompute.append(i)
-            elif dc > tol_m or da > tol_deg:
+
+        def moved(T: np.ndarray) -> np.ndarray:  # a pose of the old frame, expressed in the new one
+            out = np.eye(4)
+            out[:3, :3] = T[:3, :3] @ Rs.T
+            out[:3, 3] = s * T[:3, 3] - out[:3, :3] @ ts
+            return out
+
+        def drift(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:  # centre (m) and angle (deg) apart
+            ca, cb = -A[:3, :3].T @ A[:3, 3], -B[:3, :3].T @ B[:3, 3]
+            R_rel = A[:3, :3] @ B[:3, :3].T
+            return float(np.linalg.norm(ca - cb)), float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
+
+        refuse = []
+        for i in idx:
+            dc, da = drift(new_T[i], moved(self.views[i].cam_from_world))
+            if dc > tol_m or da > tol_deg:
                 refuse.append(i)
         for i in range(len(self.views)):  # the change of frame, for every view (posed anew or not)
             v = self.views[i]
-            if i in new_T:
-                v.cam_from_world = new_T[i].copy()
-            else:
-                T = np.eye(4)
-                T[:3, :3] = v.R @ Rs.T
-                T[:3, 3] = -T[:3, :3] @ (s * Rs @ v.center + ts)
-                v.cam_from_world = T
+            v.cam_from_world = new_T[i].copy() if i in new_T else moved(v.cam_from_world)
+        recompute = []
+        for i, dm in self.depth_maps.items():
+            if dm.poses is None:
+                continue
+            dm.poses = {j: moved(T) for j, T in dm.poses.items()}
+            worst = [drift(self.views[j].cam_from_world, T) for j, T in dm.poses.items() if j < len(self.views)]
+            if any(dc > recompute_factor * tol_m or da > recompute_factor * tol_deg for dc, da in worst):
+                recompute.append(i)
+        refuse = [i for i in refuse if i not in recompute]
+        for i, v in enumerate(self.views):  # depths scale with the frame, normals and points move with it
             if v.depth_range is not None:
                 v.depth_range = (v.depth_range[0] * s, v.depth_range[1] * s)
             dm = self.depth_maps.get(i)

@@ -46,8 +46,11 @@ class DenseNodeConfig:
     settle_s: float = field(default=3.0, metadata={"help": "fuse everything after this long without news"})
     repose_distance: float = field(default=0.001, metadata={
         "help": "a keyframe whose refined pose moved this share of the scene size (after the change of frame) "
-                "is fused again; 5x that: its depth is recomputed"})
+                "is fused again"})
     repose_angle_deg: float = field(default=0.1, metadata={"help": "... or whose rotation changed this much"})
+    repose_recompute_factor: float = field(default=3.0, metadata={
+        "help": "recompute a depth map once its view or a source drifted this many times the repose tolerances "
+                "since it was computed"})
     output_dir: str = field(default="", metadata={"help": "write dense_points.ply here"})
     frame_id: str = field(default="world", metadata={"help": "frame of the cloud (the pose node's frame)"})
 
@@ -215,7 +218,8 @@ class DenseNode(Node):
             self._pose_news = 0
             poses = {i: self.poses[key] for i, key in enumerate(self.keys) if key in self.poses}
             size = self._scene_size()
-        done = self.rec.update_poses(poses, self.node_cfg.repose_distance * size, self.node_cfg.repose_angle_deg)
+        done = self.rec.update_poses(poses, self.node_cfg.repose_distance * size, self.node_cfg.repose_angle_deg,
+                                     self.node_cfg.repose_recompute_factor)
         if done["refuse"] or done["recompute"] or abs(done["scale"] - 1) > 1e-6:
             self.get_logger().info(f"keyframes follow the refined poses: frame scale x{done['scale']:.4f}, "
                                    f"{len(done['refuse'])} fused again, {len(done['recompute'])} depth maps recomputed")
