@@ -273,7 +273,7 @@ class _InProcess:
     def peak_memory(self) -> dict[str, float]:
         import resource
 
-        return {"this process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}  # peak, KiB
+        return {"this process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}  # ru_maxrss: peak, KiB
 
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}

@@ -444,7 +444,7 @@ class DenseReconstructor:
         that since the map was computed (the drift is summed over updates, so small steps add up). Returns what
         was done.
         """
-        from wing_inspection.core.evaluation import umeyama
+        from wing_inspection.core.evaluation import camera_center, pose_in_frame, robust_similarity, rotation_angle_deg
 
         idx = [i for i in sorted(poses) if i < len(self.views)]
         if not idx:
@@ -454,25 +454,14 @@ class DenseReconstructor:
         new_c = np.array([-new_T[i][:3, :3].T @ new_T[i][:3, 3] for i in idx])
         s, Rs, ts = 1.0, np.eye(3), np.zeros(3)
         if len(idx) >= 3 and np.linalg.matrix_rank(old_c - old_c.mean(0), tol=1e-9) >= 2:
-            keep = np.ones(len(idx), bool)
-            for _ in range(3):  # refit without the views that really moved
-                s, Rs, ts = umeyama(old_c[keep], new_c[keep])
-                res = np.linalg.norm(new_c - (s * old_c @ Rs.T + ts), axis=1)
-                nxt = res <= max(3 * float(np.median(res)), tol_m)
-                if nxt.sum() < 3 or np.array_equal(nxt, keep):
-                    break
-                keep = nxt
+            s, Rs, ts = robust_similarity(old_c, new_c, min_inlier=tol_m)  # without the views that really moved
 
         def moved(T: np.ndarray) -> np.ndarray:  # a pose of the old frame, expressed in the new one
-            out = np.eye(4)
-            out[:3, :3] = T[:3, :3] @ Rs.T
-            out[:3, 3] = s * T[:3, 3] - out[:3, :3] @ ts
-            return out
+            return pose_in_frame(T, s, Rs, ts)
 
         def drift(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:  # centre (m) and angle (deg) apart
-            ca, cb = -A[:3, :3].T @ A[:3, 3], -B[:3, :3].T @ B[:3, 3]
-            R_rel = A[:3, :3] @ B[:3, :3].T
-            return float(np.linalg.norm(ca - cb)), float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
+            return (float(np.linalg.norm(camera_center(A) - camera_center(B))),
+                    rotation_angle_deg(A[:3, :3] @ B[:3, :3].T))
 
         refuse = []
         for i in idx:

@@ -40,6 +40,31 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
+def robust_similarity(src: np.ndarray, dst: np.ndarray, min_inlier: float = 0.0,
+                      rounds: int = 3) -> tuple[float, np.ndarray, np.ndarray]:
+    """:func:`umeyama` refitted without the pairs beyond ``max(3 x median residual, min_inlier)`` (points that
+    really moved, not just with the frame); stops when the inliers settle or fewer than 3 remain."""
+    keep = np.ones(len(src), bool)
+    sim = umeyama(src, dst)
+    for _ in range(rounds):
+        sim = umeyama(src[keep], dst[keep])
+        res = np.linalg.norm(dst - (sim[0] * src @ sim[1].T + sim[2]), axis=1)
+        nxt = res <= max(3 * float(np.median(res)), min_inlier)
+        if nxt.sum() < 3 or np.array_equal(nxt, keep):
+            break
+        keep = nxt
+    return sim
+
+
+def pose_in_frame(cam_from_world: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The same camera once the world is mapped by ``x' = s R x + t`` (lengths, and so translations, scale by s)."""
+    T = np.asarray(cam_from_world, float)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3] @ R.T
+    out[:3, 3] = s * T[:3, 3] - out[:3, :3] @ t
+    return out
+
+
 @dataclass
 class PoseErrors:
     """Estimated poses against truth after a similarity alignment of the camera centres."""

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from wing_inspection.core.camera import CameraModel
-from wing_inspection.core.evaluation import camera_center, umeyama
+from wing_inspection.core.evaluation import camera_center, pose_in_frame, umeyama
 from wing_inspection.core.features import Features, Matches
 from wing_inspection.errors import WingInspectionError
 
@@ -82,14 +82,7 @@ class SparseModel:
 
     def transformed(self, s: float, R: np.ndarray, t: np.ndarray) -> "SparseModel":
         """The model in another frame: ``x' = s R x + t`` (poses and points)."""
-        poses = {}
-        for k, T in self.cam_from_world.items():
-            c = s * R @ camera_center(T) + t
-            Rn = T[:3, :3] @ R.T
-            Tn = np.eye(4)
-            Tn[:3, :3] = Rn
-            Tn[:3, 3] = -Rn @ c
-            poses[k] = Tn
+        poses = {k: pose_in_frame(T, s, R, t) for k, T in self.cam_from_world.items()}
         pts = (s * (R @ self.points.T)).T + t if len(self.points) else self.points
         scale = self.scale if self.scale is None else ScaleEstimate(
             self.scale.metres_per_unit / s, self.scale.std / s, self.scale.source)  # units grow by s

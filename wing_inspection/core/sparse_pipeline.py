@@ -70,12 +70,22 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
     return model
 
 
-def write_model(model: SparseModel, out: Path) -> None:
-    """COLMAP model into ``out/sparse`` and our own JSON/PLY/PNG beside it."""
+def write_model(model: SparseModel, out: Path, frame: tuple | None = None) -> None:
+    """COLMAP model into ``out/sparse`` and our own JSON/PLY/PNG beside it.
+
+    ``frame`` ``(s, R, t)``: ``model`` was :meth:`~SparseModel.transformed` by it, while its COLMAP files
+    (``model.model_dir``) are still in the solver's frame; they are written transformed the same way.
+    """
     sparse = out / "sparse"
     if sparse.exists():
         shutil.rmtree(sparse)
     shutil.copytree(model.model_dir, sparse)
+    if frame is not None:
+        import pycolmap
+
+        rec = pycolmap.Reconstruction(str(sparse))
+        rec.transform(pycolmap.Sim3d(frame[0], pycolmap.Rotation3d(frame[1]), frame[2]))
+        rec.write(str(sparse))
     poses = {k: np.round(T, 10).tolist() for k, T in sorted(model.cam_from_world.items())}
     (out / "poses.json").write_text(json.dumps({
         "frame": "model" if model.scale is None else "metric", "convention": "cam_from_world 4x4",

@@ -169,13 +169,7 @@ class PoseNode(Node):
         if self.node_cfg.output_dir:
             from wing_inspection.core.sparse_pipeline import write_model
 
-            write_model(out, Path(self.node_cfg.output_dir))
-            if sim is not None:  # the COLMAP files in the published frame too
-                import pycolmap
-
-                rec = pycolmap.Reconstruction(str(model.model_dir))
-                rec.transform(pycolmap.Sim3d(sim[0], pycolmap.Rotation3d(sim[1]), sim[2]))
-                rec.write(str(Path(self.node_cfg.output_dir) / "sparse"))
+            write_model(out, Path(self.node_cfg.output_dir), frame=sim)
         self._status(f"registered {len(model.registered)}/{len(feats)} images, {len(model.points)} points, "
                      f"mean reprojection error {model.mean_reproj_error_px:.3f} px")
 
@@ -186,7 +180,7 @@ class PoseNode(Node):
         the points in one frame for the whole flight; the dense node then only follows true refinements."""
         import numpy as np
 
-        from wing_inspection.core.evaluation import camera_center, umeyama
+        from wing_inspection.core.evaluation import camera_center, robust_similarity
 
         prev = self.published
         common = sorted(set(model.cam_from_world) & set(prev.cam_from_world)) if prev is not None else []
@@ -196,14 +190,7 @@ class PoseNode(Node):
         dst = np.array([camera_center(prev.cam_from_world[i]) for i in common])
         if np.linalg.matrix_rank(src - src.mean(0), tol=1e-9) < 2:
             return model, None
-        keep = np.ones(len(common), bool)
-        for _ in range(3):  # leave out images the adjustment really moved
-            sim = umeyama(src[keep], dst[keep])
-            res = np.linalg.norm(dst - (sim[0] * src @ sim[1].T + sim[2]), axis=1)
-            nxt = res <= 3 * float(np.median(res)) + 1e-12
-            if nxt.sum() < 3 or np.array_equal(nxt, keep):
-                break
-            keep = nxt
+        sim = robust_similarity(src, dst, min_inlier=1e-12)  # without the images the adjustment really moved
         return model.transformed(*sim), sim
 
     def _publish(self, model: SparseModel) -> None:
