@@ -6,7 +6,7 @@
    (target 85 %), share of points off the aircraft (> 1 % of the span from it; target <= 2 %) with masks and
    the same without masks, part labels against the nearest truth face (target 95 %).
 2. Speed: 20 views at 1152x864 (~1 MP) in <= 60 s on 2 cores; peak resident memory of the process.
-Usage: .venv/bin/python bench/bench_dense.py [--views N] [--skip-unmasked]
+Usage: .venv/bin/python bench/bench_dense.py [--views N] [--skip-unmasked] [--speed-only]
 """
 
 from __future__ import annotations
@@ -41,7 +41,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=0, help="use only this many flight views (0: all 72)")
     ap.add_argument("--skip-unmasked", action="store_true")
+    ap.add_argument("--speed-only", action="store_true", help="only the 20-view ~1 MP timing")
     args = ap.parse_args()
+    if args.speed_only:
+        return speed()
     cfg = SimConfig.from_preset("demo")
     scene, ref, damages = build_flight_scene(cfg)
     truth = apply_geometric_damage(ref, damages)
@@ -70,10 +73,18 @@ def main() -> None:
         print(f"Fig. 17 on {len(sub)} views: without masks {len(un.cloud)} points, {100 * np.mean(d_un > 0.01 * span):.1f} % "
               f"off the aircraft ({t_un:.0f} s); with masks {len(sub_m.cloud)} points, "
               f"{100 * np.mean(d_m > 0.01 * span):.2f} % off")
-    # speed: 20 views at ~1 MP
+    speed()
+
+
+def speed() -> None:
+    """20 views at ~1 MP, truth poses and masks: seconds (target <= 60 on 2 cores) and peak memory."""
+    sparse = None
     cfg1 = SimConfig.from_preset("demo", width=1152, height=864, images_per_drone=10)
     fl = render_flight(cfg1)
     v1 = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl]
+    if sparse is None:
+        _, ref, damages = build_flight_scene(cfg1)
+        sparse, _ = sample_surface(apply_geometric_damage(ref, damages), 3000, np.random.default_rng(0))
     t0 = time.perf_counter()
     r1 = dense_reconstruct(v1, sparse, DenseConfig(max_image_size=1152))
     t1 = time.perf_counter() - t0

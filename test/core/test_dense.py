@@ -170,3 +170,63 @@ def test_keyframes_follow_a_change_of_frame_and_a_corrected_pose(flight):
                              tol_m=0.001 * span * s * s2, tol_deg=0.1)
     assert done2["refuse"] == [] and done2["recompute"] == [] and abs(done2["scale"] - s2) < 1e-9
     assert np.allclose(rec.fused_points().points, s2 * before @ R2.T + t2, atol=1e-9)
+
+
+def test_quadratic_fill_follows_a_curved_skin_and_refuses_to_extrapolate():
+    h, w = 200, 240
+    ys, xs = np.mgrid[0:h, 0:w].astype(float)
+    f = 400.0
+    Y = (ys - h / 2) / f
+    depth = 0.6 - np.sqrt(0.08 ** 2 - (0.3 * Y) ** 2)       # a fuselage-like cylinder seen from the side
+    label = np.ones((h, w), np.uint8)
+    seams = (ys % 40 < 2) | (xs % 40 < 2)                  # measured only along panel seams
+    holey = np.where(seams, depth, np.nan)
+    inner = (np.abs(0.3 * Y) < 0.6 * 0.08) & ~seams
+    err = {}
+    for order in (1, 2):
+        out = fill_depth_holes(holey, label, radius_px=32, order=order)
+        ok = inner & np.isfinite(out)
+        assert ok.sum() > 0.9 * inner.sum()
+        err[order] = np.percentile(np.abs(out - depth)[ok], 90)
+    # the plane bends away from the skin between seams; the quadric follows it to a fraction of a mm
+    assert err[2] < 0.0005 and err[1] > 3 * err[2]
+    # support on one side only: the far side is an extrapolation, left empty
+    half = np.where(xs < 60, depth, np.nan)
+    out = fill_depth_holes(half, label, radius_px=32, order=2)
+    assert np.isfinite(out[:, 60:70]).mean() > 0.9 and np.isnan(out[:, 100:]).all()
+
+
+def test_fills_rest_on_confirmed_depths_only(flight):
+    """Wrong measured depths in a view (rows pushed 3 % off) must not bend its fills: only depths that another
+    view confirms support them, so the fills still come and land on the surface; with every measured depth as
+    support the fits fail their residual test and most holes stay empty."""
+    cfg, truth, fl = flight
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl][:5]
+    sparse, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+    span = cfg.aircraft.span_m
+    fills = {}
+    for support in (2, 0):
+        rec = DenseReconstructor(DenseConfig(threads=2, fill_support_views=support))
+        for v in views:
+            rec.add_view(v)
+        rec.set_points(sparse)
+        for i in range(len(views)):
+            rec.compute_depth(i)
+        dm = rec.depth_maps[2]
+        assert not dm.filled and np.isfinite(dm.depth).sum() == dm.measured.sum()  # filled before fusion
+        ys, xs = np.nonzero(dm.measured)
+        bad = ys % 10 < 3
+        dm.depth[ys[bad], xs[bad]] *= 1.03
+        rec.fuse()
+        assert rec.depth_maps[2].filled
+        v = views[2]
+        fy, fx = np.nonzero(np.isfinite(dm.depth) & ~dm.measured)
+        fills[support] = len(fy)
+        if support == 2:
+            rays = np.stack([fx, fy, np.ones_like(fx)], 1).astype(float) @ np.linalg.inv(v.K).T
+            d = distance_to_mesh((rays * dm.depth[fy, fx, None] - v.t) @ v.R, truth)
+            # 480 px views: one pixel is ~2.3 mm on the surface
+            assert len(fy) > 4000 and np.median(d) < 0.0025 * span
+            # the pushed depths (~15 mm off) do not survive the consistency check
+            assert np.percentile(distance_to_mesh(rec.view_clouds[2].points, truth), 90) < 0.003 * span
+    assert fills[0] < fills[2] / 3

@@ -16,10 +16,17 @@ this is our own MVS, written for a laptop CPU:
    of too little texture or with low NCC get no depth; so do windows whose only structure is a linear
    ramp (smooth shading, the flanks of a highlight), which zero-mean NCC matches at any shift: their
    ramp-removed std must reach ``min_detail_snr`` times the image noise. The score is the per-pixel confidence.
-4. **Geometric consistency** (:meth:`DenseReconstructor.fuse`): a depth survives if at least
-   ``min_consistent`` source depth maps reproject onto it within ``geo_px`` and ``geo_rel_depth``; its
-   point is the mean of the agreeing back-projections.
-5. **Fusion**: one point per ``voxel_m`` voxel (auto: the ground sample distance), with mean colour and
+4. **Holes** (textureless paint between seams, most of an airliner's skin): before fusion each view's
+   holes are filled from a local quadratic fit of inverse depth (:func:`fill_depth_holes`, radii 16 then
+   32 px, never across parts, no extrapolation) resting only on its measured depths that another view's
+   measured depths confirm (``fill_from_confirmed``): a planar/quadric prior on reliable points, the
+   idea of ACMP (Xu and Tao, AAAI 2020) without its PatchMatch.
+5. **Geometric consistency** (:meth:`DenseReconstructor.fuse`): a depth survives if at least
+   ``min_consistent`` of the ``check_views`` (any overlapping view up to ``check_max_angle_deg``) reproject
+   onto it within ``geo_px`` (their depth sampled bilinearly) and ``geo_rel_depth``, and those are at least
+   ``min_consistent_ratio`` of the views that hold an unoccluded depth there; its point is the mean of the
+   agreeing back-projections.
+6. **Fusion**: one point per ``voxel_m`` voxel (auto: the ground sample distance), with mean colour and
    normal, the majority part label of the masks and the number of views that saw it.
 """
 
@@ -72,13 +79,28 @@ class DenseConfig:
     fill_radius_px: int = field(default=32, metadata={
         "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
                 "filled depths must pass the same multi-view consistency check"})
+    fill_order: int = field(default=2, metadata={
+        "help": "hole fill model of inverse depth: 1 plane, 2 quadratic (follows curved skins across a panel)"})
+    fill_max_residual: float = field(default=0.008, metadata={
+        "help": "refuse a fill whose fit residual exceeds this share of the depth"})
+    fill_from_confirmed: bool = field(default=True, metadata={
+        "help": "fill holes before fusion, from the measured depths another view confirms (else at depth "
+                "computation from every measured depth)"})
+    fill_support_views: int = field(default=2, metadata={
+        "help": "with fill_from_confirmed: other views' measured depths that must confirm a supporting depth"})
+    fill_confirm_fills: bool = field(default=True, metadata={
+        "help": "let other views' filled depths confirm a filled depth (else only measured depths do)"})
     min_consistent: int = field(default=3, metadata={"help": "other views' depth maps that must agree with a depth"})
+    min_consistent_ratio: float = field(default=0.6, metadata={
+        "help": "share of the check views that hold an unoccluded depth there which must agree with a depth"})
     cross_view: bool = field(default=False, metadata={
         "help": "before fusing a view, re-score its depths against its neighbours' depth maps warped into it"})
-    check_views: int = field(default=6, metadata={
+    check_views: int = field(default=12, metadata={
         "help": "views whose depth maps are asked to confirm a depth: the sources, then the next best overlapping"})
-    geo_px: float = field(default=1.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
-    geo_rel_depth: float = field(default=0.01, metadata={"help": "relative depth tolerance of the check"})
+    check_max_angle_deg: float = field(default=70.0, metadata={
+        "help": "largest angle between a view and the views that may confirm its depths"})
+    geo_px: float = field(default=2.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
+    geo_rel_depth: float = field(default=0.003, metadata={"help": "relative depth tolerance of the check"})
     voxel_m: float = field(default=0.0, metadata={"help": "fusion voxel (m); 0: the median ground sample distance"})
     mask_erode_px: int = field(default=2, metadata={
         "help": "shrink the masks by this much: windows on the silhouette straddle a depth edge"})
@@ -180,6 +202,7 @@ class DepthMap:
     seconds: float
     measured: np.ndarray | None = None   # True where the depth came from matching, not from hole filling
     poses: dict[int, np.ndarray] | None = None  # cam_from_world of the view and its sources when computed
+    filled: bool = False  # holes filled (at computation, or from confirmed depths before fusion)
 
 
 @dataclass
@@ -276,12 +299,15 @@ class DenseReconstructor:
         out = list(dm.sources) if dm is not None else []
         if self.cfg.check_views > len(out):
             if i not in self._ranked:
-                self._ranked[i] = [j for s, j in self._ranked_views(i) if s > 0.02]
+                # confirming a depth needs overlap, not a good matching angle: a wide angle checks it best
+                self._ranked[i] = [j for s, j in self._ranked_views(i, (0.0, self.cfg.check_max_angle_deg))
+                                   if s > 0.02]
             out += [j for j in self._ranked[i] if j not in out][: self.cfg.check_views - len(out)]
         return out
 
-    def _ranked_views(self, i: int) -> list[tuple[float, int]]:
-        """(score, j) of every view overlapping ``i`` within the angle limits, best first."""
+    def _ranked_views(self, i: int, angles: tuple[float, float] | None = None) -> list[tuple[float, int]]:
+        """(score, j) of every view overlapping ``i`` within the angle limits (default: the matching ones, with
+        the preferred angle favoured; given ``angles``: overlap alone), best first."""
         ref = self.views[i]
         pts = self._seen_points(i)
         if len(pts) < 10:
@@ -308,6 +334,10 @@ class DenseReconstructor:
             b = pts[inside] - src.center
             cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
             ang = float(np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))))
+            if angles is not None:
+                if angles[0] <= ang <= angles[1]:  # a narrow angle confirms a depth weakly: rank it lower
+                    scores.append((float(inside.mean()) * min(1.0, ang / self.cfg.best_angle_deg), j))
+                continue
             if not (self.cfg.min_angle_deg <= ang <= self.cfg.max_angle_deg):
                 continue
             pref = math.exp(-((ang - self.cfg.best_angle_deg) ** 2) / (2 * 6.0 ** 2)) if ang < self.cfg.best_angle_deg \
@@ -400,11 +430,13 @@ class DenseReconstructor:
         depth[~roi] = np.nan
         measured = np.isfinite(depth)
         conf = np.where(measured, score, 0).astype(np.float32)
-        if self.cfg.fill_radius_px > 0:
+        if self.cfg.fill_radius_px > 0 and not self.cfg.fill_from_confirmed:
             depth = fill_depth_holes(depth, v.label if (self.cfg.use_masks and v.label is not None) else
-                                     roi.astype(np.uint8), self.cfg.fill_radius_px)
+                                     roi.astype(np.uint8), self.cfg.fill_radius_px, self.cfg.fill_max_residual,
+                                     self.cfg.fill_order)
             conf = np.where(measured, conf, np.where(np.isfinite(depth), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
-        return DepthMap(depth, _normals_from_depth(depth, v), conf, sources, seconds, measured)
+        return DepthMap(depth, _normals_from_depth(depth, v), conf, sources, seconds, measured,
+                        filled=self.cfg.fill_radius_px > 0 and not self.cfg.fill_from_confirmed)
 
     # ------------------------------------------------------------------ fusion
 
@@ -421,6 +453,9 @@ class DenseReconstructor:
             for i in todo:
                 if i not in self.refined:
                     self.refine_depth(i)
+        if self.cfg.fill_from_confirmed:  # the views and every view that may confirm them
+            for i in sorted({*todo, *(j for i in todo for j in self.check_views(i) if j in self.depth_maps)}):
+                self._fill_from_confirmed(i)
         for i in todo:
             pts = self._consistent_points(i)
             self.view_clouds[i] = pts
@@ -507,37 +542,89 @@ class DenseReconstructor:
                     refuse.append(i)
         return {"scale": s, "refuse": sorted(set(refuse)), "recompute": recompute}
 
-    def _consistent_points(self, i: int) -> LabelledCloud:
-        v, dm = self.views[i], self.depth_maps[i]
-        h, w = v.shape
-        ys, xs = np.nonzero(np.isfinite(dm.depth))
-        d = dm.depth[ys, xs]
+    def _measured_depth(self, j: int) -> np.ndarray:
+        dm = self.depth_maps[j]
+        return dm.depth if dm.measured is None else np.where(dm.measured, dm.depth, np.nan)
+
+    def _confirm(self, i: int, ys: np.ndarray, xs: np.ndarray, d: np.ndarray, filled_ok,
+                 measured_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """How many check views' depth maps agree with view ``i``'s depths ``d`` at pixels (``ys``, ``xs``), how
+        many hold an unoccluded depth there at all, and the sum of the agreeing 3-D points (the view's own
+        included). ``filled_ok``: per pixel, may a filled depth of another view confirm it; ``measured_only``: use
+        the other views' measured depths alone."""
+        v = self.views[i]
         rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
         Xw = (rays * d[:, None] - v.t) @ v.R
         acc = Xw.copy()
         count = np.zeros(len(d), np.int32)
+        seen = np.zeros(len(d), np.int32)
         for j in self.check_views(i):
             if j not in self.depth_maps:
                 continue
-            s, ds = self.views[j], self.depth_maps[j].depth
+            s = self.views[j]
+            ds = self._measured_depth(j) if measured_only else self.depth_maps[j].depth
             uv, z = s.project(Xw)
-            ui, vi = np.round(uv[:, 0]), np.round(uv[:, 1])
-            ok = (z > 0) & (ui >= 0) & (ui < s.shape[1]) & (vi >= 0) & (vi < s.shape[0])
-            ui, vi = ui.astype(np.int64).clip(0, s.shape[1] - 1), vi.astype(np.int64).clip(0, s.shape[0] - 1)
-            dsrc = ds[vi, ui]
+            ok = (z > 0) & np.all(np.isfinite(uv), 1)
+            uv = np.where(ok[:, None], uv, -10.0)
+            ok &= (uv[:, 0] > -0.5) & (uv[:, 0] < s.shape[1] - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < s.shape[0] - 0.5)
+            ui = np.round(uv[:, 0]).astype(np.int64).clip(0, s.shape[1] - 1)
+            vi = np.round(uv[:, 1]).astype(np.int64).clip(0, s.shape[0] - 1)
+            dsrc, subpx = _bilinear_depth(ds, uv)
             ok &= np.isfinite(dsrc)
-            raysj = np.stack([ui, vi, np.ones_like(ui)], 1).astype(float) @ np.linalg.inv(s.K).T
+            # the depth of view j where view i's point lands, at that sub-pixel position (nearest pixel where
+            # the four neighbours do not all hold a depth): rounding alone moves a correct match ~0.5 px
+            pj = np.where(subpx[:, None], uv, np.stack([ui, vi], 1))
+            raysj = np.concatenate([pj, np.ones((len(pj), 1))], 1) @ np.linalg.inv(s.K).T
             Xj = (raysj * np.where(ok, dsrc, 1.0)[:, None] - s.t) @ s.R
             uvr, zr = v.project(Xj)
             err = np.hypot(uvr[:, 0] - xs, uvr[:, 1] - ys)
             good = ok & (err < self.cfg.geo_px) & (np.abs(zr - d) < self.cfg.geo_rel_depth * d)
             src_measured = self.depth_maps[j].measured
-            if src_measured is not None and dm.measured is not None:
-                # a filled depth must be confirmed by measured depths, not by other views' fills
-                good &= dm.measured[ys, xs] | src_measured[vi, ui]
+            if src_measured is not None and not measured_only:
+                good &= filled_ok | src_measured[vi, ui]
             count += good
+            # views that have a depth there and are not occluded in front of the point (a depth beyond it is
+            # a disagreement: view j sees through where the point would be)
+            seen += ok & (dsrc > z * (1 - 3 * self.cfg.geo_rel_depth))
             acc[good] += Xj[good]
-        keep = count >= self.cfg.min_consistent
+        return count, seen, acc
+
+    def _fill_from_confirmed(self, i: int) -> None:
+        """Fill view ``i``'s holes from its measured depths that another view's measured depths confirm.
+
+        Wrong matches (repeated seams, grazing skin) would bend the local fits; confirmed ones are what a planar
+        prior should rest on (ACMP, Xu and Tao 2020, triangulates only reliable points for its priors)."""
+        dm = self.depth_maps[i]
+        if dm.filled or self.cfg.fill_radius_px <= 0:
+            return
+        v = self.views[i]
+        own = self._measured_depth(i)
+        ys, xs = np.nonzero(np.isfinite(own))
+        support = np.full(v.shape, np.nan, np.float32)
+        if len(ys):
+            count, _, _ = self._confirm(i, ys, xs, own[ys, xs], True, measured_only=True)
+            k = count >= self.cfg.fill_support_views
+            support[ys[k], xs[k]] = own[ys[k], xs[k]]
+        label = v.label if (self.cfg.use_masks and v.label is not None) else self._roi(v).astype(np.uint8)
+        filled = fill_depth_holes(support, label, self.cfg.fill_radius_px, self.cfg.fill_max_residual,
+                                  self.cfg.fill_order)
+        roi = self._roi(v)
+        new = np.where(np.isfinite(own), own, np.where(roi, filled, np.nan)).astype(np.float32)
+        dm.depth = new
+        dm.normal = _normals_from_depth(new, v)
+        dm.confidence = np.where(dm.measured, dm.confidence,
+                                 np.where(np.isfinite(new), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
+        dm.filled = True
+
+    def _consistent_points(self, i: int) -> LabelledCloud:
+        v, dm = self.views[i], self.depth_maps[i]
+        ys, xs = np.nonzero(np.isfinite(dm.depth))
+        # a filled depth must be confirmed by measured depths, not by other views' fills (unless told otherwise)
+        filled_ok = (np.ones(len(ys), bool) if (self.cfg.fill_confirm_fills or dm.measured is None)
+                     else dm.measured[ys, xs])
+        count, seen, acc = self._confirm(i, ys, xs, dm.depth[ys, xs], filled_ok)
+        # with many views around, a few agreeing ones are not enough: a wrong depth finds some by chance
+        keep = (count >= self.cfg.min_consistent) & (count >= self.cfg.min_consistent_ratio * seen)
         pts = acc[keep] / (count[keep, None] + 1)
         yk, xk = ys[keep], xs[keep]
         parts = v.label[yk, xk] if v.label is not None else np.zeros(len(yk), np.uint8)
@@ -605,59 +692,130 @@ def dense_reconstruct(views: list[DenseView], points: np.ndarray | None, cfg: De
 # --------------------------------------------------------------------------------- the torch kernels
 
 
-def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_residual: float = 0.008) -> np.ndarray:
-    """Fill NaN holes of ``depth`` inside each part of ``label`` from a local plane fit of inverse depth.
+def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_residual: float = 0.008,
+                     order: int = 1, max_offcentre: float = 1.0) -> np.ndarray:
+    """Fill NaN holes of ``depth`` inside each part of ``label`` from a local fit of inverse depth.
 
     Inverse depth is linear in the pixel coordinates on a plane, so a (box-)weighted least-squares
-    plane through the measured pixels around a hole (radius ``radius_px``) interpolates wing skins
-    exactly and curved skins closely; a fill is refused where the fit's weighted residual exceeds
-    ``max_residual`` (relative), where too few pixels support it, and never crosses parts (the wing root
-    is a depth edge). The multi-view consistency check later keeps only fills that views agree on.
+    plane (``order`` 1) through the measured pixels around a hole (radius ``radius_px``) interpolates wing
+    skins exactly; ``order`` 2 adds the quadratic terms, which follow a curved skin (the fuselage) over a
+    whole panel between its seams. A fill is refused where the fit's weighted residual exceeds
+    ``max_residual`` (relative), where too few pixels support it, where the supporting pixels lie to one side
+    of the hole (their centroid more than ``max_offcentre`` x the radius from it: an extrapolation), and never
+    across parts (the wing root is a depth edge). The multi-view consistency check decides what is kept.
     """
     out = depth.copy()
+    r = int(radius_px)
+    radii = [r]
+    while radii[0] > 16:  # small windows first (they follow the surface closest), larger ones for what is left
+        radii.insert(0, radii[0] // 2)
+    for rad in radii:
+        _fill_pass(depth, out, label, rad, max_residual, order, max_offcentre)
+    return out
+
+
+def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre) -> None:
+    """One radius of :func:`fill_depth_holes`: fits on ``depth``'s measured pixels, fills ``out``'s holes."""
+    from math import comb
+
     h, w = depth.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    xx = (xx - w / 2) / 100.0
-    yy = (yy - h / 2) / 100.0
+    r100 = radius_px / 100.0
+    ksize = 2 * int(radius_px) + 1
+    basis = [(a, b) for a in range(order + 1) for b in range(order + 1 - a)]
+    n = len(basis)
+    scale = np.array([r100 ** (a + b) for a, b in basis])      # condition the system on the window's size
+    finite = np.isfinite(depth)
     for part in np.unique(label):
         if part == 0:
             continue
-        m = label == part
-        valid = m & np.isfinite(depth)
+        ys_, xs_ = np.nonzero(label == part)
+        # the part's bounding box and a radius around it: the box filters see everything a window can reach
+        y0, y1 = max(0, ys_.min() - radius_px - 1), min(h, ys_.max() + radius_px + 2)
+        x0, x1 = max(0, xs_.min() - radius_px - 1), min(w, xs_.max() + radius_px + 2)
+        m = label[y0:y1, x0:x1] == part
+        dep = depth[y0:y1, x0:x1]
+        valid = m & finite[y0:y1, x0:x1]
         if valid.sum() < 20:
             continue
-        holes = m & ~valid
+        holes = m & ~valid & ~np.isfinite(out[y0:y1, x0:x1])
         if not holes.any():
             continue
         dist = cv2.distanceTransform((~valid).astype(np.uint8), cv2.DIST_L2, 5)
         todo = holes & (dist <= radius_px)
         if not todo.any():
             continue
+        hh, ww = m.shape
+        x1d = (np.arange(ww) - ww / 2) / 100.0                     # centred on the crop, in 100 px: well scaled
+        y1d = (np.arange(hh) - hh / 2) / 100.0
+        xp = [np.ones(ww)]
+        yp = [np.ones(hh)]
+        for _ in range(2 * order):
+            xp.append(xp[-1] * x1d)
+            yp.append(yp[-1] * y1d)
         wgt = valid.astype(np.float64)
-        z = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
-        basis = [np.ones_like(xx), xx, yy]
-        ksize = 2 * int(radius_px) + 1
+        z = np.where(valid, 1.0 / np.where(valid, dep, 1.0), 0.0)
+        # centred on each hole pixel, the basis is (1, dx, dy[, dx^2, dx dy, dy^2]) with dx = x' - x: the
+        # window sums of x'^a y'^b give those moments by the binomial expansion, so one box filter per monomial
         G = (lambda a: cv2.boxFilter(a, -1, (ksize, ksize), normalize=True, borderType=cv2.BORDER_CONSTANT)[todo])
-        A = np.empty((int(todo.sum()), 3, 3))
-        b = np.empty((int(todo.sum()), 3))
-        for i in range(3):
-            for j in range(i, 3):
-                A[:, i, j] = A[:, j, i] = G(wgt * basis[i] * basis[j])
-            b[:, i] = G(wgt * basis[i] * z)
-        zz = G(wgt * z * z)
+        Sw = {(a, b): G(wgt * yp[b][:, None] * xp[a][None, :])
+              for a in range(2 * order + 1) for b in range(2 * order + 1 - a)}
+        wz = wgt * z
+        Sz = {(a, b): G(wz * yp[b][:, None] * xp[a][None, :]) for a, b in basis}
+        zz = G(wz * z)
+        ty, tx = np.nonzero(todo)
+        npx = [np.ones(len(tx))] + [(-x1d[tx]) ** k for k in range(1, 2 * order + 1)]
+        npy = [np.ones(len(ty))] + [(-y1d[ty]) ** k for k in range(1, 2 * order + 1)]
+
+        def centred(S, a, b):  # window mean of wgt * (x'-x)^a (y'-y)^b [* z]
+            acc = 0.0
+            for i in range(a + 1):
+                for j in range(b + 1):
+                    acc = acc + (comb(a, i) * comb(b, j)) * (npx[a - i] * npy[b - j]) * S[(i, j)]
+            return acc
+        A = np.empty((len(tx), n, n))
+        bvec = np.empty((len(tx), n))
+        for i, (a1, b1) in enumerate(basis):
+            for j, (a2, b2) in enumerate(basis):
+                if j >= i:
+                    A[:, i, j] = A[:, j, i] = centred(Sw, a1 + a2, b1 + b2) / (scale[i] * scale[j])
+            bvec[:, i] = centred(Sz, a1, b1) / scale[i]
         support = A[:, 0, 0]
         ok = support > 0.02
-        det = np.linalg.det(A)
-        ok &= np.abs(det) > 1e-12 * np.maximum(support, 1e-12) ** 3
-        beta = np.zeros_like(b)
-        beta[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
-        px = np.stack([np.ones(len(b)), xx[todo], yy[todo]], 1)
-        val = np.sum(beta * px, 1)
-        resid = np.sqrt(np.maximum(zz - np.sum(beta * b, 1), 0) / np.maximum(support, 1e-12))
+        # a well-spread support: the scaled normal matrix far from singular (det against its diagonal)
+        det = np.linalg.det(np.where(ok[:, None, None], A, np.eye(n)))
+        ok &= det > 1e-6 * np.prod(np.diagonal(A, axis1=1, axis2=2).clip(1e-12), axis=1)
+        beta = np.zeros_like(bvec)
+        beta[ok] = np.linalg.solve(A[ok], bvec[ok][..., None])[..., 0]
+        val = beta[:, 0]                                             # the fit at the hole pixel itself
+        resid = np.sqrt(np.maximum(zz - np.sum(beta * bvec, 1), 0) / np.maximum(support, 1e-12))
+        cx = A[:, 0, basis.index((1, 0))] * r100 / np.maximum(support, 1e-12)
+        cy = A[:, 0, basis.index((0, 1))] * r100 / np.maximum(support, 1e-12)
+        ok &= np.hypot(cx, cy) <= max_offcentre * r100
         ok &= (val > 0) & (resid < max_residual * np.maximum(val, 1e-12))
         ys, xs = np.nonzero(todo)
-        out[ys[ok], xs[ok]] = 1.0 / val[ok]
-    return out
+        out[ys[ok] + y0, xs[ok] + x0] = 1.0 / val[ok]
+
+
+def _bilinear_depth(depth: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``depth`` at sub-pixel positions ``uv`` [N x 2] -> (depths [N], bilinear [N] bool).
+
+    Bilinear where the four neighbours hold depths within 2 % of each other; else the nearest pixel's (NaN where
+    it has none). Positions must lie within half a pixel of the image.
+    """
+    h, w = depth.shape
+    x0 = np.floor(uv[:, 0]).astype(np.int64)
+    y0 = np.floor(uv[:, 1]).astype(np.int64)
+    fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
+    xa, xb = x0.clip(0, w - 1), (x0 + 1).clip(0, w - 1)
+    ya, yb = y0.clip(0, h - 1), (y0 + 1).clip(0, h - 1)
+    d00, d01, d10, d11 = depth[ya, xa], depth[ya, xb], depth[yb, xa], depth[yb, xb]
+    with np.errstate(invalid="ignore"):   # NaN propagates through minimum / maximum
+        lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+        hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+        bil = np.isfinite(lo) & (hi <= 1.02 * lo)
+    val = (d00 * (1 - fx) + d01 * fx) * (1 - fy) + (d10 * (1 - fx) + d11 * fx) * fy
+    near = depth[np.round(uv[:, 1]).astype(np.int64).clip(0, h - 1), np.round(uv[:, 0]).astype(np.int64).clip(0, w - 1)]
+    return np.where(bil, val, near), bil
 
 
 def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
