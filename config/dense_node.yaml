@@ -32,11 +32,18 @@ dense_node:
     min_texture: 1.0
     min_detail_snr: 2.5
     fill_radius_px: 32
+    fill_order: 2
+    fill_max_residual: 0.008
+    fill_from_confirmed: true
+    fill_support_views: 2
+    fill_confirm_fills: true
     min_consistent: 3
+    min_consistent_ratio: 0.6
     cross_view: false
-    check_views: 6
-    geo_px: 1.0
-    geo_rel_depth: 0.01
+    check_views: 12
+    check_max_angle_deg: 70.0
+    geo_px: 2.0
+    geo_rel_depth: 0.003
     voxel_m: 0.0
     mask_erode_px: 2
     min_views: 3
