@@ -78,13 +78,11 @@ def main() -> None:
 
 def speed() -> None:
     """20 views at ~1 MP, truth poses and masks: seconds (target <= 60 on 2 cores) and peak memory."""
-    sparse = None
     cfg1 = SimConfig.from_preset("demo", width=1152, height=864, images_per_drone=10)
     fl = render_flight(cfg1)
     v1 = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl]
-    if sparse is None:
-        _, ref, damages = build_flight_scene(cfg1)
-        sparse, _ = sample_surface(apply_geometric_damage(ref, damages), 3000, np.random.default_rng(0))
+    _, ref, damages = build_flight_scene(cfg1)
+    sparse, _ = sample_surface(apply_geometric_damage(ref, damages), 3000, np.random.default_rng(0))
     t0 = time.perf_counter()
     r1 = dense_reconstruct(v1, sparse, DenseConfig(max_image_size=1152))
     t1 = time.perf_counter() - t0

@@ -430,13 +430,13 @@ class DenseReconstructor:
         depth[~roi] = np.nan
         measured = np.isfinite(depth)
         conf = np.where(measured, score, 0).astype(np.float32)
-        if self.cfg.fill_radius_px > 0 and not self.cfg.fill_from_confirmed:
+        fill_now = self.cfg.fill_radius_px > 0 and not self.cfg.fill_from_confirmed
+        if fill_now:
             depth = fill_depth_holes(depth, v.label if (self.cfg.use_masks and v.label is not None) else
                                      roi.astype(np.uint8), self.cfg.fill_radius_px, self.cfg.fill_max_residual,
                                      self.cfg.fill_order)
             conf = np.where(measured, conf, np.where(np.isfinite(depth), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
-        return DepthMap(depth, _normals_from_depth(depth, v), conf, sources, seconds, measured,
-                        filled=self.cfg.fill_radius_px > 0 and not self.cfg.fill_from_confirmed)
+        return DepthMap(depth, _normals_from_depth(depth, v), conf, sources, seconds, measured, filled=fill_now)
 
     # ------------------------------------------------------------------ fusion
 
@@ -569,7 +569,7 @@ class DenseReconstructor:
             ok &= (uv[:, 0] > -0.5) & (uv[:, 0] < s.shape[1] - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < s.shape[0] - 0.5)
             ui = np.round(uv[:, 0]).astype(np.int64).clip(0, s.shape[1] - 1)
             vi = np.round(uv[:, 1]).astype(np.int64).clip(0, s.shape[0] - 1)
-            dsrc, subpx = _bilinear_depth(ds, uv)
+            dsrc, subpx = _bilinear_depth(ds, uv, ui, vi)
             ok &= np.isfinite(dsrc)
             # the depth of view j where view i's point lands, at that sub-pixel position (nearest pixel where
             # the four neighbours do not all hold a depth): rounding alone moves a correct match ~0.5 px
@@ -605,10 +605,10 @@ class DenseReconstructor:
             count, _, _ = self._confirm(i, ys, xs, own[ys, xs], True, measured_only=True)
             k = count >= self.cfg.fill_support_views
             support[ys[k], xs[k]] = own[ys[k], xs[k]]
-        label = v.label if (self.cfg.use_masks and v.label is not None) else self._roi(v).astype(np.uint8)
+        roi = self._roi(v)
+        label = v.label if (self.cfg.use_masks and v.label is not None) else roi.astype(np.uint8)
         filled = fill_depth_holes(support, label, self.cfg.fill_radius_px, self.cfg.fill_max_residual,
                                   self.cfg.fill_order)
-        roi = self._roi(v)
         new = np.where(np.isfinite(own), own, np.where(roi, filled, np.nan)).astype(np.float32)
         dm.depth = new
         dm.normal = _normals_from_depth(new, v)
@@ -792,15 +792,16 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
         cy = A[:, 0, basis.index((0, 1))] * r100 / np.maximum(support, 1e-12)
         ok &= np.hypot(cx, cy) <= max_offcentre * r100
         ok &= (val > 0) & (resid < max_residual * np.maximum(val, 1e-12))
-        ys, xs = np.nonzero(todo)
-        out[ys[ok] + y0, xs[ok] + x0] = 1.0 / val[ok]
+        out[ty[ok] + y0, tx[ok] + x0] = 1.0 / val[ok]
 
 
-def _bilinear_depth(depth: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _bilinear_depth(depth: np.ndarray, uv: np.ndarray, ui: np.ndarray, vi: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """``depth`` at sub-pixel positions ``uv`` [N x 2] -> (depths [N], bilinear [N] bool).
 
-    Bilinear where the four neighbours hold depths within 2 % of each other; else the nearest pixel's (NaN where
-    it has none). Positions must lie within half a pixel of the image.
+    Bilinear where the four neighbours hold depths within 2 % of each other; else the nearest pixel's
+    (``ui``, ``vi``: ``uv`` rounded and clipped; NaN where it has none). Positions must lie within half a pixel
+    of the image.
     """
     h, w = depth.shape
     x0 = np.floor(uv[:, 0]).astype(np.int64)
@@ -814,8 +815,7 @@ def _bilinear_depth(depth: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.n
         hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
         bil = np.isfinite(lo) & (hi <= 1.02 * lo)
     val = (d00 * (1 - fx) + d01 * fx) * (1 - fy) + (d10 * (1 - fx) + d11 * fx) * fy
-    near = depth[np.round(uv[:, 1]).astype(np.int64).clip(0, h - 1), np.round(uv[:, 0]).astype(np.int64).clip(0, w - 1)]
-    return np.where(bil, val, near), bil
+    return np.where(bil, val, depth[vi, ui]), bil
 
 
 def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
