@@ -34,6 +34,7 @@ dense_node:
     fill_radius_px: 32
     fill_order: 2
     fill_max_residual: 0.008
+    fill_max_offcentre: 0.5
     fill_from_confirmed: true
     fill_support_views: 2
     fill_confirm_fills: true
@@ -44,6 +45,7 @@ dense_node:
     check_max_angle_deg: 70.0
     geo_px: 2.0
     geo_rel_depth: 0.003
+    occlusion_gap_rel: 0.05
     voxel_m: 0.0
     mask_erode_px: 2
     min_views: 3

@@ -24,6 +24,8 @@ inspection_node:
     smooth_iterations: 2
     support_radius_mm: 5.0
     min_support: 8
+    measured_confidence: 0.3
+    min_measured: 3
     icp_max_mm: 15.0
     min_overlap: 0.5
     alignment: auto

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.cloud import LabelledCloud, read_cloud_ply, voxel_fuse, write_cloud_ply
 from wing_inspection.core.dense import (
     DenseConfig, DenseError, DenseReconstructor, dense_reconstruct, fill_depth_holes, prepare_view)
-from wing_inspection.core.evaluation import distance_to_mesh, part_label_agreement, sample_surface
+from wing_inspection.core.evaluation import closest_face, distance_to_mesh, part_label_agreement, sample_surface
 from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
 
@@ -226,7 +228,62 @@ def test_fills_rest_on_confirmed_depths_only(flight):
             rays = np.stack([fx, fy, np.ones_like(fx)], 1).astype(float) @ np.linalg.inv(v.K).T
             d = distance_to_mesh((rays * dm.depth[fy, fx, None] - v.t) @ v.R, truth)
             # 480 px views: one pixel is ~2.3 mm on the surface
-            assert len(fy) > 4000 and np.median(d) < 0.0025 * span
+            assert len(fy) > 2500 and np.median(d) < 0.0025 * span
             # the pushed depths (~15 mm off) do not survive the consistency check
             assert np.percentile(distance_to_mesh(rec.view_clouds[2].points, truth), 90) < 0.003 * span
     assert fills[0] < fills[2] / 3
+
+
+def test_a_mirror_image_behind_the_skin_is_refused(flight):
+    """A highlight on a shiny convex skin moves with the viewpoint, and the views that see it match its virtual
+    image a few mm behind the skin, consistently among themselves. The views that see plain skin there hold a
+    depth just in front of that image: with ``occlusion_gap_rel`` they count against it, without it they count
+    as occluded and the image survives."""
+    cfg, truth, fl = flight
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl]
+    sparse, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+    base = DenseConfig(threads=2, fill_radius_px=0, min_consistent=2, occlusion_gap_rel=0.0)
+    rec = DenseReconstructor(base)
+    for v in views:
+        rec.add_view(v)
+    rec.set_points(sparse)
+    for i in range(len(views)):
+        rec.compute_depth(i)
+    # a virtual layer 25 mm behind the right wing's skin, matched densely in views 0, 1 and 2; the other views
+    # hold the skin itself there (as their fills of the plain paint would)
+    v1 = views[1]
+    ys, xs = np.nonzero(rec._roi(v1) & (v1.label == 2))
+    rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v1.K).T
+    centre = np.median((rays * fl[1][2].depth[ys, xs, None] - v1.t) @ v1.R, axis=0)
+    gap, radius = 0.025, 0.06
+    for j in range(len(views)):
+        v, dm = views[j], rec.depth_maps[j]
+        ys, xs = np.nonzero(rec._roi(v))
+        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
+        true_depth = fl[j][2].depth[ys, xs]
+        X = (rays * true_depth[:, None] - v.t) @ v.R
+        near = np.linalg.norm(X - centre, axis=1) < (radius if j < 3 else 2 * radius)
+        if j >= 3:
+            dm.depth[ys[near], xs[near]] = true_depth[near]
+            dm.measured[ys[near], xs[near]] = True
+            continue
+        n = truth.face_normals()[closest_face(X[near], truth)] @ v.R.T      # camera frame
+        r = rays[near] / np.linalg.norm(rays[near], axis=1, keepdims=True)
+        t = gap / np.abs(np.sum(n * r, axis=1))                             # along the ray to the offset skin
+        dm.depth[ys[near], xs[near]] = (true_depth[near] + t / np.linalg.norm(rays[near], axis=1)).astype(np.float32)
+        dm.measured[ys[near], xs[near]] = True
+    kept = {}
+    for rule in (0.0, 0.05):
+        other = DenseReconstructor(dataclasses.replace(base, occlusion_gap_rel=rule))
+        for v in views:
+            other.add_view(v)
+        other.set_points(sparse)
+        other.depth_maps = rec.depth_maps
+        pts = other.fuse([1]).points
+        behind = (np.linalg.norm(pts - centre, axis=1) < radius) & (distance_to_mesh(pts, truth) > gap / 2)
+        kept[rule] = (int(behind.sum()), len(pts))
+    print(kept)
+    assert kept[0.0][0] > 60                       # without the rule the image is kept
+    assert kept[0.05][0] < 0.1 * kept[0.0][0]      # with it, it is not
+    # ... and the rule costs little of the rest of the view
+    assert kept[0.05][1] - kept[0.05][0] > 0.8 * (kept[0.0][1] - kept[0.0][0])

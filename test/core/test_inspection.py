@@ -85,6 +85,26 @@ def test_undamaged_aircraft_gives_no_finding(aircraft):
     assert res.findings == [] and res.stats["p90_abs_mm"] < 0.6
 
 
+def test_interpolated_points_cannot_make_a_finding(aircraft):
+    """A smooth 4 mm dent in the dense cloud is a dent when its points were measured, and no finding
+    when they are hole fills (confidence under measured_confidence): a fill interpolates, it cannot see a dent."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 150_000, 0.0003, 5)
+    wing = np.nonzero(cloud.parts == 2)[0]
+    centre = cloud.points[wing[np.argmin(np.abs(cloud.points[wing, 1] + 0.25 * PARAMS.span_m))]]
+    r = np.linalg.norm(cloud.points - centre, axis=1) / 0.035
+    patch = r < 1
+    cloud.points[patch] -= (0.004 * (1 - r[patch] ** 2) ** 2)[:, None] * cloud.normals[patch]   # a smooth dent
+    found = {}
+    for conf in (0.9, 0.125):
+        cloud.confidence[patch] = conf
+        mesh, _ = poisson_mesh(cloud)
+        found[conf] = compare_to_reference(mesh, ref, DeviationConfig(), cloud).findings
+    assert len(found[0.9]) == 1 and found[0.9][0]["kind"] == "dent" and found[0.9][0]["part"] == "right_wing"
+    assert abs(found[0.9][0]["depth_mm"] + 4.0) < 1.0 and np.linalg.norm(found[0.9][0]["center_m"] - centre) < 0.01
+    assert found[0.125] == []
+
+
 def test_bad_input_becomes_a_report_error(aircraft, tmp_path):
     ref, _, damaged = aircraft
     with pytest.raises(SurfaceError, match="at least"):

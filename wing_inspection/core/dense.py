@@ -83,6 +83,9 @@ class DenseConfig:
         "help": "hole fill model of inverse depth: 1 plane, 2 quadratic (follows curved skins across a panel)"})
     fill_max_residual: float = field(default=0.008, metadata={
         "help": "refuse a fill whose fit residual exceeds this share of the depth"})
+    fill_max_offcentre: float = field(default=0.5, metadata={
+        "help": "refuse a fill whose supporting pixels' centroid lies farther than this share of the radius from "
+                "it (one-sided support: an extrapolation, e.g. up to a cylinder's silhouette)"})
     fill_from_confirmed: bool = field(default=True, metadata={
         "help": "fill holes before fusion, from the measured depths another view confirms (else at depth "
                 "computation from every measured depth)"})
@@ -101,6 +104,9 @@ class DenseConfig:
         "help": "largest angle between a view and the views that may confirm its depths"})
     geo_px: float = field(default=2.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
     geo_rel_depth: float = field(default=0.003, metadata={"help": "relative depth tolerance of the check"})
+    occlusion_gap_rel: float = field(default=0.05, metadata={
+        "help": "a check view whose surface lies in front of a depth by less than this share of the depth, and "
+                "faces it, disagrees (a highlight's virtual image lies a few mm behind a shiny convex skin); 0: off"})
     voxel_m: float = field(default=0.0, metadata={"help": "fusion voxel (m); 0: the median ground sample distance"})
     mask_erode_px: int = field(default=2, metadata={
         "help": "shrink the masks by this much: windows on the silhouette straddle a depth edge"})
@@ -434,7 +440,7 @@ class DenseReconstructor:
         if fill_now:
             depth = fill_depth_holes(depth, v.label if (self.cfg.use_masks and v.label is not None) else
                                      roi.astype(np.uint8), self.cfg.fill_radius_px, self.cfg.fill_max_residual,
-                                     self.cfg.fill_order)
+                                     self.cfg.fill_order, self.cfg.fill_max_offcentre)
             conf = np.where(measured, conf, np.where(np.isfinite(depth), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
         return DepthMap(depth, _normals_from_depth(depth, v), conf, sources, seconds, measured, filled=fill_now)
 
@@ -547,11 +553,13 @@ class DenseReconstructor:
         return dm.depth if dm.measured is None else np.where(dm.measured, dm.depth, np.nan)
 
     def _confirm(self, i: int, ys: np.ndarray, xs: np.ndarray, d: np.ndarray, filled_ok,
-                 measured_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 measured_only: bool = False, normals: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """How many check views' depth maps agree with view ``i``'s depths ``d`` at pixels (``ys``, ``xs``), how
         many hold an unoccluded depth there at all, and the sum of the agreeing 3-D points (the view's own
         included). ``filled_ok``: per pixel, may a filled depth of another view confirm it; ``measured_only``: use
-        the other views' measured depths alone."""
+        the other views' measured depths alone; ``normals`` (world, per pixel): with ``occlusion_gap_rel``, a view
+        whose surface lies just in front of the point and faces it counts as holding a depth there."""
         v = self.views[i]
         rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
         Xw = (rays * d[:, None] - v.t) @ v.R
@@ -585,7 +593,14 @@ class DenseReconstructor:
             count += good
             # views that have a depth there and are not occluded in front of the point (a depth beyond it is
             # a disagreement: view j sees through where the point would be)
-            seen += ok & (dsrc > z * (1 - 3 * self.cfg.geo_rel_depth))
+            near = dsrc > z * (1 - 3 * self.cfg.geo_rel_depth)
+            if self.cfg.occlusion_gap_rel > 0 and normals is not None:
+                # ... and a surface just in front of the point, facing view j as the point does, is the same skin
+                # seen where the point is not: the point lies behind the skin (a mirror image), not behind a wing
+                to_j = -s.R.T @ s.t - Xw
+                facing = np.einsum("nd,nd->n", normals, to_j) > 0.2 * np.linalg.norm(to_j, axis=1)
+                near |= facing & (dsrc > z * (1 - self.cfg.occlusion_gap_rel))
+            seen += ok & near
             acc[good] += Xj[good]
         return count, seen, acc
 
@@ -608,7 +623,7 @@ class DenseReconstructor:
         roi = self._roi(v)
         label = v.label if (self.cfg.use_masks and v.label is not None) else roi.astype(np.uint8)
         filled = fill_depth_holes(support, label, self.cfg.fill_radius_px, self.cfg.fill_max_residual,
-                                  self.cfg.fill_order)
+                                  self.cfg.fill_order, self.cfg.fill_max_offcentre)
         new = np.where(np.isfinite(own), own, np.where(roi, filled, np.nan)).astype(np.float32)
         dm.depth = new
         dm.normal = _normals_from_depth(new, v)
@@ -622,7 +637,7 @@ class DenseReconstructor:
         # a filled depth must be confirmed by measured depths, not by other views' fills (unless told otherwise)
         filled_ok = (np.ones(len(ys), bool) if (self.cfg.fill_confirm_fills or dm.measured is None)
                      else dm.measured[ys, xs])
-        count, seen, acc = self._confirm(i, ys, xs, dm.depth[ys, xs], filled_ok)
+        count, seen, acc = self._confirm(i, ys, xs, dm.depth[ys, xs], filled_ok, normals=dm.normal[ys, xs])
         # with many views around, a few agreeing ones are not enough: a wrong depth finds some by chance
         keep = (count >= self.cfg.min_consistent) & (count >= self.cfg.min_consistent_ratio * seen)
         pts = acc[keep] / (count[keep, None] + 1)

@@ -45,6 +45,11 @@ class DeviationConfig:
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=8, metadata={
         "help": "vertices with fewer dense points around them get no deviation (holes, trimmed borders)"})
+    measured_confidence: float = field(default=0.3, metadata={
+        "help": "dense points of lower confidence are interpolated (hole fills of textureless skin): they shape "
+                "the mesh, but a vertex's deviation comes from the measured points when it has min_measured of "
+                "them, and a finding's core needs measured points (a fill cannot see a dent)"})
+    min_measured: int = field(default=3, metadata={"help": "measured dense points a vertex needs (see above)"})
     icp_max_mm: float = field(default=15.0, metadata={"help": "ICP correspondence distance (reference units: mm)"})
     min_overlap: float = field(default=0.5, metadata={"help": "least share of vertices within icp_max_mm after ICP"})
     alignment: str = field(default="auto", metadata={"help": "auto (parts, else FPFH), parts, fpfh, given, none"})
@@ -269,6 +274,7 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     adj = _vertex_adjacency(aligned)
     areas = vertex_areas(aligned)
     support = views = None
+    measured = np.ones(len(V), bool)   # where a deviation may seed a finding
     if cloud is not None and len(cloud):
         # robust: the median signed distance of the measured points around each vertex, so Poisson's
         # interpolation over holes and single outliers never make a finding
@@ -285,7 +291,12 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         with warnings.catch_warnings():  # all-NaN rows: vertices without support
             warnings.simplefilter("ignore", RuntimeWarning)
             dev = np.nanmedian(vals, axis=1)
-        dev[support < cfg.min_support] = np.nan
+            dev[support < cfg.min_support] = np.nan
+            if cloud.confidence is not None:
+                meas = ok & (cloud.confidence[np.minimum(nn, len(sd) - 1)] >= cfg.measured_confidence)
+                measured = meas.sum(1) >= cfg.min_measured
+                dm = np.nanmedian(np.where(meas, vals, np.nan)[measured], axis=1)
+                dev[measured] = dm
         if cloud.views is not None:
             views = cloud.views[np.minimum(nn[:, 0], len(cp) - 1)].astype(float)
     else:
@@ -305,7 +316,7 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
         # (beyond the tolerance) is big enough; one damage stays one finding instead of fragments
         for region in find_regions(aligned, signed > 0.5 * tol, adj):
-            core = region[signed[region] > tol]
+            core = region[(signed[region] > tol) & measured[region]]
             if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
                 continue
             findings.append(_finding(aligned, region, dev, areas, kind, support, views))
