@@ -85,9 +85,10 @@ def test_undamaged_aircraft_gives_no_finding(aircraft):
     assert res.findings == [] and res.stats["p90_abs_mm"] < 0.6
 
 
-def test_interpolated_points_cannot_make_a_finding(aircraft):
-    """A smooth 4 mm dent in the dense cloud is a dent when its points were measured, and no finding
-    when they are hole fills (confidence under measured_confidence): a fill interpolates, it cannot see a dent."""
+def test_interpolated_points_lower_a_findings_confidence(aircraft):
+    """A smooth 4 mm dent in the dense cloud is a confident finding when its points were measured; when they are
+    hole fills (confidence under measured_confidence) it is still reported, at the depth the fills give, but its
+    confidence says that stereo did not measure it."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 5)
     wing = np.nonzero(cloud.parts == 2)[0]
@@ -100,9 +101,12 @@ def test_interpolated_points_cannot_make_a_finding(aircraft):
         cloud.confidence[patch] = conf
         mesh, _ = poisson_mesh(cloud)
         found[conf] = compare_to_reference(mesh, ref, DeviationConfig(), cloud).findings
-    assert len(found[0.9]) == 1 and found[0.9][0]["kind"] == "dent" and found[0.9][0]["part"] == "right_wing"
-    assert abs(found[0.9][0]["depth_mm"] + 4.0) < 1.0 and np.linalg.norm(found[0.9][0]["center_m"] - centre) < 0.01
-    assert found[0.125] == []
+        assert len(found[conf]) == 1 and found[conf][0]["kind"] == "dent" and found[conf][0]["part"] == "right_wing"
+        assert -5.0 < found[conf][0]["depth_mm"] < -2.5   # smoothed by the 5 mm support and Poisson
+        assert np.linalg.norm(found[conf][0]["center_m"] - centre) < 0.01
+    print(found)
+    assert found[0.9][0]["measured_share"] == 1.0 and found[0.9][0]["confidence"] > 0.9
+    assert found[0.125][0]["measured_share"] < 0.3 and found[0.125][0]["confidence"] < 0.3
 
 
 def test_bad_input_becomes_a_report_error(aircraft, tmp_path):

@@ -10,7 +10,8 @@
    the reference face normal: negative is into the skin).
 3. **Findings**: vertices beyond ``tolerance_mm`` form connected regions over the mesh; regions of at
    least ``min_area_mm2`` become findings with part, centre (aircraft frame), extent, area, signed max
-   depth and a confidence from point density and view count. With a reference that has colours (an
+   depth and a confidence from point density, view count and the share of the region that stereo measured
+   (the rest of a textureless skin is hole fills, which interpolate). With a reference that has colours (an
    earlier inspection), colour residuals flag texture-only damage (``kind: paint``) the same way.
 """
 
@@ -48,7 +49,7 @@ class DeviationConfig:
     measured_confidence: float = field(default=0.3, metadata={
         "help": "dense points of lower confidence are interpolated (hole fills of textureless skin): they shape "
                 "the mesh, but a vertex's deviation comes from the measured points when it has min_measured of "
-                "them, and a finding's core needs measured points (a fill cannot see a dent)"})
+                "them, and a finding's confidence scales with the share of it so measured"})
     min_measured: int = field(default=3, metadata={"help": "measured dense points a vertex needs (see above)"})
     icp_max_mm: float = field(default=15.0, metadata={"help": "ICP correspondence distance (reference units: mm)"})
     min_overlap: float = field(default=0.5, metadata={"help": "least share of vertices within icp_max_mm after ICP"})
@@ -237,7 +238,7 @@ def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[n
 
 
 def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.ndarray, kind: str,
-             support: np.ndarray | None, views: np.ndarray | None) -> dict:
+             support: np.ndarray | None, views: np.ndarray | None, measured: np.ndarray | None = None) -> dict:
     pts = mesh.vertices[region]
     w = np.abs(dev[region]) * areas[region]
     center = (pts * w[:, None]).sum(0) / max(w.sum(), 1e-18)
@@ -253,10 +254,13 @@ def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.
     part = Part(int(np.bincount(parts, minlength=5)[1:].argmax() + 1)) if parts.any() else Part.BACKGROUND
     dens = float(np.clip(np.median(support[region]) / 4.0, 0, 1)) if support is not None else 0.5
     vc = float(np.clip(np.median(views[region]) / 5.0, 0, 1)) if views is not None else 0.5
+    # the share of the region measured by stereo (the rest rests on hole fills of textureless skin)
+    meas = float(np.mean(measured[region])) if measured is not None else 1.0
     return {"part": part.label, "center_m": [round(float(v), 5) for v in center],
             "depth_mm": round(float(dev[region][k]) * 1000, 3) if kind != "paint" else 0.0,
             "area_mm2": round(float(areas[region].sum()) * 1e6, 1), "extent_mm": round(extent * 1000, 2),
-            "confidence": round(float(np.sqrt(dens * vc)), 3), "kind": kind, "vertices": int(len(region))}
+            "confidence": round(float(np.sqrt(dens * vc) * meas), 3), "measured_share": round(meas, 3), "kind": kind,
+            "vertices": int(len(region))}
 
 
 def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: DeviationConfig = DeviationConfig(),
@@ -274,7 +278,7 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     adj = _vertex_adjacency(aligned)
     areas = vertex_areas(aligned)
     support = views = None
-    measured = np.ones(len(V), bool)   # where a deviation may seed a finding
+    measured = np.ones(len(V), bool)   # vertices whose deviation stereo measured (not only hole fills)
     if cloud is not None and len(cloud):
         # robust: the median signed distance of the measured points around each vertex, so Poisson's
         # interpolation over holes and single outliers never make a finding
@@ -316,10 +320,10 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
         # (beyond the tolerance) is big enough; one damage stays one finding instead of fragments
         for region in find_regions(aligned, signed > 0.5 * tol, adj):
-            core = region[(signed[region] > tol) & measured[region]]
+            core = region[signed[region] > tol]
             if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
                 continue
-            findings.append(_finding(aligned, region, dev, areas, kind, support, views))
+            findings.append(_finding(aligned, region, dev, areas, kind, support, views, measured))
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
         rt = cKDTree(reference.vertices)
         _, nn = rt.query(V, k=1)
