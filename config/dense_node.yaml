@@ -37,6 +37,7 @@ dense_node:
     fill_max_offcentre: 0.5
     fill_from_confirmed: true
     fill_support_views: 2
+    fill_support_ratio: 0.4
     fill_confirm_fills: true
     min_consistent: 3
     min_consistent_ratio: 0.6

@@ -208,7 +208,8 @@ def test_fills_rest_on_confirmed_depths_only(flight):
     span = cfg.aircraft.span_m
     fills = {}
     for support in (2, 0):
-        rec = DenseReconstructor(DenseConfig(threads=2, fill_support_views=support))
+        rec = DenseReconstructor(DenseConfig(threads=2, fill_support_views=support,
+                                             fill_support_ratio=DenseConfig().fill_support_ratio if support else 0.0))
         for v in views:
             rec.add_view(v)
         rec.set_points(sparse)

@@ -91,6 +91,9 @@ class DenseConfig:
                 "computation from every measured depth)"})
     fill_support_views: int = field(default=2, metadata={
         "help": "with fill_from_confirmed: other views' measured depths that must confirm a supporting depth"})
+    fill_support_ratio: float = field(default=0.4, metadata={
+        "help": "... and that share of the check views holding an unoccluded measured depth there (a highlight's "
+                "virtual image, confirmed by the few views that see the highlight, must not carry fills)"})
     fill_confirm_fills: bool = field(default=True, metadata={
         "help": "let other views' filled depths confirm a filled depth (else only measured depths do)"})
     min_consistent: int = field(default=3, metadata={"help": "other views' depth maps that must agree with a depth"})
@@ -617,8 +620,9 @@ class DenseReconstructor:
         ys, xs = np.nonzero(np.isfinite(own))
         support = np.full(v.shape, np.nan, np.float32)
         if len(ys):
-            count, _, _ = self._confirm(i, ys, xs, own[ys, xs], True, measured_only=True)
-            k = count >= self.cfg.fill_support_views
+            count, seen, _ = self._confirm(i, ys, xs, own[ys, xs], True, measured_only=True,
+                                           normals=dm.normal[ys, xs])
+            k = (count >= self.cfg.fill_support_views) & (count >= self.cfg.fill_support_ratio * seen)
             support[ys[k], xs[k]] = own[ys[k], xs[k]]
         roi = self._roi(v)
         label = v.label if (self.cfg.use_masks and v.label is not None) else roi.astype(np.uint8)
