@@ -11,7 +11,9 @@
      "figures": {"<section>": [{"caption", "file"}]}, "errors": [{"stage", "message"}]}
 
 ``depth_mm`` is signed: negative into the skin (dent), positive out of it (bump); ``kind`` is ``dent``,
-``bump`` or ``paint`` (colour only). The HTML embeds every figure as a data URI, so the one file can be
+``bump`` or ``paint`` (colour only). Findings may carry more keys: ``measured_share`` (0..1, the share of the
+region that stereo measured; the rest rests on hole fills of textureless skin, and ``confidence`` is scaled by
+it) and ``vertices`` (mesh vertices in the region). The HTML embeds every figure as a data URI, so the one file can be
 mailed or archived; the PNGs are also kept in ``figures/``.
 """
 
