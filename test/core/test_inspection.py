@@ -109,33 +109,6 @@ def test_interpolated_points_lower_a_findings_confidence(aircraft):
     assert found[0.125][0]["measured_share"] < 0.3 and found[0.125][0]["confidence"] < 0.3
 
 
-def test_two_dents_joined_by_a_shallow_band_are_two_findings(aircraft):
-    """Two 4 mm dents 12 cm apart, joined by a 0.9 mm trough (beyond half the tolerance, not beyond it): the
-    hysteresis region holds both, and each dent is reported on its own at its own centre."""
-    ref, _, _ = aircraft
-    cloud = _cloud(ref, 150_000, 0.0003, 6)
-    P = cloud.points
-    upper = (cloud.parts == 2) & (cloud.normals[:, 2] > 0.5)      # the wing's upper skin only
-    wing = np.nonzero(upper)[0]
-    c1 = P[wing[np.argmin(np.abs(P[wing, 1] + 0.22 * PARAMS.span_m) + np.abs(P[wing, 0] - np.median(P[wing, 0])))]]
-    c2 = P[wing[np.argmin(np.linalg.norm(P[wing] - (c1 + [0, -0.12, 0]), axis=1))]]
-    push = np.zeros(len(P))
-    for c in (c1, c2):
-        r = np.linalg.norm(P - c, axis=1) / 0.035
-        push += np.where((r < 1) & upper, 0.004 * (1 - r ** 2) ** 2, 0)
-    u = (c2 - c1) / np.linalg.norm(c2 - c1)
-    along = np.clip((P - c1) @ u, 0, np.linalg.norm(c2 - c1))
-    d = np.linalg.norm(P - (c1 + along[:, None] * u), axis=1) / 0.02
-    push += np.where((d < 1) & upper, 0.0009 * (1 - d ** 2) ** 2, 0)
-    cloud.points -= push[:, None] * cloud.normals
-    mesh, _ = poisson_mesh(cloud)
-    res = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
-    dents = [f for f in res.findings if f["kind"] == "dent"]
-    assert len(dents) == 2, res.findings
-    for c in (c1, c2):
-        assert min(np.linalg.norm(np.asarray(f["center_m"]) - c) for f in dents) < 0.01
-
-
 def test_bad_input_becomes_a_report_error(aircraft, tmp_path):
     ref, _, damaged = aircraft
     with pytest.raises(SurfaceError, match="at least"):

@@ -205,27 +205,6 @@ def _vertex_adjacency(mesh: LabelledMesh):
     return coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
 
 
-def split_by_cores(mesh: LabelledMesh, region: np.ndarray, core: np.ndarray, areas: np.ndarray,
-                   cfg: DeviationConfig, adjacency) -> list[np.ndarray]:
-    """A hysteresis region holding two or more cores that are each big enough for a finding (two dents joined by
-    a shallow bias between them) is split: every vertex goes to the core nearest over the mesh edges. With fewer
-    such cores the region stays one finding."""
-    from scipy.sparse.csgraph import dijkstra
-
-    cores = [c for c in find_regions(mesh, np.isin(np.arange(len(mesh.vertices)), region) & core, adjacency)
-             if len(c) >= cfg.min_vertices and areas[c].sum() * 1e6 >= cfg.min_area_mm2]
-    if len(cores) < 2:
-        return [region]
-    sub = adjacency[region][:, region]
-    seeds = np.concatenate([np.searchsorted(region, c) for c in cores])
-    owner_of_seed = np.concatenate([np.full(len(c), k) for k, c in enumerate(cores)])
-    _, _, source = dijkstra(sub, directed=False, indices=seeds, min_only=True, return_predecessors=True)
-    lookup = np.full(len(region), -1)
-    lookup[seeds] = owner_of_seed
-    owner = np.where(source >= 0, lookup[np.maximum(source, 0)], -1)
-    return [region[owner == k] for k in range(len(cores))]
-
-
 def vertex_areas(mesh: LabelledMesh) -> np.ndarray:
     a = mesh.face_areas() / 3.0
     out = np.zeros(len(mesh.vertices))
@@ -259,14 +238,10 @@ def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[n
 
 
 def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.ndarray, kind: str,
-             support: np.ndarray | None, views: np.ndarray | None, measured: np.ndarray | None = None,
-             centre_of: np.ndarray | None = None) -> dict:
+             support: np.ndarray | None, views: np.ndarray | None, measured: np.ndarray | None = None) -> dict:
     pts = mesh.vertices[region]
-    # the centre: deviation- and area-weighted, over the core beyond the tolerance when given (the halo
-    # between half the tolerance and the tolerance may reach along a shallow trough)
-    ci = region if centre_of is None or len(centre_of) == 0 else centre_of
-    w = np.abs(dev[ci]) * areas[ci]
-    center = (mesh.vertices[ci] * w[:, None]).sum(0) / max(w.sum(), 1e-18)
+    w = np.abs(dev[region]) * areas[region]
+    center = (pts * w[:, None]).sum(0) / max(w.sum(), 1e-18)
     c = pts - pts.mean(0)
     if len(pts) >= 3:
         _, _, vt = np.linalg.svd(c, full_matrices=False)
@@ -348,9 +323,7 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
             core = region[signed[region] > tol]
             if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
                 continue
-            for part in split_by_cores(aligned, region, signed > tol, areas, cfg, adj):
-                findings.append(_finding(aligned, part, dev, areas, kind, support, views, measured,
-                                         centre_of=part[signed[part] > tol]))
+            findings.append(_finding(aligned, region, dev, areas, kind, support, views, measured))
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
         rt = cKDTree(reference.vertices)
         _, nn = rt.query(V, k=1)
