@@ -600,7 +600,7 @@ class DenseReconstructor:
             if self.cfg.occlusion_gap_rel > 0 and normals is not None:
                 # ... and a surface just in front of the point, facing view j as the point does, is the same skin
                 # seen where the point is not: the point lies behind the skin (a mirror image), not behind a wing
-                to_j = -s.R.T @ s.t - Xw
+                to_j = s.center - Xw
                 facing = np.einsum("nd,nd->n", normals, to_j) > 0.2 * np.linalg.norm(to_j, axis=1)
                 near |= facing & (dsrc > z * (1 - self.cfg.occlusion_gap_rel))
             seen += ok & near
