@@ -16,12 +16,14 @@ import numpy as np
 import torch
 
 from wing_inspection.core.evaluation import correspondence_errors
-from wing_inspection.core.features import FeatureConfig, extract_features, match_features, verify_matches
+from wing_inspection.core.features import (
+    FeatureConfig, extract_features, lightglue_uses_bf16, match_features, verify_matches)
 from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 CONFIGS = {
-    "aliked+lightglue": FeatureConfig(),
+    "aliked+lightglue": FeatureConfig(),  # bf16 where the CPU has AMX tiles (lightglue_precision auto)
+    "aliked+lightglue32": FeatureConfig(lightglue_precision="fp32"),
     "aliked+mutual_nn": FeatureConfig(matcher="mutual_nn", nn_threshold=0.9),
     "sift+mutual_nn": FeatureConfig(extractor="sift", matcher="mutual_nn", nn_threshold=0.9, ratio_test=0.85),
 }
@@ -34,7 +36,7 @@ def main() -> None:
     small = [cv2.resize(im, (1024, round(im.shape[0] * 1024 / im.shape[1])), interpolation=cv2.INTER_AREA) for im in images]
     K = np.loadtxt(DATA / "K.txt")
     times = {}
-    for name in ("aliked+lightglue", "sift+mutual_nn"):
+    for name in ("aliked+lightglue", "aliked+lightglue32", "sift+mutual_nn"):
         cfg = CONFIGS[name]
         extract_features(small[0], cfg)  # warm-up: weights, allocator
         t0 = time.perf_counter()
@@ -50,6 +52,8 @@ def main() -> None:
           f"ratio {ae / se:5.1f}x   (target ALIKED <= 1.2 s)")
     print(f"match one pair     : LightGlue {am:5.2f} s ({an:.0f} kp)   mutual NN on SIFT {sm:5.3f} s   "
           f"ratio {am / max(sm, 1e-9):5.1f}x   (target LightGlue <= 0.5 s at 2048 kp)")
+    print(f"LightGlue precision: {'bf16' if lightglue_uses_bf16('auto', 'cpu') else 'fp32'} (auto) {am:5.2f} s per pair, "
+          f"fp32 {times['aliked+lightglue32'][1]:5.2f} s, ratio {times['aliked+lightglue32'][1] / am:4.2f}x")
 
     cfg = SimConfig.from_preset("demo")
     views = [(r, cam, f.cam_from_world) for f, cam, r in render_flight(cfg, keep=lambda f: f.orbit == 1)[:7]]

@@ -13,11 +13,12 @@ feature_node:
     matcher: lightglue
     max_keypoints: 2048
     resize_long_edge: 1024
-    detection_threshold: 0.2
+    detection_threshold: 0.01
     keypoint_threshold: 0.02
     nn_threshold: 0.5
     ratio_test: 0.0
     superpoint_weights: ''
     lightglue_threshold: 0.1
+    lightglue_precision: auto
     min_local_contrast: 2.0
     device: auto

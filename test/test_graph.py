@@ -18,6 +18,8 @@ from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
 # dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
+# 640 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.4 s (three full runs here)
+KEYPOINTS = 640
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
           DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
 
@@ -35,6 +37,7 @@ def _graph_cmd(sim, out, *extra, verb="graph"):
     bag = ["--bag", str(bag_path_for(sim, "mcap"))] if verb == "graph" else [str(bag_path_for(sim, "mcap"))]
     return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
             "--timeout", "900", "--set", "feature_node.resize_long_edge=0",
+            "--set", f"feature_node.max_keypoints={KEYPOINTS}",
             "--set", "inspection_node.settle_s=3.0", "--set", "pose_node.update_every=6", *extra]
 
 
@@ -120,7 +123,8 @@ def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
     offline = tmp_path / "offline"
     proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "inspect", str(bag_path_for(sim, "mcap")),
                            "--out", str(offline), "--reference", str(sim / "truth" / "aircraft_reference.ply"),
-                           "--board", "9x6"], capture_output=True, text=True, timeout=1200)
+                           "--board", "9x6", "--max-keypoints", str(KEYPOINTS)], capture_output=True, text=True,
+                          timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
     runs = {"graph": (graph_run / "poses" / "poses.json", graph_run / "dense" / "dense_points.ply",

@@ -302,7 +302,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
     cfg = PipelineConfig(reference_path=args.reference or "", segmenter_path=args.segmenter or "",
                          max_images=args.max_images, dense_views=args.dense_views, fig17_views=args.fig17_views,
-                         aircraft_id=args.aircraft_id, use_masks=not args.no_masks)
+                         aircraft_id=args.aircraft_id, use_masks=not args.no_masks, max_keypoints=args.max_keypoints)
     board = (args.board[0], args.board[1], args.square_mm / 1000.0) if args.board else None
     res = run_pipeline(args.bag, Path(args.out), cfg, board=board)
     for i, f in enumerate(res["inspection"]["findings"]):
@@ -526,6 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-images", type=int, default=500)
     p.add_argument("--dense-views", type=int, default=0, help="views of the dense stage (0: all)")
     p.add_argument("--fig17-views", type=int, default=8, help="views of the unmasked comparison run (0: skip)")
+    p.add_argument("--max-keypoints", type=int, default=2048,
+                   help="ALIKED keypoints per image (fewer: faster LightGlue on CPU, less accurate poses)")
     p.add_argument("--no-masks", action="store_true",
                    help="no part segmentation; dense on whole images (scenes that are not aircraft)")
     p.add_argument("--aircraft-id", default="aircraft")

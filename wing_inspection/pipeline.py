@@ -39,6 +39,9 @@ class PipelineConfig:
     fig17_views: int = field(default=8, metadata={"help": "views of the unmasked dense run for Fig. 17 (0: skip)"})
     aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: default)"})
+    max_keypoints: int = field(default=2048, metadata={
+        "help": "ALIKED keypoints per image; LightGlue's time per pair grows with it (2 CPU cores, fp32: ~2.5 s "
+                "at 2048, ~0.8 s at 1024), pose accuracy too (demo flight: 0.134 % of span at 2048, 0.209 % at 1024)"})
     use_masks: bool = field(default=True, metadata={
         "help": "segment the parts and densify inside them; off: no segmentation, dense on whole images "
                 "(scenes that are not aircraft, Fig. 17a)"})
@@ -162,10 +165,13 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     print("[pipeline] modules 2+3: features, matches, poses")
     t0 = time.perf_counter()
     per_image_cam = {i: cams[i.split("/")[0]] for i in images}
-    # one time-ordered stream: drones flying together interleave, so neighbours in time are cross-drone pairs
+    # one time-ordered stream: drones flying together interleave, so neighbours in time are cross-drone pairs;
+    # window 2 + 2 retrieved: as accurate as window 4 on the demo flight (0.140 against 0.134 % of span) in 57 % of
+    # the LightGlue pairs
     stream = {"flight": sorted(images, key=lambda i: (flight["stamps"][i], i))}
-    model = run_sparse(images, per_image_cam, stream, out / "sparse", FeatureConfig(resize_long_edge=0),
-                       pair_cfg=PairConfig(mode="sequential", window=4, retrieval_k=2))
+    model = run_sparse(images, per_image_cam, stream, out / "sparse",
+                       FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints),
+                       pair_cfg=PairConfig(mode="sequential", window=2, retrieval_k=2))
     timings["poses"] = time.perf_counter() - t0
     memory["poses"] = meter.take()
     report.add_section("poses", {"registered": len(model.registered), "images": len(images),

@@ -47,6 +47,16 @@ def test_lightglue_matches_agree_with_truth(flight_views):
     assert share >= 0.75, f"{100 * share:.1f} % of LightGlue matches within 3 px"
 
 
+def test_bf16_lightglue_is_as_correct_as_fp32(flight_views):
+    # bf16 on CPU (the default where AMX tiles exist) runs without point pruning, so the match sets differ
+    # (~83 % shared); judged against the truth they must be as good
+    share32, _, good32 = precision(flight_views, FeatureConfig(lightglue_precision="fp32"))
+    share16, _, good16 = precision(flight_views, FeatureConfig(lightglue_precision="bf16"))
+    assert good16 >= 0.9 * good32 and share16 >= share32 - 0.03, (share32, good32, share16, good16)
+    with pytest.raises(FeatureError, match="lightglue_precision"):
+        FeatureConfig(lightglue_precision="fp8")
+
+
 def test_learned_matching_beats_the_baselines_on_low_texture_skin(flight_views):
     _, _, lg = precision(flight_views, FeatureConfig(), 0)
     _, _, nn = precision(flight_views, FeatureConfig(matcher="mutual_nn", nn_threshold=0.9), 0)
