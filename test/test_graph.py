@@ -17,9 +17,9 @@ from wing_inspection.io.bag import BagReader
 from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
-# dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
 # 640 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.4 s (three full runs here)
 KEYPOINTS = 640
+# dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
           DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
 
