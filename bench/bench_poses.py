@@ -4,6 +4,7 @@
    camera-centre and rotation errors after a similarity alignment, metric scale from noisy pose priors.
 2. ../shared/data/sceaux_castle (11 x 2832x2128): wing-inspect's extract + match + map against the COLMAP
    command-line pipeline (feature_extractor, exhaustive_matcher, mapper; Debian colmap, CPU) in the same run.
+Both run with the keypoint refinement (core/keypoint_refine.py) and without it, as its peer.
 Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap]
 """
 
@@ -26,14 +27,15 @@ from wing_inspection.sim.flight import SimConfig, render_flight
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 
 
-def simulated(tmp: Path) -> None:
+def simulated(tmp: Path, refine: bool = True) -> None:
     cfg = SimConfig.from_preset("demo", width=640, height=480)
     images, cams, seqs, truth = {}, {}, {}, {}
     for f, cam, r in render_flight(cfg):
         images[f.image_id], cams[f.image_id], truth[f.image_id] = r.rgb, cam, f.cam_from_world
         seqs.setdefault(f.drone, []).append(f.image_id)
     t0 = time.perf_counter()
-    model = run_sparse(images, cams, seqs, tmp / "sim", FeatureConfig(resize_long_edge=640), PoseConfig(),
+    model = run_sparse(images, cams, seqs, tmp / "sim", FeatureConfig(resize_long_edge=640, refine_keypoints=refine),
+                       PoseConfig(),
                        PairConfig(mode="sequential", window=4, retrieval_k=2), progress=False)
     t = time.perf_counter() - t0
     span = cfg.aircraft.span_m
@@ -41,14 +43,14 @@ def simulated(tmp: Path) -> None:
     rng = np.random.default_rng(0)
     priors = {k: camera_center(T) + rng.normal(0, 0.01 * span, 3) for k, T in truth.items()}
     scale, _ = scale_from_pose_priors(model, priors)
-    print(f"simulated flight: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
+    print(f"simulated flight, keypoint refinement {'on' if refine else 'off (peer)'}: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
     print(f"  centre error median {100 * e.center_median_frac:.3f} % of span (target 0.1 %), max {1000 * e.center_max_m:.1f} mm;"
           f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
     print(f"  metric scale from priors (1 % of span noise): {scale.metres_per_unit:.5f} m/unit +- {100 * scale.std / scale.metres_per_unit:.2f} %,"
           f" error against truth {100 * (scale.metres_per_unit / e.scale - 1):+.2f} %")
 
 
-def sceaux(tmp: Path, run_colmap: bool) -> None:
+def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> None:
     import cv2
 
     files = sorted(DATA.glob("*.JPG"))
@@ -57,12 +59,14 @@ def sceaux(tmp: Path, run_colmap: bool) -> None:
     K = np.loadtxt(DATA / "K.txt")
     cams = {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in images}
     t0 = time.perf_counter()
-    model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "ours", FeatureConfig(),
+    model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "ours", FeatureConfig(refine_keypoints=refine),
                        PoseConfig(refine_intrinsics=True), PairConfig(mode="exhaustive"), progress=False)
     t_ours = time.perf_counter() - t0
-    print(f"sceaux: wing-inspect {t_ours:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} points, "
+    print(f"sceaux, keypoint refinement {'on' if refine else 'off'}: wing-inspect {t_ours:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} points, "
           f"{model.mean_reproj_error_px:.3f} px")
-    peer = colmap_sparse(DATA, tmp / "colmap") if run_colmap else None
+    peer = colmap_sparse(DATA, tmp / "colmap") if run_colmap and refine else None
+    if not refine:
+        return
     if peer is None:
         print("  COLMAP CLI not run (missing or --skip-colmap)")
         return
@@ -76,8 +80,10 @@ def main() -> None:
     ap.add_argument("--skip-colmap", action="store_true")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        simulated(Path(tmp))
-        sceaux(Path(tmp), not args.skip_colmap)
+        for refine in (True, False):   # the refinement's peer: the detector's keypoints as they are
+            simulated(Path(tmp) / f"r{int(refine)}", refine)
+        for refine in (True, False):
+            sceaux(Path(tmp) / f"r{int(refine)}", not args.skip_colmap, refine)
 
 
 if __name__ == "__main__":

@@ -22,3 +22,6 @@ feature_node:
     lightglue_precision: auto
     min_local_contrast: 2.0
     device: auto
+    refine_keypoints: true
+    refine_half_window: 12
+    refine_min_ncc: 0.7

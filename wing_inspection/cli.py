@@ -244,7 +244,8 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
                     cameras[name] = cam or _read_camera(args.camera_info, rgb.shape[1], rgb.shape[0])
                     sequences.setdefault(drone, []).append(name)
     print(f"{len(images)} images from {len(sequences)} camera(s)")
-    model = run_sparse(images, cameras, sequences, Path(args.out), FeatureConfig(resize_long_edge=args.resize),
+    model = run_sparse(images, cameras, sequences, Path(args.out),
+                       FeatureConfig(resize_long_edge=args.resize, refine_keypoints=not args.no_refine_keypoints),
                        PoseConfig(refine_intrinsics=args.refine_intrinsics), PairConfig(mode=args.pairs))
     print(f"registered {len(model.registered)}/{len(images)} images, {len(model.points)} points, mean reprojection "
           f"error {model.mean_reproj_error_px:.3f} px; model up to scale (no pose priors or known length)")
@@ -302,7 +303,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
     cfg = PipelineConfig(reference_path=args.reference or "", segmenter_path=args.segmenter or "",
                          max_images=args.max_images, dense_views=args.dense_views, fig17_views=args.fig17_views,
-                         aircraft_id=args.aircraft_id, use_masks=not args.no_masks, max_keypoints=args.max_keypoints)
+                         aircraft_id=args.aircraft_id, use_masks=not args.no_masks, max_keypoints=args.max_keypoints,
+                         refine_keypoints=not args.no_refine_keypoints)
     board = (args.board[0], args.board[1], args.square_mm / 1000.0) if args.board else None
     res = run_pipeline(args.bag, Path(args.out), cfg, board=board)
     for i, f in enumerate(res["inspection"]["findings"]):
@@ -464,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-intrinsics", action="store_true", help="refine focal, principal point, distortion")
     p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential"])
     p.add_argument("--resize", type=int, default=1024, help="long edge the feature network sees")
+    p.add_argument("--no-refine-keypoints", action="store_true",
+                   help="keep the detector's keypoint positions (no local-affine refinement against earlier views)")
     p.add_argument("--max-images", type=int, default=500)
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_sparse)
@@ -528,6 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fig17-views", type=int, default=8, help="views of the unmasked comparison run (0: skip)")
     p.add_argument("--max-keypoints", type=int, default=2048,
                    help="ALIKED keypoints per image (fewer: faster LightGlue on CPU, less accurate poses)")
+    p.add_argument("--no-refine-keypoints", action="store_true",
+                   help="keep the detector's keypoint positions (no local-affine refinement against earlier views)")
     p.add_argument("--no-masks", action="store_true",
                    help="no part segmentation; dense on whole images (scenes that are not aircraft)")
     p.add_argument("--aircraft-id", default="aircraft")

@@ -42,6 +42,8 @@ class PipelineConfig:
     max_keypoints: int = field(default=2048, metadata={
         "help": "ALIKED keypoints per image; LightGlue's time per pair grows with it (2 CPU cores, fp32: ~2.5 s "
                 "at 2048, ~0.8 s at 1024), pose accuracy too (demo flight: 0.134 % of span at 2048, 0.209 % at 1024)"})
+    refine_keypoints: bool = field(default=True, metadata={
+        "help": "refine matched keypoints against earlier views (core/keypoint_refine.py; demo poses 0.16 -> 0.08 %)"})
     use_masks: bool = field(default=True, metadata={
         "help": "segment the parts and densify inside them; off: no segmentation, dense on whole images "
                 "(scenes that are not aircraft, Fig. 17a)"})
@@ -170,7 +172,8 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     # the LightGlue pairs
     stream = {"flight": sorted(images, key=lambda i: (flight["stamps"][i], i))}
     model = run_sparse(images, per_image_cam, stream, out / "sparse",
-                       FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints),
+                       FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints,
+                                     refine_keypoints=cfg.refine_keypoints),
                        pair_cfg=PairConfig(mode="sequential", window=2, retrieval_k=2))
     timings["poses"] = time.perf_counter() - t0
     memory["poses"] = meter.take()

@@ -298,7 +298,8 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
             dev[support < cfg.min_support] = np.nan
             if cloud.confidence is not None:
                 meas = ok & (cloud.confidence[np.minimum(nn, len(sd) - 1)] >= cfg.measured_confidence)
-                measured = meas.sum(1) >= cfg.min_measured
+                # min_support holds for every vertex: a few measured points at a trimmed border are no support
+                measured = (meas.sum(1) >= cfg.min_measured) & (support >= cfg.min_support)
                 dm = np.nanmedian(np.where(meas, vals, np.nan)[measured], axis=1)
                 dev[measured] = dm
         if cloud.views is not None:

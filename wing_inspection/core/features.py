@@ -59,6 +59,11 @@ class FeatureConfig:
     min_local_contrast: float = field(default=2.0, metadata={
         "help": "drop keypoints where the 9x9 grey-level std is below this (textureless skin, padding)"})
     device: str = field(default="auto", metadata={"help": "auto (CUDA when present), cpu or cuda"})
+    refine_keypoints: bool = field(default=True, metadata={
+        "help": "move each matched keypoint onto its match in the nearest earlier image (local-affine Lucas-Kanade, "
+                "core/keypoint_refine.py): demo flight poses 0.16 -> 0.08 % of span"})
+    refine_half_window: int = field(default=12, metadata={"help": "refinement window: (2 n + 1)^2 px"})
+    refine_min_ncc: float = field(default=0.7, metadata={"help": "keep a refined position only at this NCC or more"})
 
     def __post_init__(self) -> None:
         if self.extractor not in EXTRACTORS:

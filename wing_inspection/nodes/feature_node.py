@@ -3,6 +3,8 @@
 Inference runs on a worker thread fed by a bounded queue, so the executor never waits on the network.
 Each new image is matched with the previous ``window`` images and with the ``retrieval_k`` most
 similar older images in a bounded cache (loops of the orbit); every pair goes out as one Matches.
+Before the features go out, their matched keypoints are refined against the nearest earlier image that
+matched them (``refine_keypoints``, see core/keypoint_refine.py), so features precede their matches.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 from rclpy.node import Node
 
 from wing_inspection.core.features import FeatureConfig, FeatureError, Features, make_extractor, match_features
+from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, refine_keypoints
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, image_to_numpy
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
@@ -38,6 +41,20 @@ class FeatureNodeConfig:
                 "cross-drone pairs (e.g. ['drone1/camera','drone2/camera']); empty: this node's own image_raw"})
 
 
+@dataclass
+class _Cached:
+    """One earlier image: its (refined) features, retrieval signature, the detector's keypoints and the grey
+    image at the network's working size (uint8, for the keypoint refinement)."""
+
+    image_id: str
+    stamp: int
+    features: Features
+    descriptor: np.ndarray
+    detected: np.ndarray
+    gray: np.ndarray
+    scale: float
+
+
 def _global_descriptor(f: Features) -> np.ndarray:
     """Mean of the unit descriptors, normalised: a cheap retrieval signature for the cache."""
     if len(f) == 0:
@@ -53,6 +70,7 @@ class FeatureNode(Node):
         super().__init__("feature_node", **node_kwargs)
         self.node_cfg = declare_config(self, FeatureNodeConfig)
         self.cfg = declare_config(self, FeatureConfig)
+        self.refine = RefineConfig.from_features(self.cfg)
         self.kit = RclpyKit()
         self.extractor = make_extractor(self.cfg)  # load weights once, before any message
         if self.cfg.matcher == "lightglue":
@@ -129,19 +147,29 @@ class FeatureNode(Node):
         feats = self.extractor.extract(rgb, mask)
         image_id = f"{self.prefix[ns]}/{stamp}"
         frame = msg.header.frame_id
-        self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
-        partners = list(self.cache)[-self.node_cfg.window:] if self.node_cfg.window > 0 else []
+        # nearest in the stream first: the previous `window` images (latest first), then the retrieved ones
+        partners = list(self.cache)[-self.node_cfg.window:][::-1] if self.node_cfg.window > 0 else []
         older = list(self.cache)[:-self.node_cfg.window] if self.node_cfg.window > 0 else list(self.cache)
         if older and self.node_cfg.retrieval_k > 0 and len(feats):
             g = _global_descriptor(feats)
-            sims = [float(g @ entry[3]) for entry in older]
+            sims = [float(g @ entry.descriptor) for entry in older]
             partners += [older[i] for i in np.argsort(sims)[::-1][: self.node_cfg.retrieval_k]]
-        for other_id, other_stamp, other_feats, _ in partners:
-            m = match_features(other_feats, feats, self.cfg)
-            self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other_id, image_id1=image_id,
-                                                    stamp0_ns=other_stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
+        matches = [(other, match_features(other.features, feats, self.cfg)) for other in partners]
+        gray, scale = RefineImage.working_gray(rgb, self.cfg.resize_long_edge)
+        detected = feats.keypoints
+        if self.refine.enabled and matches:
+            # matched keypoints move onto their matches in earlier images; indices (so matches) do not change
+            prepared = RefineImage.from_gray(gray, scale, self.refine.blur_sigma)
+            refs = [RefineRef(o.features.keypoints, o.detected, RefineImage.from_gray(o.gray, o.scale,
+                                                                                     self.refine.blur_sigma), m.indices)
+                    for o, m in matches]
+            feats, _ = refine_keypoints(feats, prepared, refs, self.refine)
+        self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
+        for other, m in matches:
+            self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other.image_id, image_id1=image_id,
+                                                    stamp0_ns=other.stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
                                                     frame_id=frame))
-        self.cache.append((image_id, stamp, feats, _global_descriptor(feats)))
+        self.cache.append(_Cached(image_id, stamp, feats, _global_descriptor(feats), detected, gray, scale))
         self.processed += 1
 
     def destroy_node(self) -> None:

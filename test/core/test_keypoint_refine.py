@@ -1,0 +1,137 @@
+"""Keypoint refinement: detector-noisy matches on a faintly textured plane seen 25-50 degrees apart."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from wing_inspection.core.features import Features, Matches
+from wing_inspection.core.keypoint_refine import (
+    RefineConfig, RefineImage, RefineRef, _lk, refine_keypoints, refine_stream)
+
+W, H = 640, 480
+
+
+def _skin(rng: np.random.Generator, size: int = 1200) -> np.ndarray:
+    """Low-contrast grain like painted skin: blurred noise, ~6 grey levels of std around 150."""
+    t = cv2.GaussianBlur(rng.normal(0, 1, (size, size)).astype(np.float32), (0, 0), 2.0)
+    return 150 + 6 * t / t.std()
+
+
+def _homography(yaw_deg: float, shift: float) -> np.ndarray:
+    """Image of the texture plane (texture px -> image px) from a camera turned ``yaw_deg`` about its y axis."""
+    f = 600.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    a = np.radians(yaw_deg)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    # plane z = 0 in world (texture px at 1 mm), camera 700 mm in front, looking at (shift, 0)
+    c = np.array([shift + 700 * np.sin(a), 0, -700 * np.cos(a)])
+    t = -R @ c
+    S = np.array([[1, 0, -600], [0, 1, -600], [0, 0, 1]], float)   # texture centre at world origin
+    return K @ np.column_stack([R[:, 0], R[:, 1], t]) @ S
+
+
+def _view(tex: np.ndarray, Hm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    img = cv2.warpPerspective(tex, Hm, (W, H), flags=cv2.INTER_CUBIC, borderValue=0)
+    return np.clip(img + rng.normal(0, 0.7, img.shape), 0, 255).astype(np.uint8)
+
+
+def _map(Hm: np.ndarray, p: np.ndarray) -> np.ndarray:
+    q = np.column_stack([p, np.ones(len(p))]) @ Hm.T
+    return q[:, :2] / q[:, 2:]
+
+
+def _features(kp: np.ndarray) -> Features:
+    return Features(kp.astype(np.float32), np.ones(len(kp), np.float32), np.zeros((len(kp), 8), np.float32), (W, H))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(3)
+    tex = _skin(rng)
+    Hs = [_homography(a, s) for a, s in ((-25.0, -20.0), (0.0, 0.0), (25.0, 20.0))]
+    imgs = [_view(tex, Hm, rng) for Hm in Hs]
+    # points of the texture seen by all three views, well inside the images
+    g = np.stack(np.meshgrid(np.arange(420, 780, 18.0), np.arange(430, 770, 18.0)), -1).reshape(-1, 2)
+    truth = [_map(Hm, g) for Hm in Hs]
+    inside = np.all([(t[:, 0] > 20) & (t[:, 0] < W - 20) & (t[:, 1] > 20) & (t[:, 1] < H - 20) for t in truth], 0)
+    truth = [t[inside] for t in truth]
+    # a detector's independent localisation error: ~1.2 px per axis, at most 2.5 px
+    noisy = [t + np.clip(rng.normal(0, 1.2, t.shape), -2.5, 2.5) for t in truth]
+    return imgs, truth, noisy
+
+
+def test_refined_keypoints_land_on_the_true_correspondence(scene):
+    imgs, truth, noisy = scene
+    n = len(truth[0])
+    assert n > 200
+    ref_img, new_img = RefineImage.from_image(imgs[0]), RefineImage.from_image(imgs[1])
+    idx = np.column_stack([np.arange(n), np.arange(n)])
+    # the anchor (first view) is exact: the error left is the refinement's own
+    out, st = refine_keypoints(_features(noisy[1]), new_img, [RefineRef(truth[0], noisy[0], ref_img, idx)])
+    before = np.linalg.norm(noisy[1] - truth[1], axis=1)
+    after = np.linalg.norm(out.keypoints - truth[1], axis=1)
+    assert st["moved"] >= 0.9 * n
+    assert np.median(before) > 1.2
+    assert np.median(after) < 0.25, np.median(after)
+    assert np.mean(after < 1.0) > 0.95
+    # 50 degrees apart: translation-only Lucas-Kanade (no local affine) is biased by the perspective change
+    far = RefineImage.from_image(imgs[2])
+    out, _ = refine_keypoints(_features(noisy[2]), far, [RefineRef(truth[0], noisy[0], ref_img, idx)])
+    affine = np.median(np.linalg.norm(out.keypoints - truth[2], axis=1))
+    plain, _ = _lk(ref_img, far, truth[0], noisy[2], np.repeat(np.eye(2)[None], n, 0), RefineConfig())
+    assert affine < 0.25
+    assert np.median(np.linalg.norm(plain - truth[2], axis=1)) > 2 * affine
+
+
+def test_a_chain_of_views_keeps_one_track_consistent(scene):
+    """Three views in a stream: the third is refined against the second (nearest), whose keypoints were refined
+    against the first, so the track stays on one surface point across all three."""
+    imgs, truth, noisy = scene
+    n = len(truth[0])
+    ids = ["a", "b", "c"]
+    feats = {i: _features(k) for i, k in zip(ids, [truth[0], noisy[1], noisy[2]])}
+    ar = np.arange(n)
+    matches = {("a", "b"): Matches(np.column_stack([ar, ar]), np.ones(n)),
+               ("c", "b"): Matches(np.column_stack([ar, ar]), np.ones(n)),   # stored the other way round
+               ("a", "c"): Matches(np.column_stack([ar, ar]), np.ones(n))}
+    prepared = {i: RefineImage.from_image(im) for i, im in zip(ids, imgs)}
+    out, st = refine_stream(feats, matches, prepared, ids)
+    assert np.array_equal(out["a"].keypoints, feats["a"].keypoints)   # the first image anchors the chain
+    for k, i in ((1, "b"), (2, "c")):
+        err = np.linalg.norm(out[i].keypoints - truth[k], axis=1)
+        assert np.median(err) < 0.3, (i, np.median(err))
+    assert st["moved"] >= 1.8 * n
+    # disabled: nothing moves
+    same, _ = refine_stream(feats, matches, prepared, ids, RefineConfig(enabled=False))
+    assert all(np.array_equal(same[i].keypoints, feats[i].keypoints) for i in ids)
+
+
+def test_flat_images_and_few_matches_leave_keypoints_where_they_were(scene):
+    imgs, truth, noisy = scene
+    n = len(truth[0])
+    idx = np.column_stack([np.arange(n), np.arange(n)])
+    flat = RefineImage.from_image(np.full((H, W), 128, np.uint8))
+    out, st = refine_keypoints(_features(noisy[1]), flat, [RefineRef(truth[0], noisy[0], flat, idx)])
+    assert st["moved"] == 0 and np.array_equal(out.keypoints, _features(noisy[1]).keypoints)
+    ref_img, new_img = RefineImage.from_image(imgs[0]), RefineImage.from_image(imgs[1])
+    out, st = refine_keypoints(_features(noisy[1]), new_img, [RefineRef(truth[0], noisy[0], ref_img, idx[:5])])
+    assert st["moved"] == 0
+    empty, st = refine_keypoints(_features(np.zeros((0, 2))), new_img, [RefineRef(truth[0], noisy[0], ref_img,
+                                                                                 np.zeros((0, 2), int))])
+    assert len(empty) == 0 and st["moved"] == 0
+
+
+def test_a_large_image_is_refined_at_the_working_size(scene):
+    """Keypoints are in full-size pixels; the refinement runs at the network's size and maps back."""
+    imgs, truth, noisy = scene
+    n = len(truth[0])
+    big = [cv2.resize(im, (2 * W, 2 * H), interpolation=cv2.INTER_CUBIC) for im in imgs[:2]]
+    up = lambda p: (p + 0.5) * 2 - 0.5   # noqa: E731 - pixel centres at full size
+    ref_img, new_img = RefineImage.from_image(big[0], W), RefineImage.from_image(big[1], W)
+    assert ref_img.scale == pytest.approx(0.5) and ref_img.gray.shape == (H, W)
+    idx = np.column_stack([np.arange(n), np.arange(n)])
+    out, _ = refine_keypoints(_features(up(noisy[1])), new_img, [RefineRef(up(truth[0]), up(noisy[0]), ref_img, idx)])
+    err = np.linalg.norm(out.keypoints - up(truth[1]), axis=1)
+    assert np.median(err) < 0.6, np.median(err)   # 0.25 px at the working size, doubled
