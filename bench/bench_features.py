@@ -1,7 +1,8 @@
 """Module 2: speed and accuracy of ALIKED + LightGlue against mutual NN and OpenCV SIFT, in one run.
 
 * speed on the 11 real photos of ../shared/data/sceaux_castle (2832x2128) at 1024 px long edge;
-* share of matches within 3 px of the truth on adjacent views of the simulated demo flight;
+* share of matches within 3 px of the truth on adjacent views of the simulated demo flight, as matched and after
+  the keypoint refinement (what feature_node publishes);
 * geometrically verified matches (MAGSAC++ essential matrix, 1.5 px) on every adjacent real pair.
 Usage: .venv/bin/python bench/bench_features.py
 """
@@ -18,6 +19,7 @@ import torch
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
     FeatureConfig, extract_features, lightglue_uses_bf16, match_features, verify_matches)
+from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, refine_stream
 from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
@@ -58,18 +60,31 @@ def main() -> None:
     cfg = SimConfig.from_preset("demo")
     views = [(r, cam, f.cam_from_world) for f, cam, r in render_flight(cfg, keep=lambda f: f.orbit == 1)[:7]]
     print(f"simulated demo flight, {len(views) - 1} adjacent pairs ({cfg.width}x{cfg.height}, 15 deg, two drones):")
-    for name, fc in CONFIGS.items():
+    def share(name, feats, matches):
         good = checked = total = 0
-        for (r0, c0, T0), (r1, c1, T1) in zip(views, views[1:]):
-            f0, f1 = extract_features(r0.rgb, fc), extract_features(r1.rgb, fc)
-            m = match_features(f0, f1, fc)
-            e = correspondence_errors(f0.keypoints, f1.keypoints, m.indices, c0, T0, r0.depth, c1, T1, r1.depth)
+        for k, m in enumerate(matches):
+            (r0, c0, T0), (r1, c1, T1) = views[k], views[k + 1]
+            e = correspondence_errors(feats[k].keypoints, feats[k + 1].keypoints, m.indices, c0, T0, r0.depth,
+                                      c1, T1, r1.depth)
             ok = np.isfinite(e)
             good += int(np.sum(e[ok] < 3))
             checked += int(ok.sum())
             total += len(m)
-        print(f"  {name:<18} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within 3 px "
-              f"({good} correct)")
+        print(f"  {name:<26} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within "
+              f"3 px ({good} correct)")
+
+    for name, fc in CONFIGS.items():
+        feats = [extract_features(r.rgb, fc) for r, _, _ in views]
+        matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
+        share(name, feats, matches)
+        if name == "aliked+lightglue":
+            # what feature_node publishes: the matched keypoints refined along the stream (core/keypoint_refine)
+            rc = RefineConfig.from_features(fc)
+            ids = [str(k) for k in range(len(views))]
+            refined, _ = refine_stream(dict(zip(ids, feats)), {(ids[k], ids[k + 1]): m for k, m in enumerate(matches)},
+                                       {i: RefineImage.from_image(r.rgb, fc.resize_long_edge, rc.blur_sigma)
+                                        for i, (r, _, _) in zip(ids, views)}, ids, rc)
+            share(name + " refined", [refined[i] for i in ids], matches)
     print("real photos, geometrically verified matches per adjacent pair:")
     for name in ("aliked+lightglue", "sift+mutual_nn"):
         fc = CONFIGS[name]
