@@ -5,7 +5,7 @@ install:
 	./install.sh
 
 test:
-	.venv/bin/python -m pytest -q test
+	.venv/bin/python -m pytest -q --durations=12 test
 
 demo:
 	.venv/bin/wing-inspect demo

@@ -142,34 +142,42 @@ def _check_agreement(sim, cfg, runs):
 
     from wing_inspection.core.cloud import read_cloud_ply
     from wing_inspection.core.evaluation import (
-        camera_center, distance_to_mesh, evaluate_findings, evaluate_poses, umeyama)
+        camera_center, distance_to_mesh, evaluate_findings, evaluate_poses, pose_in_frame, umeyama)
     from wing_inspection.core.mesh import read_ply
 
     span = cfg.aircraft.span_m
     base = _poses_by_index(runs["graph"][0])
-    base_cloud = read_cloud_ply(runs["graph"][1]).points
     truth_poses = _truth_poses_by_index(load_truth(sim)["poses"])
     reference = read_ply(sim / "truth" / "aircraft_reference.ply")
     truth = load_truth(sim)["damage"]["damages"]
     found = {}
-    tree = cKDTree(base_cloud)
     ids = sorted(base)
+
+    def to_truth(poses):
+        """The similarity taking a run's camera centres onto the truth's: into the truth frame, in metres (each
+        model has its own arbitrary scale; the online one once came out ~9 units per metre)."""
+        return umeyama(np.array([camera_center(poses[i]) for i in ids]),
+                       np.array([camera_center(truth_poses[i]) for i in ids]))
+
+    def metric_cloud(poses, cloud_path):
+        s, R, t = to_truth(poses)
+        return (s * (R @ read_cloud_ply(cloud_path).points.T)).T + t
+
+    tree = cKDTree(metric_cloud(base, runs["graph"][1]))
+    base_m = {i: pose_in_frame(base[i], *to_truth(base)) for i in ids}   # errors below in metres
     for name, (poses_path, cloud_path, report_path) in runs.items():
         poses = _poses_by_index(poses_path)
         assert sorted(poses) == ids, name
-        # poses agree with the graph's up to the similarity SfM leaves free (each is ~0.4 % of the span from the
+        # poses agree with the graph's up to the similarity SfM leaves free (each is ~0.3 % of the span from the
         # truth; the online and the batch mapper err independently)
-        e = evaluate_poses(poses, base, span)
+        e = evaluate_poses(poses, base_m, span)
         assert e.center_median_frac < 0.01 and e.rotation_max_deg < 1.0, (name, e)
-        centres = np.array([camera_center(poses[i]) for i in ids])
-        cloud = read_cloud_ply(cloud_path).points
-        # the dense clouds lie on one surface: brought into the graph's frame by the poses, and each onto the
-        # truth surface by its own poses
-        s, R, t = umeyama(centres, np.array([camera_center(base[i]) for i in ids]))
-        d, _ = tree.query((s * (R @ cloud.T)).T + t)
+        # the dense clouds lie on one surface: each brought onto the truth by its own poses, in metres, lies
+        # on the truth surface and on the graph's cloud
+        cloud = metric_cloud(poses, cloud_path)
+        d, _ = tree.query(cloud)
         assert np.median(d) < 0.006 * span, (name, np.median(d))
-        s, R, t = umeyama(centres, np.array([camera_center(truth_poses[i]) for i in ids]))
-        assert np.median(distance_to_mesh((s * (R @ cloud.T)).T + t, reference)) < 0.003 * span, name
+        assert np.median(distance_to_mesh(cloud, reference)) < 0.003 * span, name
         report = json.loads(report_path.read_text())
         m = evaluate_findings(report["findings"], truth, match_radius_m=0.02)
         found[name] = {did: report["findings"][fi] for fi, did in m.matched}
