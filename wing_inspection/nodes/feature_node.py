@@ -51,7 +51,7 @@ class _Cached:
     features: Features
     descriptor: np.ndarray
     detected: np.ndarray
-    gray: np.ndarray
+    gray: np.ndarray | None
     scale: float
 
 
@@ -155,7 +155,8 @@ class FeatureNode(Node):
             sims = [float(g @ entry.descriptor) for entry in older]
             partners += [older[i] for i in np.argsort(sims)[::-1][: self.node_cfg.retrieval_k]]
         matches = [(other, match_features(other.features, feats, self.cfg)) for other in partners]
-        gray, scale = RefineImage.working_gray(rgb, self.cfg.resize_long_edge)
+        # the grey image is kept only when the refinement will use it (memory of the cache)
+        gray, scale = RefineImage.working_gray(rgb, self.cfg.resize_long_edge) if self.refine.enabled else (None, 1.0)
         detected = feats.keypoints
         if self.refine.enabled and matches:
             # matched keypoints move onto their matches in earlier images; indices (so matches) do not change
