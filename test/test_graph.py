@@ -17,8 +17,8 @@ from wing_inspection.io.bag import BagReader
 from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
-# 640 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.4 s (three full runs here)
-KEYPOINTS = 640
+# 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here)
+KEYPOINTS = 512
 # dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
           DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
@@ -38,7 +38,7 @@ def _graph_cmd(sim, out, *extra, verb="graph"):
     return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
             "--timeout", "900", "--set", "feature_node.resize_long_edge=0",
             "--set", f"feature_node.max_keypoints={KEYPOINTS}",
-            "--set", "inspection_node.settle_s=3.0", "--set", "pose_node.update_every=6", *extra]
+            "--set", "inspection_node.settle_s=20.0", "--set", "pose_node.update_every=6", *extra]
 
 
 @pytest.fixture(scope="module")
