@@ -8,7 +8,7 @@ import pytest
 
 from wing_inspection.core.features import Features, Matches
 from wing_inspection.core.keypoint_refine import (
-    RefineConfig, RefineImage, RefineRef, _lk, refine_keypoints, refine_stream)
+    LazyRefineImages, RefineConfig, RefineImage, RefineRef, _lk, refine_keypoints, refine_stream)
 
 W, H = 640, 480
 
@@ -106,6 +106,12 @@ def test_a_chain_of_views_keeps_one_track_consistent(scene):
     # disabled: nothing moves
     same, _ = refine_stream(feats, matches, prepared, ids, RefineConfig(enabled=False))
     assert all(np.array_equal(same[i].keypoints, feats[i].keypoints) for i in ids)
+    # prepared on demand with only one held at a time (what run_sparse does over a whole flight): the same
+    # keypoints, each image rebuilt when a later one needs it again
+    lazy = LazyRefineImages(dict(zip(ids, imgs)), keep=1)
+    out_lazy, _ = refine_stream(feats, matches, lazy, ids)
+    assert all(np.array_equal(out_lazy[i].keypoints, out[i].keypoints) for i in ids)
+    assert lazy.held() == 1 and lazy.built > len(ids) and len(lazy) == 3 and sorted(lazy) == ids
 
 
 def test_flat_images_and_few_matches_leave_keypoints_where_they_were(scene):

@@ -89,6 +89,42 @@ class RefineImage:
         return (xy + 0.5) * self.scale - 0.5
 
 
+class LazyRefineImages(Mapping):
+    """``image id -> RefineImage`` built on first use from ``images`` (id -> RGB or grey), the ``keep`` most
+    recently used held. :func:`refine_stream` walks the flight in time order and mostly looks a few images
+    back, so a small cache holds what it needs; a far partner (a retrieval pair) is rebuilt in a few ms.
+    A prepared float image is 12 bytes per pixel: the demo's 72 views at 960x720 took 600 MB all at once."""
+
+    def __init__(self, images: Mapping[str, np.ndarray], working_long_edge: int = 0, blur_sigma: float = 1.0,
+                 keep: int = 16) -> None:
+        from collections import OrderedDict
+
+        self.images, self.long_edge, self.blur, self.keep = images, working_long_edge, blur_sigma, max(1, keep)
+        self._cache: OrderedDict[str, RefineImage] = OrderedDict()
+        self.built = 0
+
+    def __getitem__(self, key: str) -> RefineImage:
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        img = RefineImage.from_image(self.images[key], self.long_edge, self.blur)
+        self.built += 1
+        self._cache[key] = img
+        while len(self._cache) > self.keep:
+            self._cache.popitem(last=False)
+        return img
+
+    def __iter__(self):
+        return iter(self.images)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def held(self) -> int:
+        """How many prepared images are in memory now."""
+        return len(self._cache)
+
+
 def _sample(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``img`` at ``xy [N x P x 2]`` -> ``[N x P]`` (borders replicated)."""
     n = xy.shape[0]

@@ -16,7 +16,7 @@ from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.features import (
     FeatureConfig, Features, exhaustive_pairs, global_descriptors, make_extractor, match_features, retrieval_pairs,
     sequential_pairs)
-from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, refine_stream
+from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, refine_stream
 from wing_inspection.core.poses import PoseConfig, SparseModel, plot_poses, reconstruct
 
 log = logging.getLogger(__name__)
@@ -64,7 +64,8 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
     matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg) for p in _progress(pairs, "matches", progress)}
     rcfg = RefineConfig.from_features(feature_cfg)
     if rcfg.enabled:
-        prepared = {i: RefineImage.from_image(images[i], feature_cfg.resize_long_edge, rcfg.blur_sigma) for i in images}
+        # prepared (blurred grey + gradients) on demand, the recent ones kept: not the whole flight at once
+        prepared = LazyRefineImages(images, feature_cfg.resize_long_edge, rcfg.blur_sigma)
         order = list(dict.fromkeys([i for seq in sequences.values() for i in seq if i in images] + list(images)))
         features, st = refine_stream(features, matches, prepared, order, rcfg)
         log.info("keypoint refinement: %d of %d keypoints moved onto their matches", st["moved"], st["keypoints"])
