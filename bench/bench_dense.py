@@ -52,16 +52,22 @@ def main() -> None:
     flight = render_flight(cfg, scene)
     if args.views:
         flight = [flight[int(k)] for k in np.linspace(0, len(flight) - 1, args.views).round()]
-    samples, _ = sample_surface(truth, 100_000, np.random.default_rng(1))
-    seen = views_seeing(samples, [c for _, c, _ in flight], [f.cam_from_world for f, _, _ in flight],
-                        [r.depth for _, _, r in flight])
+    samples, faces = sample_surface(truth, 100_000, np.random.default_rng(1))
+    cams, poses, depths = [c for _, c, _ in flight], [f.cam_from_world for f, _, _ in flight], [r.depth for _, _, r in flight]
+    seen = views_seeing(samples, cams, poses, depths)
     vis = samples[seen >= 3]
+    # the same surface seen by >= 3 views within 70 deg of its normal: what grazing views add is printed beside it
+    seen70 = views_seeing(samples, cams, poses, depths, normals=truth.face_normals()[faces], max_incidence_deg=70.0)
+    vis70 = samples[seen70 >= 3]
     sparse, _ = sample_surface(truth, 3000, np.random.default_rng(0))   # stands in for the sparse cloud
     print(f"{len(flight)} views 960x720; {100 * len(vis) / len(samples):.0f} % of the truth surface seen by >= 3")
     views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in flight]
     t0 = time.perf_counter()
     res = dense_reconstruct(views, sparse, DenseConfig())
     off_m, n_m = evaluate("with masks", res, truth, span, vis, time.perf_counter() - t0)
+    e70 = evaluate_cloud(res.cloud.points, truth, 0.003 * span, truth_samples=vis70)
+    print(f"completeness of the surface seen by >= 3 views at <= 70 deg incidence ({100 * len(vis70) / len(samples):.0f} "
+          f"% of it): {100 * e70.completeness:.1f} %")
     if not args.skip_unmasked:
         sub = views[::4]
         t0 = time.perf_counter()

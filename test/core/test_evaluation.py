@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from wing_inspection.core.evaluation import (
-    evaluate_cloud, evaluate_findings, evaluate_poses, mask_iou, part_label_agreement, sample_surface, umeyama)
+    evaluate_cloud, evaluate_findings, evaluate_poses, mask_iou, part_label_agreement, sample_surface, umeyama,
+    views_seeing)
 from wing_inspection.sim.aircraft import AircraftParams, build_aircraft
 from wing_inspection.sim.render import look_at
 
@@ -87,3 +88,23 @@ def test_findings_matching():
     m = evaluate_findings(findings, damages, match_radius_m=0.02)
     assert m.matched == [(0, 0)] and m.missed == [1] and m.false == [1]
     assert m.position_errors_m[0] == pytest.approx(0.01) and m.depth_errors_mm[0] == pytest.approx(0.4)
+
+
+def test_views_seeing_counts_depth_matches_and_limits_the_incidence():
+    """A plane z = 0 seen by cameras straight above and at 60 and 80 deg from its normal: all see it; with a 70 deg
+    limit the grazing one drops out; a point hidden behind the depth map's surface is seen by none."""
+    from wing_inspection.core.camera import CameraModel
+
+    cam = CameraModel(640, 480, np.array([[500.0, 0, 320.0], [0, 500.0, 240.0], [0, 0, 1]]))
+    pts = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.3]])      # on the plane, and below it (hidden)
+    poses, depths = [], []
+    for ang in (0.0, 60.0, 80.0):
+        a = np.radians(ang)
+        eye = np.array([np.sin(a), 0.0, np.cos(a)]) * 2.0
+        T = look_at(eye, np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
+        poses.append(T)
+        depths.append(np.full((480, 640), float((T[:3, :3] @ pts[0] + T[:3, 3])[2]), np.float32))
+    normals = np.array([[0.0, 0.0, 1.0]] * 2)
+    assert views_seeing(pts, [cam] * 3, poses, depths).tolist() == [3, 0]
+    assert views_seeing(pts, [cam] * 3, poses, depths, normals=normals, max_incidence_deg=70.0).tolist() == [2, 0]
+    assert views_seeing(pts, [cam] * 3, poses, depths, normals=-normals, max_incidence_deg=85.0).tolist() == [3, 0]

@@ -288,10 +288,19 @@ __all__ = ["Part", "umeyama", "evaluate_poses", "evaluate_cloud", "mask_iou", "e
 
 
 def views_seeing(points: np.ndarray, cameras: Iterable, cam_from_world: Iterable[np.ndarray],
-                 depth_maps: Iterable[np.ndarray], rel_tol: float = 0.01) -> np.ndarray:
-    """``[N]`` number of views in which each point is visible (projects inside and matches the truth depth)."""
+                 depth_maps: Iterable[np.ndarray], rel_tol: float = 0.01, normals: np.ndarray | None = None,
+                 max_incidence_deg: float = 90.0) -> np.ndarray:
+    """``[N]`` number of views in which each point is visible (projects inside and matches the truth depth).
+
+    With ``normals`` ``[N x 3]``, a view counts only where its ray meets the surface within ``max_incidence_deg``
+    of the normal (either side): a skin seen edge-on fills a pixel or two that no stereo method measures.
+    """
     points = np.asarray(points, float).reshape(-1, 3)
     count = np.zeros(len(points), np.int32)
+    if normals is not None:
+        normals = np.asarray(normals, float).reshape(-1, 3)
+        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        min_cos = np.cos(np.radians(max_incidence_deg))
     for cam, T, depth in zip(cameras, cam_from_world, depth_maps, strict=True):
         T = np.asarray(T, float)
         pc = points @ T[:3, :3].T + T[:3, 3]
@@ -302,5 +311,10 @@ def views_seeing(points: np.ndarray, cameras: Iterable, cam_from_world: Iterable
         ok &= (ui >= 0) & (ui < depth.shape[1]) & (vi >= 0) & (vi < depth.shape[0])
         dz = np.full(len(points), np.inf)
         dz[ok] = np.abs(depth[vi[ok], ui[ok]] - pc[ok, 2])
-        count += ok & (dz < rel_tol * np.maximum(pc[:, 2], 1e-9))
+        vis = ok & (dz < rel_tol * np.maximum(pc[:, 2], 1e-9))
+        if normals is not None:
+            ray = (-T[:3, :3].T @ T[:3, 3]) - points
+            cos = np.abs(np.sum(ray * normals, 1)) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12)
+            vis &= cos >= min_cos - 1e-12
+        count += vis
     return count
