@@ -1,7 +1,9 @@
 """Module 3: pose accuracy on the simulated two-drone flight, and wall time against the COLMAP CLI.
 
-1. Simulated demo flight (2 drones x 36 images, 640x480 here to keep CPU time sane): registered images,
-   camera-centre and rotation errors after a similarity alignment, metric scale from noisy pose priors.
+1. Simulated demo flight (2 drones x 36 images at the demo's 960x720, matched as the demo does: one
+   time-ordered stream, window 2 + 2 retrieved): registered images, camera-centre and rotation errors after a
+   similarity alignment, metric scale from noisy pose priors. (Until session 10 this ran at 640x480 with
+   window 4 per drone, where the poses are ~3x worse than the demo's: 0.29 % of span against 0.09 %.)
 2. ../shared/data/sceaux_castle (11 x 2832x2128): wing-inspect's extract + match + map against the COLMAP
    command-line pipeline (feature_extractor, exhaustive_matcher, mapper; Debian colmap, CPU) in the same run.
 Both run with the keypoint refinement (core/keypoint_refine.py) and without it, as its peer.
@@ -28,15 +30,14 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 
 
 def simulated(tmp: Path, refine: bool = True) -> None:
-    cfg = SimConfig.from_preset("demo", width=640, height=480)
-    images, cams, seqs, truth = {}, {}, {}, {}
-    for f, cam, r in render_flight(cfg):
+    cfg = SimConfig.from_preset("demo")
+    images, cams, truth = {}, {}, {}
+    for f, cam, r in render_flight(cfg):   # time order: the drones interleave, as in the demo's stream
         images[f.image_id], cams[f.image_id], truth[f.image_id] = r.rgb, cam, f.cam_from_world
-        seqs.setdefault(f.drone, []).append(f.image_id)
     t0 = time.perf_counter()
-    model = run_sparse(images, cams, seqs, tmp / "sim", FeatureConfig(resize_long_edge=640, refine_keypoints=refine),
-                       PoseConfig(),
-                       PairConfig(mode="sequential", window=4, retrieval_k=2), progress=False)
+    model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim",
+                       FeatureConfig(resize_long_edge=0, refine_keypoints=refine), PoseConfig(),
+                       PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
     t = time.perf_counter() - t0
     span = cfg.aircraft.span_m
     e = evaluate_poses(model.cam_from_world, truth, span_m=span)

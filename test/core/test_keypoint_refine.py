@@ -8,7 +8,7 @@ import pytest
 
 from wing_inspection.core.features import Features, Matches
 from wing_inspection.core.keypoint_refine import (
-    LazyRefineImages, RefineConfig, RefineImage, RefineRef, _lk, refine_keypoints, refine_stream)
+    LazyRefineImages, RefineConfig, RefineImage, RefineRef, _lk, _local_affines, refine_keypoints, refine_stream)
 
 W, H = 640, 480
 
@@ -141,3 +141,72 @@ def test_a_large_image_is_refined_at_the_working_size(scene):
     out, _ = refine_keypoints(_features(up(noisy[1])), new_img, [RefineRef(up(truth[0]), up(noisy[0]), ref_img, idx)])
     err = np.linalg.norm(out.keypoints - up(truth[1]), axis=1)
     assert np.median(err) < 0.6, np.median(err)   # 0.25 px at the working size, doubled
+
+
+def test_keypoints_on_panel_lines_are_fixed_along_the_line_by_their_neighbours():
+    """A dark panel line on smooth sealant: the window's gradients all point across the line, so grey levels
+    fix a keypoint on it across the line only. Matches that slipped along the line (what LightGlue's 3-10 px
+    errors on the demo flight are) are put back by the prior at the local affine's prediction; without the
+    prior they stay."""
+    rng = np.random.default_rng(5)
+    tex = _skin(rng)
+    rows = np.arange(440, 780, 48)
+    for y in rows:   # a smooth sealed seam: no grain within 20 px, a 3 px line 45 grey levels darker
+        tex[y - 20:y + 21, :] = 150
+        tex[y - 1:y + 2, :] -= 45
+    tex = cv2.GaussianBlur(tex, (0, 0), 0.8)
+    Hs = [_homography(a, s) for a, s in ((0.0, 0.0), (25.0, 20.0))]
+    imgs = [_view(tex, Hm, rng) for Hm in Hs]
+    on_line = np.stack(np.meshgrid(np.arange(420, 780, 15.0), rows.astype(float)), -1).reshape(-1, 2)
+    between = np.stack(np.meshgrid(np.arange(427, 780, 15.0), rows[:-1] + 24.0), -1).reshape(-1, 2)
+    g = np.concatenate([on_line, between])
+    truth = [_map(Hm, g) for Hm in Hs]
+    inside = np.all([(t[:, 0] > 20) & (t[:, 0] < W - 20) & (t[:, 1] > 20) & (t[:, 1] < H - 20) for t in truth], 0)
+    g, truth = g[inside], [t[inside] for t in truth]
+    line = np.isin(g[:, 1], rows)
+    assert line.sum() > 80 and (~line).sum() > 80
+    along = _map(Hs[1], g + [1.0, 0.0]) - truth[1]
+    along /= np.linalg.norm(along, axis=1, keepdims=True)
+    noisy1 = truth[1] + np.clip(rng.normal(0, 1.2, truth[1].shape), -2.5, 2.5)
+    # a matcher's along-the-line slips on the line keypoints: 2.5-4 px either way
+    slip = rng.uniform(2.5, 4.0, n_all := len(g)) * rng.choice([-1.0, 1.0], n_all)
+    noisy1[line] = truth[1][line] + slip[line, None] * along[line]
+    n = len(g)
+    idx = np.column_stack([np.arange(n), np.arange(n)])
+    ref_img, new_img = RefineImage.from_image(imgs[0]), RefineImage.from_image(imgs[1])
+    err = {}
+    for name, cfg in (("prior", RefineConfig()), ("none", RefineConfig(prior_weight=0.0, max_prediction_gap_px=1e9))):
+        out, _ = refine_keypoints(_features(noisy1), new_img, [RefineRef(truth[0], truth[0], ref_img, idx)], cfg)
+        d = out.keypoints - truth[1]
+        err[name] = (np.abs(np.sum(d * along, 1))[line], np.abs(np.sum(d * along[:, ::-1] * [1, -1], 1))[line],
+                     np.linalg.norm(d, axis=1)[~line])
+    before = np.abs(np.sum((noisy1 - truth[1]) * along, 1))[line]
+    assert np.median(before) > 2.5
+    # grey levels alone cannot see the slip (measured 3.4 px left of 3.3); the prior takes it to ~0.6 px, the
+    # prediction's own error from 1.2 px-noisy neighbours
+    assert np.median(err["none"][0]) > 0.8 * np.median(before), np.median(err["none"][0])
+    assert np.median(err["prior"][0]) < 0.3 * np.median(before), (np.median(err["prior"][0]), np.median(before))
+    # across the line and on the grain, the prior costs nothing
+    assert np.median(err["prior"][1]) < 0.15
+    assert np.median(err["prior"][2]) < 0.3
+
+
+def test_neighbours_on_one_line_take_the_missing_direction_from_the_pair():
+    """16 nearest matches all on one panel line fix the local affine along the line only; the weak prior at the
+    pair's global affine supplies the other direction instead of a failed (or wild) fit."""
+    rng = np.random.default_rng(2)
+    A_true = np.array([[0.92, 0.18], [-0.07, 1.05]])
+    line = np.column_stack([np.arange(100, 500, 8.0), np.full(50, 240.0)])
+    spread = rng.uniform([50, 20], [590, 460], (200, 2))
+    spread = spread[np.abs(spread[:, 1] - 240) > 100]   # the rest of the pair, away from the line
+    q_ref = np.concatenate([line, spread])
+    q_new = q_ref @ A_true.T + [12.0, -7.0] + rng.normal(0, 0.7, q_ref.shape)
+    anchors = line[10:40]
+    A0, t0, ok0 = _local_affines(anchors, q_ref, q_new, 16, 120.0, prior=0.0)
+    A1, t1, ok1 = _local_affines(anchors, q_ref, q_new, 16, 120.0, prior=100.0)
+    err0 = np.abs(A0 - A_true).max((1, 2))
+    assert np.all(~ok0 | (err0 > 0.2))   # without the prior: refused or wrong across the line
+    assert ok1.all()
+    assert np.abs(A1 - A_true).max() < 0.05
+    pred = anchors + t1   # the anchors' own positions in the new image
+    assert np.median(np.linalg.norm(pred - (anchors @ A_true.T + [12.0, -7.0]), axis=1)) < 0.5

@@ -11,12 +11,19 @@ Here, in grey levels, for one new image and the earlier images it was matched wi
    (``refs`` come in that order). The anchor's position is final (it was refined when its own image came),
    so the positions of one track agree along a chain instead of being pulled apart by every pair.
 2. The local affine map between the two views around the anchor comes from the ``neighbours`` nearest
-   matches of that pair (weighted least squares, reweighted against outliers). Plain translation-only LK
-   was tried first and made poses worse: 15-30 degrees of perspective shear biases it.
+   matches of that pair (weighted least squares, reweighted against outliers, with a weak prior at the
+   pair's global affine for neighbours that all lie on one line). Plain translation-only LK was tried first
+   and made poses worse: 15-30 degrees of perspective shear biases it.
 3. The new keypoint moves by Gauss-Newton on the zero-mean, unit-variance grey levels of a
    ``(2 half_window + 1)^2`` Gaussian-weighted window, warped by that affine (shading differs between views
-   of a glossy skin, so the window is normalised each step). The move is kept when the final NCC reaches
-   ``min_ncc`` and it is under ``max_move_px``; otherwise the detector's position stays.
+   of a glossy skin, so the window is normalised each step), with a weak Gaussian prior (``prior_weight``)
+   at the position the local affine predicts for the anchor. On a panel line the window's gradients all
+   point one way, so the grey levels fix the keypoint across the line only; along it the detector's ~1 px
+   noise and a drift of the plain Gauss-Newton step were left (the errors of 3-10 px lie along the weak
+   eigenvector of the structure tensor, median |cos| 1.00). The prior settles that direction from the
+   neighbouring matches and barely moves the well-textured ones. The move is kept when the final NCC reaches
+   ``min_ncc``, it is under ``max_move_px`` and it ends within ``max_prediction_gap_px`` of the
+   prediction; otherwise the detector's position stays.
 
 Images larger than the extractor's working size are refined at that size (the keypoints are no more precise
 than what the network saw). Indices never change, so matches stay valid.
@@ -46,6 +53,9 @@ class RefineConfig:
     iterations: int = 12
     blur_sigma: float = 1.0
     max_neighbour_px: float = 120.0
+    affine_prior: float = 100.0
+    prior_weight: float = 0.003
+    max_prediction_gap_px: float = 3.0
 
     @classmethod
     def from_features(cls, fc) -> "RefineConfig":
@@ -132,9 +142,25 @@ def _sample(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(xy.shape[:-1])
 
 
-def _local_affines(p_ref: np.ndarray, q_ref: np.ndarray, q_new: np.ndarray, k: int, max_dist: float):
-    """Affine ``A [N x 2 x 2]`` with ``q_new - c ~ A (q_ref - p_ref)`` from the ``k`` matches nearest each
-    anchor ``p_ref``; ``ok [N]`` where enough near neighbours fixed it."""
+def _global_affine(q_ref: np.ndarray, q_new: np.ndarray) -> np.ndarray:
+    """``M [3 x 2]`` with ``q_new ~ [q_ref, 1] M`` over all matches of a pair (least squares, reweighted)."""
+    X = np.column_stack([q_ref, np.ones(len(q_ref))])
+    wt = np.ones(len(q_ref))
+    M = np.zeros((3, 2))
+    for _ in range(5):
+        M = np.linalg.lstsq(X * wt[:, None], q_new * wt[:, None], rcond=None)[0]
+        res = np.linalg.norm(X @ M - q_new, axis=1)
+        wt = 1.0 / np.maximum(res / (1.5 * np.median(res) + 1e-6), 1.0)
+    return M
+
+
+def _local_affines(p_ref: np.ndarray, q_ref: np.ndarray, q_new: np.ndarray, k: int, max_dist: float,
+                   prior: float = 0.0):
+    """Affine ``A [N x 2 x 2]`` and offset ``t [N x 2]`` with ``q_new - p_ref ~ A (q_ref - p_ref) + t`` from the
+    ``k`` matches nearest each anchor ``p_ref`` (so ``p_ref + t`` predicts the anchor in the new image);
+    ``ok [N]`` where enough near neighbours fixed it. ``prior`` (px^2) pulls each linear part towards the
+    pair's global affine: keypoints crowd along panel lines, and 16 neighbours on one line leave the local
+    affine undetermined across it (10 % of the demo's matches failed the determinant check for that)."""
     from scipy.spatial import cKDTree
 
     k = min(k, len(q_ref))
@@ -144,21 +170,27 @@ def _local_affines(p_ref: np.ndarray, q_ref: np.ndarray, q_new: np.ndarray, k: i
     Y = q_new[nn] - p_ref[:, None]
     Xh = np.concatenate([X, np.ones(X.shape[:2] + (1,))], 2)
     wt = np.ones(X.shape[:2])
+    D = np.diag([1.0, 1.0, 0.0]) * prior   # no prior on the offset
+    P = np.zeros((3, 2))
+    if prior > 0:
+        P[:2] = _global_affine(q_ref, q_new)[:2]
     M = np.zeros((len(p_ref), 3, 2))
     for _ in range(3):   # least squares, reweighted (1.5 px Huber-like) against wrong neighbours
         Wx = Xh * wt[..., None]
-        M = np.linalg.solve(np.einsum("nki,nkj->nij", Wx, Xh) + 1e-6 * np.eye(3), np.einsum("nki,nkj->nij", Wx, Y))
+        M = np.linalg.solve(np.einsum("nki,nkj->nij", Wx, Xh) + D + 1e-6 * np.eye(3),
+                            np.einsum("nki,nkj->nij", Wx, Y) + D @ P)
         res = np.linalg.norm(np.einsum("nki,nij->nkj", Xh, M) - Y, axis=2)
         wt = 1.0 / np.maximum(res / 1.5, 1.0)
     A = M[:, :2, :].transpose(0, 2, 1)
     det = np.linalg.det(A)
     ok = (k >= 6) & np.isfinite(A).all((1, 2)) & (dist[:, -1] < max_dist) & (det > 0.3) & (det < 3.0)
-    return A, ok
+    return A, M[:, 2, :], ok
 
 
 def _lk(ref: RefineImage, new: RefineImage, p_ref: np.ndarray, p_new: np.ndarray, A: np.ndarray,
-        cfg: RefineConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Newton translation of ``p_new`` (working pixels) under the fixed affine ``A``; -> (positions, NCC)."""
+        cfg: RefineConfig, prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton translation of ``p_new`` (working pixels) under the fixed affine ``A``, pulled towards
+    ``prior [N x 2]`` with ``cfg.prior_weight`` (in units of the normalised window's Hessian); -> (positions, NCC)."""
     h = cfg.half_window
     gy, gx = np.mgrid[-h:h + 1, -h:h + 1].astype(np.float64)
     w = np.exp(-(gx ** 2 + gy ** 2) / (2 * max(h / 2, 0.5) ** 2)).ravel()
@@ -174,6 +206,7 @@ def _lk(ref: RefineImage, new: RefineImage, p_ref: np.ndarray, p_new: np.ndarray
     warp = np.einsum("nij,pj->npi", A, off)
     d = p_new.copy()
     ncc = np.zeros(len(d))
+    lam = cfg.prior_weight if prior is not None else 0.0
     for _ in range(cfg.iterations):
         xy = d[:, None] + warp
         I, sd = normalise(_sample(new.gray, xy))
@@ -181,6 +214,9 @@ def _lk(ref: RefineImage, new: RefineImage, p_ref: np.ndarray, p_new: np.ndarray
         e = I - T
         a, b, c = (Ix * Ix * w).sum(1), (Ix * Iy * w).sum(1), (Iy * Iy * w).sum(1)
         r0, r1 = (Ix * e * w).sum(1), (Iy * e * w).sum(1)
+        if lam > 0:   # MAP step: + lam |d - prior|^2 in the cost
+            a, c = a + lam, c + lam
+            r0, r1 = r0 + lam * (d[:, 0] - prior[:, 0]), r1 + lam * (d[:, 1] - prior[:, 1])
         det = a * c - b * b + 1e-9
         step = -np.stack([(c * r0 - b * r1) / det, (a * r1 - b * r0) / det], 1)
         d = d + np.clip(np.nan_to_num(step), -1.0, 1.0)
@@ -219,17 +255,23 @@ def refine_keypoints(new: Features, new_image: RefineImage, refs: Sequence[Refin
             continue
         anchored[mine[:, 1]] = True
         det_ref = np.asarray(ref.detected, np.float64)
-        A, ok = _local_affines(ref.image._px(det_ref[mine[:, 0]]), ref.image._px(det_ref[idx[:, 0]]),
-                               new_image._px(kp[idx[:, 1]]), cfg.neighbours, cfg.max_neighbour_px * new_image.scale)
+        anchor_det = ref.image._px(det_ref[mine[:, 0]])
+        A, t, ok = _local_affines(anchor_det, ref.image._px(det_ref[idx[:, 0]]), new_image._px(kp[idx[:, 1]]),
+                                  cfg.neighbours, cfg.max_neighbour_px * new_image.scale, cfg.affine_prior)
         if not ok.any():
             continue
+        A, t, anchor_det = A[ok], t[ok], anchor_det[ok]
         p_ref = ref.image._px(np.asarray(ref.keypoints, np.float64)[mine[ok, 0]])
         p_new = new_image._px(kp[mine[ok, 1]])
-        d, ncc = _lk(ref.image, new_image, p_ref, p_new, A[ok], cfg)
+        # where the neighbours put the (refined) anchor in the new image (working pixels)
+        pred = anchor_det + t + np.einsum("nij,nj->ni", A, p_ref - anchor_det)
+        d, ncc = _lk(ref.image, new_image, p_ref, p_new, A, cfg, pred)
         move = np.linalg.norm(d - p_new, axis=1) / new_image.scale
+        gap = np.linalg.norm(d - pred, axis=1) / new_image.scale
         inside = (d[:, 0] >= cfg.half_window) & (d[:, 0] < w - 1 - cfg.half_window) & \
                  (d[:, 1] >= cfg.half_window) & (d[:, 1] < h - 1 - cfg.half_window)
-        good = (ncc >= cfg.min_ncc) & (move < cfg.max_move_px) & np.isfinite(d).all(1) & inside
+        good = (ncc >= cfg.min_ncc) & (move < cfg.max_move_px) & (gap < cfg.max_prediction_gap_px) & \
+            np.isfinite(d).all(1) & inside
         sel = mine[ok][good, 1]
         out[sel] = (d[good] + 0.5) / new_image.scale - 0.5
         moved[sel] = True
