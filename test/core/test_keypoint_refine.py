@@ -175,7 +175,7 @@ def test_keypoints_on_panel_lines_are_fixed_along_the_line_by_their_neighbours()
     idx = np.column_stack([np.arange(n), np.arange(n)])
     ref_img, new_img = RefineImage.from_image(imgs[0]), RefineImage.from_image(imgs[1])
     err = {}
-    for name, cfg in (("prior", RefineConfig()), ("none", RefineConfig(prior_weight=0.0, max_prediction_gap_px=1e9))):
+    for name, cfg in (("prior", RefineConfig(prior_weight=0.003, max_prediction_gap_px=3.0)), ("none", RefineConfig())):
         out, _ = refine_keypoints(_features(noisy1), new_img, [RefineRef(truth[0], truth[0], ref_img, idx)], cfg)
         d = out.keypoints - truth[1]
         err[name] = (np.abs(np.sum(d * along, 1))[line], np.abs(np.sum(d * along[:, ::-1] * [1, -1], 1))[line],

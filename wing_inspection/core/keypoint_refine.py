@@ -16,14 +16,13 @@ Here, in grey levels, for one new image and the earlier images it was matched wi
    and made poses worse: 15-30 degrees of perspective shear biases it.
 3. The new keypoint moves by Gauss-Newton on the zero-mean, unit-variance grey levels of a
    ``(2 half_window + 1)^2`` Gaussian-weighted window, warped by that affine (shading differs between views
-   of a glossy skin, so the window is normalised each step), with a weak Gaussian prior (``prior_weight``)
-   at the position the local affine predicts for the anchor. On a panel line the window's gradients all
-   point one way, so the grey levels fix the keypoint across the line only; along it the detector's ~1 px
-   noise and a drift of the plain Gauss-Newton step were left (the errors of 3-10 px lie along the weak
-   eigenvector of the structure tensor, median |cos| 1.00). The prior settles that direction from the
-   neighbouring matches and barely moves the well-textured ones. The move is kept when the final NCC reaches
-   ``min_ncc``, it is under ``max_move_px`` and it ends within ``max_prediction_gap_px`` of the
-   prediction; otherwise the detector's position stays.
+   of a glossy skin, so the window is normalised each step). The move is kept when the final NCC reaches
+   ``min_ncc`` and it is under ``max_move_px``; otherwise the detector's position stays.
+   Optional, off by default: a Gaussian prior (``prior_weight``) at the position the local affine predicts
+   for the anchor, and a gate (``max_prediction_gap_px``) on the distance to it. On the demo flight the
+   matches still 3-10 px off lie along the weak eigenvector of the window's structure tensor (median |cos|
+   1.00): they slipped along panel lines, where grey levels fix a keypoint across the line only. The prior
+   puts them back, but it cost pose accuracy there (see ``RefineConfig``).
 
 Images larger than the extractor's working size are refined at that size (the keypoints are no more precise
 than what the network saw). Indices never change, so matches stay valid.
@@ -54,8 +53,10 @@ class RefineConfig:
     blur_sigma: float = 1.0
     max_neighbour_px: float = 120.0
     affine_prior: float = 100.0
-    prior_weight: float = 0.003
-    max_prediction_gap_px: float = 3.0
+    # off by default: on the demo flight they raised the matches within 3 px of the truth (90.0 -> 91.5 %) but
+    # made the poses worse (0.110 -> 0.130 % of span, 0.051 -> 0.090 deg; the gap alone: 0.104 %, 0.083 deg)
+    prior_weight: float = 0.0
+    max_prediction_gap_px: float = float("inf")
 
     @classmethod
     def from_features(cls, fc) -> "RefineConfig":
