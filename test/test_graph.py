@@ -18,6 +18,8 @@ from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
 # 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here)
+# --timeout and the subprocess timeouts are hang guards, not speed checks: on a 2.0 GHz Xeon without AMX
+# (session 10) the graph needed > 900 s, twice what it took on the AMX machines
 KEYPOINTS = 512
 # dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
@@ -36,7 +38,7 @@ def small_flight(tmp_path_factory):
 def _graph_cmd(sim, out, *extra, verb="graph"):
     bag = ["--bag", str(bag_path_for(sim, "mcap"))] if verb == "graph" else [str(bag_path_for(sim, "mcap"))]
     return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
-            "--timeout", "900", "--set", "feature_node.resize_long_edge=0",
+            "--timeout", "2400", "--set", "feature_node.resize_long_edge=0",
             "--set", f"feature_node.max_keypoints={KEYPOINTS}",
             "--set", "inspection_node.settle_s=20.0", "--set", "pose_node.update_every=6", *extra]
 
@@ -45,7 +47,7 @@ def _graph_cmd(sim, out, *extra, verb="graph"):
 def graph_run(small_flight, tmp_path_factory):
     sim, _ = small_flight
     out = tmp_path_factory.mktemp("graph_run") / "run"
-    proc = subprocess.run(_graph_cmd(sim, out), capture_output=True, text=True, timeout=1200)
+    proc = subprocess.run(_graph_cmd(sim, out), capture_output=True, text=True, timeout=3000)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out
 
@@ -117,14 +119,14 @@ def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
     on the same bag: same poses, same cloud, the same damages found."""
     sim, cfg = small_flight
     inproc = tmp_path / "inproc"
-    proc = subprocess.run(_graph_cmd(sim, inproc, verb="run"), capture_output=True, text=True, timeout=1200)
+    proc = subprocess.run(_graph_cmd(sim, inproc, verb="run"), capture_output=True, text=True, timeout=3000)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert json.loads((inproc / "graph_result.json").read_text())["in_process"] is True
     offline = tmp_path / "offline"
     proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "inspect", str(bag_path_for(sim, "mcap")),
                            "--out", str(offline), "--reference", str(sim / "truth" / "aircraft_reference.ply"),
                            "--board", "9x6", "--max-keypoints", str(KEYPOINTS)], capture_output=True, text=True,
-                          timeout=1200)
+                          timeout=3000)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
     runs = {"graph": (graph_run / "poses" / "poses.json", graph_run / "dense" / "dense_points.ply",
