@@ -17,7 +17,8 @@ from wing_inspection.io.bag import BagReader
 from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
-# 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here)
+# 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here);
+# 16 images per drone instead of 24: the file took 981 s instead of ~1450 s on session 11's AMD EPYC, both dents still found
 # --timeout and the subprocess timeouts are hang guards, not speed checks: on a 2.0 GHz Xeon without AMX
 # (session 10) the graph needed > 900 s, twice what it took on the AMX machines
 KEYPOINTS = 512
@@ -29,7 +30,7 @@ DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0
 @pytest.fixture(scope="module")
 def small_flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("graph") / "sim"
-    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=24, width=640, height=480,
+    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=16, width=640, height=480,
                                 calib_views=14, seg_images=0, damage=DAMAGE, depression_deg=(40.0, 22.0))
     simulate_to_folder(cfg, out, progress=False)
     return out, cfg
