@@ -288,3 +288,22 @@ def test_a_mirror_image_behind_the_skin_is_refused(flight):
     assert kept[0.05][0] < 0.1 * kept[0.0][0]      # with it, it is not
     # ... and the rule costs little of the rest of the view
     assert kept[0.05][1] - kept[0.05][0] > 0.8 * (kept[0.0][1] - kept[0.0][0])
+
+
+@pytest.mark.parametrize("shape,k", [((5, 3, 38, 38), 7), ((1, 2, 9, 13), 5), ((2, 1, 3, 4), 7), ((1, 1, 40, 1), 3)])
+def test_box_filter_is_the_mean_of_the_pixels_inside_each_window(shape, k):
+    """The NCC's window mean (shifted adds) against a direct mean over the window's pixels inside the grid."""
+    import torch
+
+    from wing_inspection.core.dense import _box
+
+    x = torch.rand(*shape, generator=torch.Generator().manual_seed(k))
+    got = _box(x, k).numpy()
+    a = x.numpy()
+    H, W = shape[-2:]
+    want = np.empty_like(a)
+    for y in range(H):
+        for xx in range(W):
+            want[..., y, xx] = a[..., max(0, y - k // 2):y + k // 2 + 1, max(0, xx - k // 2):xx + k // 2 + 1].mean((-2, -1))
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    assert not np.allclose(got, a)

@@ -32,6 +32,7 @@ this is our own MVS, written for a laptop CPU:
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -838,32 +839,64 @@ def _bilinear_depth(depth: np.ndarray, uv: np.ndarray, ui: np.ndarray, vi: np.nd
 
 
 def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
-    """World-frame unit normals from the depth map's neighbours, facing the camera."""
+    """World-frame unit normals from the depth map's neighbours, facing the camera (float32, computed over the
+    box that holds depths; elsewhere the normal faces the camera)."""
     h, w = depth.shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(v.K).T
-    P = rays * depth[..., None]
-    dx = np.zeros_like(P)
-    dy = np.zeros_like(P)
-    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dy[1:-1] = P[2:] - P[:-2]
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    bad = ~np.isfinite(norm[..., 0]) | (norm[..., 0] < 1e-12)
-    n = n / np.where(bad[..., None], 1.0, norm)
-    # no two measured neighbours (borders of holes): face the camera
-    n[bad] = -rays[bad] / np.linalg.norm(rays[bad], axis=-1, keepdims=True)
-    flip = np.sum(n * np.nan_to_num(P), -1) > 0
-    n[flip] *= -1
-    return (n.reshape(-1, 3) @ v.R).reshape(h, w, 3).astype(np.float32)
+    Kinv = np.linalg.inv(v.K).astype(np.float32)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ Kinv.T
+    n = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    rows, cols = np.nonzero(np.isfinite(depth).any(1))[0], np.nonzero(np.isfinite(depth).any(0))[0]
+    if len(rows):
+        y0, y1 = max(rows[0] - 1, 0), min(rows[-1] + 2, h)
+        x0, x1 = max(cols[0] - 1, 0), min(cols[-1] + 2, w)
+        r = rays[y0:y1, x0:x1]
+        P = r * depth[y0:y1, x0:x1, None].astype(np.float32)
+        dx = np.zeros_like(P)
+        dy = np.zeros_like(P)
+        dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+        dy[1:-1] = P[2:] - P[:-2]
+        c = np.cross(dx, dy)
+        norm = np.linalg.norm(c, axis=-1, keepdims=True)
+        good = np.isfinite(norm[..., 0]) & (norm[..., 0] >= 1e-12)
+        sub = n[y0:y1, x0:x1]
+        sub[good] = c[good] / norm[good]
+        # no two measured neighbours (borders of holes) keep the camera-facing normal
+        flip = np.sum(sub * np.nan_to_num(P), -1) > 0
+        sub[flip] *= -1
+    return (n.reshape(-1, 3) @ v.R.astype(np.float32)).reshape(h, w, 3).astype(np.float32)
 
 
 def _box(x, k: int):
-    """k x k mean of [N x C x h x w] (edges: mean of the pixels inside), as two 1-D passes (2k, not k^2, adds)."""
-    import torch.nn.functional as F
+    """k x k mean of [N x C x h x w] (edges: mean of the pixels inside), as two 1-D passes of shifted adds.
 
-    x = F.avg_pool2d(x, (1, k), stride=1, padding=(0, k // 2), count_include_pad=False)
-    return F.avg_pool2d(x, (k, 1), stride=1, padding=(k // 2, 0), count_include_pad=False)
+    The same values as two ``avg_pool2d(..., count_include_pad=False)`` passes, 4-5x faster on CPU for the
+    MVS tiles (38 x 38 planes by the thousand, where avg_pool2d's per-plane overhead dominates): 11 ms
+    against 56 ms for 900 x 3 x 38 x 38 (session 11, 2-core AMD EPYC).
+    """
+    h = k // 2
+    H, W = x.shape[-2:]
+    s = x.clone()
+    for i in range(1, min(h, W - 1) + 1):
+        s[..., :-i] += x[..., i:]
+        s[..., i:] += x[..., :-i]
+    out = s.clone()
+    for i in range(1, min(h, H - 1) + 1):
+        out[..., :-i, :] += s[..., i:, :]
+        out[..., i:, :] += s[..., :-i, :]
+    return out.mul_(_box_norm(H, W, k, str(x.device)))
+
+
+@functools.lru_cache(maxsize=64)
+def _box_norm(H: int, W: int, k: int, device: str):
+    """1 / (pixels inside each k x k window) of an H x W grid."""
+    import torch
+
+    def inside(n: int):
+        i = torch.arange(n)
+        return ((i + k // 2).clamp(max=n - 1) - (i - k // 2).clamp(min=0) + 1).float()
+
+    return (1.0 / (inside(H)[:, None] * inside(W)[None, :])).to(device)
 
 
 SLANT_NORMALS = [(0.0, 0.0, 1.0)] + [(0.0, float(np.sin(np.radians(a))), float(np.cos(np.radians(a))))
