@@ -307,3 +307,13 @@ def test_box_filter_is_the_mean_of_the_pixels_inside_each_window(shape, k):
             want[..., y, xx] = a[..., max(0, y - k // 2):y + k // 2 + 1, max(0, xx - k // 2):xx + k // 2 + 1].mean((-2, -1))
     np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
     assert not np.allclose(got, a)
+
+
+def test_valid_box_filter_is_the_interior_of_the_padded_one():
+    """The tiles' window means (windows inside the tile) equal the full filter's away from the edges."""
+    import torch
+
+    from wing_inspection.core.dense import _box, _box_valid
+
+    x = torch.rand(4, 3, 38, 38, generator=torch.Generator().manual_seed(3))
+    np.testing.assert_allclose(_box_valid(x, 7).numpy(), _box(x, 7)[..., 3:35, 3:35].numpy(), rtol=0, atol=2e-6)

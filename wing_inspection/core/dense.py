@@ -887,6 +887,18 @@ def _box(x, k: int):
     return out.mul_(_box_norm(H, W, k, str(x.device)))
 
 
+def _box_valid(x, k: int):
+    """k x k mean of [N x C x h x w] where the window lies inside: [N x C x (h - k + 1) x (w - k + 1)]."""
+    H, W = x.shape[-2:]
+    s = x[..., :, 0:W - k + 1].clone()
+    for i in range(1, k):
+        s += x[..., :, i:i + W - k + 1]
+    out = s[..., 0:H - k + 1, :].clone()
+    for i in range(1, k):
+        out += s[..., i:i + H - k + 1, :]
+    return out.mul_(1.0 / (k * k))
+
+
 @functools.lru_cache(maxsize=64)
 def _box_norm(H: int, W: int, k: int, device: str):
     """1 / (pixels inside each k x k window) of an H x W grid."""
@@ -965,7 +977,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         vr = (_box(rg * rg, k) - mr * mr).clamp_min(0)
         rot_rays = [torch.einsum("ij,jhw->ihw", R, rays) for R, _ in rel]
         tiles = _RoiTiles(roi[y0:y1, x0:x1], hh, ww, k // 2, device)
-        rg_t, mr_t, vr_t = tiles.maps(rg[0]), tiles.maps(mr[0]), tiles.maps(vr[0])   # n x 1 x S x S
+        rg_t = tiles.maps(rg[0])                                                     # n x 1 x S x S
+        mr_t, vr_t = tiles.interior(tiles.maps(mr[0])), tiles.interior(tiles.maps(vr[0]))  # n x 1 x T x T
         coefs = [_warp_coefficients(tiles.maps(rr), t.cpu().numpy(), s.K, f, *sg.shape[-2:])
                  for rr, (_, t), s, sg in zip(rot_rays, rel, sources, srcs, strict=True)]
         if candidates is not None:
@@ -1005,7 +1018,7 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             chunk = max(1, int(4e6 // max(tiles.pixels, 1)))
             for c0 in range(0, D, chunk):
                 dep = 1.0 / tiles.hyps(hyps_inv[c0:c0 + chunk])                    # d x n x S x S
-                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k) for sg, cf in zip(srcs, coefs, strict=True)]
+                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k, tiles.crop) for sg, cf in zip(srcs, coefs, strict=True)]
                 stack = torch.stack(per_src, 0)                      # S x d x n x S x S
                 agg = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best else stack.mean(0)
                 tiles.scatter(out[c0:c0 + chunk], agg)
@@ -1190,14 +1203,22 @@ class _RoiTiles:
         """[d x h x w] -> [d x n x S x S]."""
         return x[:, None] if self.full else x[:, self.iy, self.ix]
 
+    @property
+    def crop(self) -> int:
+        """Halo to cut from a tile to get its interior (0 for the whole grid)."""
+        return 0 if self.full else self.halo
+
+    def interior(self, x):
+        """[... x S x S] tiles -> their [... x T x T] interiors (the whole grid as it is)."""
+        h0 = self.crop
+        return x if not h0 else x[..., h0:h0 + self.T, h0:h0 + self.T]
+
     def scatter(self, out, tiles) -> None:
-        """Write the interiors of ``tiles`` [d x n x S x S] into ``out`` [d x h x w]."""
+        """Write ``tiles`` (their [d x n x T x T] interiors; the [d x 1 x h x w] grid) into ``out`` [d x h x w]."""
         if self.full:
             out.copy_(tiles.reshape(out.shape))
             return
-        h0 = self.halo
-        inner = tiles[..., h0:h0 + self.T, h0:h0 + self.T]          # d x n x T x T
-        out[:, self.oy, self.ox] = inner[:, self.keep]
+        out[:, self.oy, self.ox] = tiles[:, self.keep]
 
 
 def _warp_coefficients(Rrays, t, Ks: np.ndarray, f: float, Hs: int, Ws: int):
@@ -1222,12 +1243,14 @@ def _warp_coefficients(Rrays, t, Ks: np.ndarray, f: float, Hs: int, Ws: int):
     return Ax, Bx, Ay, By, r2, t2
 
 
-def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int):
+def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0):
     """NCC between reference windows and the source warped by per-pixel depth hypotheses.
 
-    ``depths`` [d x n x S x S] (d hypotheses on n tiles); ``rg``, ``mr``, ``vr`` [n x 1 x S x S] the reference
-    grey level and its window mean and variance; ``coef`` from :func:`_warp_coefficients`. A window counts only
-    when it lies inside the source image (its centre half a window in); else -1. Returns [d x n x S x S].
+    ``depths`` [d x n x S x S] (d hypotheses on n tiles); ``rg`` [n x 1 x S x S] the reference grey level,
+    ``mr``, ``vr`` its window mean and variance on the tiles' interiors; ``coef`` from :func:`_warp_coefficients`.
+    With ``crop`` (a tile's halo, k // 2) only the interiors [S - 2 crop] are scored: their windows lie inside
+    the tile, so the window sums need no edge handling. A window counts only when it lies inside the source
+    image (its centre half a window in); else -1. Returns [d x n x S' x S'], S' = S - 2 crop.
     """
     import torch
     import torch.nn.functional as F
@@ -1245,9 +1268,13 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int):
     warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
                            align_corners=False).reshape(d, n, 1, hh, ww)
     stacked = torch.cat([warped, warped * warped, warped * rg[None]], 2).reshape(d * n, 3, hh, ww)
-    moments = _box(stacked, k).reshape(d, n, 3, hh, ww)
+    if crop:
+        moments = _box_valid(stacked, k).reshape(d, n, 3, hh - 2 * crop, ww - 2 * crop)
+        inside = inside[..., crop:hh - crop, crop:ww - crop]
+    else:
+        moments = _box(stacked, k).reshape(d, n, 3, hh, ww)
     ms = moments[:, :, 0:1]
     vs = (moments[:, :, 1:2] - ms * ms).clamp_min(0)
     cov = moments[:, :, 2:3] - ms * mr[None]
     ncc = cov / torch.sqrt(vs * vr[None] + 1e-3)
-    return torch.where(inside, ncc[:, :, 0], torch.full_like(z, -1.0))
+    return torch.where(inside, ncc[:, :, 0], torch.full_like(ncc[:, :, 0], -1.0))
