@@ -317,3 +317,15 @@ def test_valid_box_filter_is_the_interior_of_the_padded_one():
 
     x = torch.rand(4, 3, 38, 38, generator=torch.Generator().manual_seed(3))
     np.testing.assert_allclose(_box_valid(x, 7).numpy(), _box(x, 7)[..., 3:35, 3:35].numpy(), rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("n_src,n_best", [(6, 3), (5, 3), (2, 1), (8, 4), (11, 6)])
+def test_mean_of_the_best_sources_is_the_mean_of_the_largest_scores(n_src, n_best):
+    import torch
+
+    from wing_inspection.core.dense import _mean_of_best
+
+    g = torch.Generator().manual_seed(n_src)
+    scores = [torch.rand(3, 7, 5, generator=g) * 2 - 1 for _ in range(n_src)]
+    want = np.sort(np.stack([s.numpy() for s in scores]), axis=0)[-n_best:].mean(0)
+    np.testing.assert_allclose(_mean_of_best(scores, n_best).numpy(), want, rtol=0, atol=1e-6)

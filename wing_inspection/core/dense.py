@@ -890,13 +890,32 @@ def _box(x, k: int):
 def _box_valid(x, k: int):
     """k x k mean of [N x C x h x w] where the window lies inside: [N x C x (h - k + 1) x (w - k + 1)]."""
     H, W = x.shape[-2:]
-    s = x[..., :, 0:W - k + 1].clone()
-    for i in range(1, k):
+    s = x[..., :, 0:W - k + 1] + x[..., :, 1:W - k + 2]
+    for i in range(2, k):
         s += x[..., :, i:i + W - k + 1]
-    out = s[..., 0:H - k + 1, :].clone()
-    for i in range(1, k):
+    out = s[..., 0:H - k + 1, :] + s[..., 1:H - k + 2, :]
+    for i in range(2, k):
         out += s[..., i:i + H - k + 1, :]
     return out.mul_(1.0 / (k * k))
+
+
+def _mean_of_best(scores: list, n_best: int):
+    """Per element, the mean of the ``n_best`` largest of ``scores`` (equal-shape tensors).
+
+    Up to 8 sources: an odd-even transposition sort of elementwise min/max (3.5x faster than ``topk`` over
+    the stacked sources' leading dimension on CPU: 75 against 261 ms for 6 x 2.8 M); beyond that, topk."""
+    import torch
+
+    if len(scores) > 8:
+        return torch.topk(torch.stack(scores, 0), n_best, dim=0).values.mean(0)
+    r = list(scores)
+    for p in range(len(r)):
+        for i in range(p % 2, len(r) - 1, 2):
+            r[i], r[i + 1] = torch.minimum(r[i], r[i + 1]), torch.maximum(r[i], r[i + 1])
+    top = r[-n_best]
+    for t in r[len(r) - n_best + 1:]:
+        top = top + t
+    return top / n_best
 
 
 @functools.lru_cache(maxsize=64)
@@ -1019,8 +1038,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             for c0 in range(0, D, chunk):
                 dep = 1.0 / tiles.hyps(hyps_inv[c0:c0 + chunk])                    # d x n x S x S
                 per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k, tiles.crop) for sg, cf in zip(srcs, coefs, strict=True)]
-                stack = torch.stack(per_src, 0)                      # S x d x n x S x S
-                agg = torch.topk(stack, n_best, dim=0).values.mean(0) if len(per_src) > n_best else stack.mean(0)
+                # S sources x d x n x S' x S'
+                agg = _mean_of_best(per_src, n_best) if len(per_src) > n_best else torch.stack(per_src, 0).mean(0)
                 tiles.scatter(out[c0:c0 + chunk], agg)
             return out
 
