@@ -912,10 +912,7 @@ def _mean_of_best(scores: list, n_best: int):
     for p in range(len(r)):
         for i in range(p % 2, len(r) - 1, 2):
             r[i], r[i + 1] = torch.minimum(r[i], r[i + 1]), torch.maximum(r[i], r[i + 1])
-    top = r[-n_best]
-    for t in r[len(r) - n_best + 1:]:
-        top = top + t
-    return top / n_best
+    return sum(r[len(r) - n_best:]) / n_best
 
 
 @functools.lru_cache(maxsize=64)
