@@ -149,3 +149,33 @@ def test_report_json_schema_and_self_contained_html(aircraft, tmp_path):
     n_figs = sum(len(v) for v in doc["figures"].values())
     assert n_figs >= 7 and html.count("data:image/png;base64,") == n_figs
     assert all((tmp_path / f["file"]).is_file() for v in doc["figures"].values() for f in v)
+
+
+def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
+    """Stereo errors on an aircraft lie along lines (the fuselage spine, silhouettes, highlight stripes): a 4 mm
+    deep groove 16 mm wide and 160 mm long on top of the fuselage is listed as an elongated deviation, not a
+    finding, while a round 4 mm dent on the wing is a finding; with ``min_compactness`` 0 both are findings."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 150_000, 0.0003, 7)
+    p, n = cloud.points, cloud.normals
+    wing = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
+    centre = p[wing[np.argmin(np.abs(p[wing, 1] + 0.3 * PARAMS.span_m) + np.abs(p[wing, 0] - np.median(p[wing, 0])))]]
+    r = np.linalg.norm(p - centre, axis=1) / 0.03
+    dent = r < 1
+    p[dent] -= (0.004 * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
+    top = (cloud.parts == 3) & (n[:, 2] > 0.8)
+    x0 = float(np.median(p[top, 0]))
+    across, along = np.abs(p[:, 1]) / 0.008, np.abs(p[:, 0] - x0) / 0.08
+    groove = top & (across < 1) & (along < 1)
+    p[groove] -= (0.004 * np.cos(0.5 * np.pi * across[groove]) ** 2
+                  * np.clip(3 * (1 - along[groove]), 0, 1))[:, None] * n[groove]
+    mesh, _ = poisson_mesh(cloud)
+    res = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
+    print(res.findings, res.elongated)
+    assert len(res.findings) == 1 and res.findings[0]["part"] == "right_wing" and res.findings[0]["kind"] == "dent"
+    assert np.linalg.norm(res.findings[0]["center_m"] - centre) < 0.01 and res.findings[0]["compactness"] > 0.8
+    assert len(res.elongated) == 1 and res.elongated[0]["part"] == "fuselage" and res.elongated[0]["kind"] == "dent"
+    assert res.elongated[0]["compactness"] < 0.5 and res.elongated[0]["extent_mm"] > 100
+    assert res.stats["elongated_regions"] == 1
+    every = compare_to_reference(mesh, ref, DeviationConfig(min_compactness=0.0), cloud)
+    assert sorted(f["part"] for f in every.findings) == ["fuselage", "right_wing"] and not every.elongated

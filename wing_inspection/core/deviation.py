@@ -11,8 +11,10 @@
 3. **Findings**: vertices beyond ``tolerance_mm`` form connected regions over the mesh; regions of at
    least ``min_area_mm2`` become findings with part, centre (aircraft frame), extent, area, signed max
    depth and a confidence from point density, view count and the share of the region that stereo measured
-   (the rest of a textureless skin is hole fills, which interpolate). With a reference that has colours (an
-   earlier inspection), colour residuals flag texture-only damage (``kind: paint``) the same way.
+   (the rest of a textureless skin is hole fills, which interpolate). Regions much longer than wide
+   (``min_compactness``) are listed apart as ``elongated``: that is how stereo errors lie on an aircraft. With
+   a reference that has colours (an earlier inspection), colour residuals flag texture-only damage
+   (``kind: paint``) the same way.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ class DeviationConfig:
         "help": "... and beyond this many robust standard deviations (1.4826 MAD) of the measured deviation"})
     min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
     min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
+    min_compactness: float = field(default=0.7, metadata={
+        "help": "least compactness of a geometric finding (1: round, ~width / length): the larger of its in-plane "
+                "second-moment ratio and 0.9 area / (pi r90^2), r90 the geodesic radius holding 90 % of its area; "
+                "stereo errors on an aircraft lie along lines (silhouettes, the fuselage spine, "
+                "highlight stripes on the cylinders, wing tips) while dents and bumps are compact; longer regions "
+                "are reported as 'elongated' deviations beside the findings (0: every region is a finding)"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
@@ -222,6 +230,7 @@ class DeviationResult:
     findings: list[dict]
     alignment: Alignment
     stats: dict[str, Any]
+    elongated: list[dict] = field(default_factory=list)   # regions beyond tolerance too long for a finding
 
 
 def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[np.ndarray]:
@@ -237,8 +246,36 @@ def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[n
     return [idx[lab == k] for k in range(n)]
 
 
+def _compactness(mesh: LabelledMesh, region: np.ndarray, areas: np.ndarray, center: np.ndarray,
+                 adjacency=None) -> float:
+    """How round a region is *on the surface*: ``0.9 A / (pi r90^2)``, with ``r90`` the geodesic radius (along
+    mesh edges, from the vertex nearest the centre) that holds 90 % of its area ``A``. 1 for a disc, about
+    1.4 width / length for a strip; a dent wrapped over a leading edge stays round, as it should."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    if len(region) < 3:
+        return 1.0
+    adj = adjacency if adjacency is not None else _vertex_adjacency(mesh)
+    sub = adj[region][:, region].tocoo()
+    V = mesh.vertices[region]
+    w = np.linalg.norm(V[sub.row] - V[sub.col], axis=1)
+    graph = csr_matrix((np.maximum(w, 1e-12), (sub.row, sub.col)), shape=(len(region), len(region)))
+    src = int(np.argmin(np.linalg.norm(V - center, axis=1)))
+    d = dijkstra(graph, directed=False, indices=src)
+    a = areas[region]
+    ok = np.isfinite(d)        # the part of the region connected to the centre (all of it, but for rounding)
+    if a[ok].sum() <= 0:
+        return 1.0
+    order = np.argsort(d[ok])
+    cum = np.cumsum(a[ok][order])
+    r90 = float(d[ok][order][np.searchsorted(cum, 0.9 * cum[-1])])
+    return float(min(1.0, 0.9 * a.sum() / (np.pi * r90 ** 2))) if r90 > 0 else 1.0
+
+
 def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.ndarray, kind: str,
-             support: np.ndarray | None, views: np.ndarray | None, measured: np.ndarray | None = None) -> dict:
+             support: np.ndarray | None, views: np.ndarray | None, measured: np.ndarray | None = None,
+             adjacency=None) -> dict:
     pts = mesh.vertices[region]
     w = np.abs(dev[region]) * areas[region]
     center = (pts * w[:, None]).sum(0) / max(w.sum(), 1e-18)
@@ -247,8 +284,15 @@ def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.
         _, _, vt = np.linalg.svd(c, full_matrices=False)
         proj = c @ vt[:2].T
         extent = float(np.max(proj.max(0) - proj.min(0)))
+        # width / length from the second moments of the area in the region's plane (1: round)
+        wa = areas[region] / max(float(areas[region].sum()), 1e-18)
+        ev = np.linalg.eigvalsh((proj * wa[:, None]).T @ proj)
+        in_plane = float(np.sqrt(max(ev[0], 0.0) / ev[1])) if ev[1] > 0 else 1.0
     else:
-        extent = 0.0
+        extent, in_plane = 0.0, 1.0
+    # each measure only underestimates roundness: the projection squashes a dent wrapped over a leading edge, a
+    # ragged outline stretches the geodesic radius; a region is elongated when it is so by both
+    compact = max(in_plane, _compactness(mesh, region, areas, center, adjacency))
     k = int(np.argmax(np.abs(dev[region])))
     parts = mesh.vertex_part[region] if kind != "paint" else mesh.vertex_part[region]
     part = Part(int(np.bincount(parts, minlength=5)[1:].argmax() + 1)) if parts.any() else Part.BACKGROUND
@@ -256,9 +300,11 @@ def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.
     vc = float(np.clip(np.median(views[region]) / 5.0, 0, 1)) if views is not None else 0.5
     # the share of the region measured by stereo (the rest rests on hole fills of textureless skin)
     meas = float(np.mean(measured[region])) if measured is not None else 1.0
+    area = float(areas[region].sum())
     return {"part": part.label, "center_m": [round(float(v), 5) for v in center],
             "depth_mm": round(float(dev[region][k]) * 1000, 3) if kind != "paint" else 0.0,
-            "area_mm2": round(float(areas[region].sum()) * 1e6, 1), "extent_mm": round(extent * 1000, 2),
+            "area_mm2": round(area * 1e6, 1), "extent_mm": round(extent * 1000, 2),
+            "compactness": round(compact, 3),
             "confidence": round(float(np.sqrt(dens * vc) * meas), 3), "measured_share": round(meas, 3), "kind": kind,
             "vertices": int(len(region))}
 
@@ -315,7 +361,7 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     fin = dev[np.isfinite(dev)]
     sigma = 1.4826 * float(np.median(np.abs(fin - np.median(fin)))) if len(fin) else 0.0
     tol = max(cfg.tolerance_mm / 1000.0, cfg.noise_factor * sigma)
-    findings = []
+    findings, elongated = [], []
     for sign, kind in ((-1, "dent"), (1, "bump")):
         signed = np.nan_to_num(sign * dev, nan=0.0)
         # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
@@ -324,19 +370,23 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
             core = region[signed[region] > tol]
             if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
                 continue
-            findings.append(_finding(aligned, region, dev, areas, kind, support, views, measured))
+            f = _finding(aligned, region, dev, areas, kind, support, views, measured, adj)
+            (findings if f["compactness"] >= cfg.min_compactness else elongated).append(f)
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
         rt = cKDTree(reference.vertices)
         _, nn = rt.query(V, k=1)
         res = np.linalg.norm(mesh.vertex_colors.astype(float) - reference.vertex_colors[nn].astype(float), axis=1)
         for region in find_regions(aligned, res > cfg.color_tolerance, adj):
             if len(region) >= cfg.min_vertices and areas[region].sum() * 1e6 >= cfg.min_area_mm2:
-                findings.append(_finding(aligned, region, res / 1000.0, areas, "paint", support, views))
+                findings.append(_finding(aligned, region, res / 1000.0, areas, "paint", support, views,
+                                         adjacency=adj))
     findings.sort(key=lambda f: -abs(f["depth_mm"]))
     absd = np.abs(dev[np.isfinite(dev)]) * 1000
     if len(absd) == 0:
         raise DeviationError("no mesh vertex has enough dense points around it to measure a deviation")
     stats = {"vertices": int(len(V)), "measured_vertices": int(len(absd)), "median_abs_mm": float(np.median(absd)), "p90_abs_mm": float(np.percentile(absd, 90)),
              "p99_abs_mm": float(np.percentile(absd, 99)), "beyond_tolerance": float(np.mean(absd > cfg.tolerance_mm)),
-             "tolerance_mm": cfg.tolerance_mm, "noise_sigma_mm": sigma * 1000, "effective_tolerance_mm": tol * 1000}
-    return DeviationResult(aligned, dev, findings, al, stats)
+             "tolerance_mm": cfg.tolerance_mm, "noise_sigma_mm": sigma * 1000, "effective_tolerance_mm": tol * 1000,
+             "elongated_regions": len(elongated), "min_compactness": cfg.min_compactness}
+    elongated.sort(key=lambda f: -abs(f["depth_mm"]))
+    return DeviationResult(aligned, dev, findings, al, stats, elongated)

@@ -107,6 +107,14 @@ def inspect_cloud(cloud: LabelledCloud, out_dir: str | Path, report: Report, ref
     report.findings = dev.findings
     report.add_section("alignment", dev.alignment.to_dict())
     report.add_section("deviation", dev.stats)
+    if dev.elongated:
+        # kept in the report for the inspector, not counted as damage: most are stereo errors along lines
+        report.add_section("elongated deviations", {
+            "note": f"regions beyond tolerance whose compactness is under {dev_cfg.min_compactness:g} "
+                    "(min_compactness): stereo errors lie along silhouettes, the fuselage spine and highlight "
+                    "stripes; a crease would too, so look at them",
+            "regions": [{k: f[k] for k in ("kind", "part", "center_m", "depth_mm", "area_mm2", "extent_mm",
+                                           "compactness", "confidence")} for f in dev.elongated]})
     cols = deviation_colors(dev.deviation_m * 1000, cfg.heatmap_limit_mm)
     aviews = standard_views(dev.mesh.vertices)
     for name, T in aviews.items():
