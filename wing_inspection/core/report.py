@@ -147,6 +147,8 @@ def _kv(data: dict, depth: int = 0) -> str:
     for k, v in data.items():
         if isinstance(v, dict) and depth < 1:
             val = _kv(v, depth + 1)
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            val = _table(v, list(v[0]))
         elif isinstance(v, float):
             val = f"{v:.4g}"
         else:
@@ -176,6 +178,10 @@ def _html(doc: dict, blobs: dict[str, list[tuple[str, bytes]]]) -> str:
         parts.append(_table(rows, ["index", *FINDING_KEYS]))
     else:
         parts.append("<p>No finding beyond the tolerance.</p>")
+    n_long = len(doc["sections"].get("elongated deviations", {}).get("regions", []))
+    if n_long:
+        parts.append(f"<p>{n_long} elongated deviation(s) beyond the tolerance are not counted as findings: see "
+                     "'elongated deviations' below.</p>")
     order = list(SECTION_TITLES) + [s for s in doc["sections"] if s not in SECTION_TITLES]
     for name in order:
         data = doc["sections"].get(name)
