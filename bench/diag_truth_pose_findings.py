@@ -71,9 +71,11 @@ def main() -> None:
           f"noise sigma {st['noise_sigma_mm']:.2f} mm, effective tolerance {st['effective_tolerance_mm']:.2f} mm")
     fm = evaluate_findings(dev.findings, [dmg.to_json() for dmg in damages], 0.01)  # as in truth/damage.json
     print(f"findings {len(dev.findings)}: matched {fm.matched} missed {fm.missed} false {len(fm.false)}; "
-          f"depth errors (mm) {[round(e, 2) for e in fm.depth_errors_mm]}")
-    for f in dev.findings:
-        print(f"  {f['kind']:5s} {f['part']:11s} {f['depth_mm']:+7.2f} mm {f['area_mm2']:7.0f} mm2 at {f['center_m']}")
+          f"depth errors (mm) {[round(e, 2) for e in fm.depth_errors_mm]}; {len(dev.elongated)} elongated "
+          f"deviations listed apart (compactness < {DeviationConfig().min_compactness:g})")
+    for f in dev.findings + dev.elongated:
+        print(f"  {f['kind']:5s} {f['part']:11s} {f['depth_mm']:+7.2f} mm {f['area_mm2']:7.0f} mm2 compactness "
+              f"{f['compactness']:.2f}{'' if f in dev.findings else ' (elongated)'} at {f['center_m']}")
 
 
 if __name__ == "__main__":
