@@ -43,7 +43,7 @@ class DeviationConfig:
         "help": "... and beyond this many robust standard deviations (1.4826 MAD) of the measured deviation"})
     min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
     min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
-    min_compactness: float = field(default=0.7, metadata={
+    min_compactness: float = field(default=0.6, metadata={
         "help": "least compactness of a geometric finding (1: round, ~width / length): the larger of its in-plane "
                 "second-moment ratio and 0.9 area / (pi r90^2), r90 the geodesic radius holding 90 % of its area; "
                 "stereo errors on an aircraft lie along lines (silhouettes, the fuselage spine, "
