@@ -154,7 +154,8 @@ def test_report_json_schema_and_self_contained_html(aircraft, tmp_path):
 def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
     """Stereo errors on an aircraft lie along lines (the fuselage spine, silhouettes, highlight stripes): a 4 mm
     deep groove 16 mm wide and 160 mm long on top of the fuselage is listed as an elongated deviation, not a
-    finding, while a round 4 mm dent on the wing is a finding; with ``min_compactness`` 0 both are findings."""
+    finding, while a round 4 mm dent on the wing is a finding; with ``min_compactness`` 0 (the default) both are
+    findings."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 7)
     p, n = cloud.points, cloud.normals
@@ -170,12 +171,12 @@ def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
     p[groove] -= (0.004 * np.cos(0.5 * np.pi * across[groove]) ** 2
                   * np.clip(3 * (1 - along[groove]), 0, 1))[:, None] * n[groove]
     mesh, _ = poisson_mesh(cloud)
-    res = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
+    res = compare_to_reference(mesh, ref, DeviationConfig(min_compactness=0.6), cloud)
     print(res.findings, res.elongated)
     assert len(res.findings) == 1 and res.findings[0]["part"] == "right_wing" and res.findings[0]["kind"] == "dent"
     assert np.linalg.norm(res.findings[0]["center_m"] - centre) < 0.01 and res.findings[0]["compactness"] > 0.8
     assert len(res.elongated) == 1 and res.elongated[0]["part"] == "fuselage" and res.elongated[0]["kind"] == "dent"
     assert res.elongated[0]["compactness"] < 0.5 and res.elongated[0]["extent_mm"] > 100
     assert res.stats["elongated_regions"] == 1
-    every = compare_to_reference(mesh, ref, DeviationConfig(min_compactness=0.0), cloud)
+    every = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
     assert sorted(f["part"] for f in every.findings) == ["fuselage", "right_wing"] and not every.elongated

@@ -43,12 +43,14 @@ class DeviationConfig:
         "help": "... and beyond this many robust standard deviations (1.4826 MAD) of the measured deviation"})
     min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
     min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
-    min_compactness: float = field(default=0.6, metadata={
+    min_compactness: float = field(default=0.0, metadata={
         "help": "least compactness of a geometric finding (1: round, ~width / length): the larger of its in-plane "
                 "second-moment ratio and 0.9 area / (pi r90^2), r90 the geodesic radius holding 90 % of its area; "
                 "stereo errors on an aircraft lie along lines (silhouettes, the fuselage spine, "
                 "highlight stripes on the cylinders, wing tips) while dents and bumps are compact; longer regions "
-                "are reported as 'elongated' deviations beside the findings (0: every region is a finding)"})
+                "are reported as 'elongated' deviations beside the findings. 0 (default): every region is a "
+                "finding; 0.6 removes most false findings with truth poses, but with estimated poses at 640 px a "
+                "12 mm bump read 0.60-0.65 and false regions up to 0.83, so it is not on by default"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
