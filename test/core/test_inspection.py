@@ -152,10 +152,10 @@ def test_report_json_schema_and_self_contained_html(aircraft, tmp_path):
 
 
 def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
-    """Stereo errors on an aircraft lie along lines (the fuselage spine, silhouettes, highlight stripes): a 4 mm
-    deep groove 16 mm wide and 160 mm long on top of the fuselage is listed as an elongated deviation, not a
-    finding, while a round 4 mm dent on the wing is a finding; with ``min_compactness`` 0 (the default) both are
-    findings."""
+    """Stereo errors on an aircraft lie along lines (the fuselage spine, silhouettes, highlight stripes): with
+    ``min_compactness`` 0.6, a 4 mm deep groove 16 mm wide and 160 mm long on top of the fuselage is listed as an
+    elongated deviation, not a finding, while a round 4 mm dent on the wing is a finding; with the default (0)
+    both are findings."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 7)
     p, n = cloud.points, cloud.normals
