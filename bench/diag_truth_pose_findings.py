@@ -73,9 +73,9 @@ def main() -> None:
     print(f"findings {len(dev.findings)}: matched {fm.matched} missed {fm.missed} false {len(fm.false)}; "
           f"depth errors (mm) {[round(e, 2) for e in fm.depth_errors_mm]}; {len(dev.elongated)} elongated "
           f"deviations listed apart (compactness < {DeviationConfig().min_compactness:g})")
-    for f in dev.findings + dev.elongated:
+    for f, tag in [(f, "") for f in dev.findings] + [(f, " (elongated)") for f in dev.elongated]:
         print(f"  {f['kind']:5s} {f['part']:11s} {f['depth_mm']:+7.2f} mm {f['area_mm2']:7.0f} mm2 compactness "
-              f"{f['compactness']:.2f}{'' if f in dev.findings else ' (elongated)'} at {f['center_m']}")
+              f"{f['compactness']:.2f}{tag} at {f['center_m']}")
 
 
 if __name__ == "__main__":

@@ -264,15 +264,11 @@ def _compactness(mesh: LabelledMesh, region: np.ndarray, areas: np.ndarray, cent
     w = np.linalg.norm(V[sub.row] - V[sub.col], axis=1)
     graph = csr_matrix((np.maximum(w, 1e-12), (sub.row, sub.col)), shape=(len(region), len(region)))
     src = int(np.argmin(np.linalg.norm(V - center, axis=1)))
-    d = dijkstra(graph, directed=False, indices=src)
-    a = areas[region]
-    ok = np.isfinite(d)        # the part of the region connected to the centre (all of it, but for rounding)
-    if a[ok].sum() <= 0:
-        return 1.0
-    order = np.argsort(d[ok])
-    cum = np.cumsum(a[ok][order])
-    r90 = float(d[ok][order][np.searchsorted(cum, 0.9 * cum[-1])])
-    return float(min(1.0, 0.9 * a.sum() / (np.pi * r90 ** 2))) if r90 > 0 else 1.0
+    d = dijkstra(graph, directed=False, indices=src)   # a region is one connected component: all finite
+    order = np.argsort(d)
+    cum = np.cumsum(areas[region][order])
+    r90 = float(d[order][np.searchsorted(cum, 0.9 * cum[-1])])
+    return float(min(1.0, 0.9 * cum[-1] / (np.pi * r90 ** 2))) if r90 > 0 else 1.0
 
 
 def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.ndarray, kind: str,
