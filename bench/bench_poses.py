@@ -7,7 +7,10 @@
 2. ../shared/data/sceaux_castle (11 x 2832x2128): wing-inspect's extract + match + map against the COLMAP
    command-line pipeline (feature_extractor, exhaustive_matcher, mapper; Debian colmap, CPU) in the same run.
 Both run with the keypoint refinement (core/keypoint_refine.py) and without it, as its peer.
-Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap]
+3. The fast setting, 1024 keypoints with the sequential pair plan (window 2 + 2 retrieved;
+   ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
+   accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
+Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only]
 """
 
 from __future__ import annotations
@@ -18,9 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from colmap_cli import colmap_sparse
+from colmap_cli import colmap_sparse, colmap_sparse_calibrated
 
-from wing_inspection.core.evaluation import camera_center, evaluate_poses
+from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
 from wing_inspection.core.features import FeatureConfig
 from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors
 from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
@@ -29,29 +32,84 @@ from wing_inspection.sim.flight import SimConfig, render_flight
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 
 
-def simulated(tmp: Path, refine: bool = True) -> None:
+FAST_KEYPOINTS = 1024
+FAST_PAIRS = PairConfig(mode="sequential", window=2, retrieval_k=2)
+
+
+def render_demo():
     cfg = SimConfig.from_preset("demo")
     images, cams, truth = {}, {}, {}
     for f, cam, r in render_flight(cfg):   # time order: the drones interleave, as in the demo's stream
         images[f.image_id], cams[f.image_id], truth[f.image_id] = r.rgb, cam, f.cam_from_world
+    return cfg, images, cams, truth
+
+
+def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048) -> None:
+    cfg, images, cams, truth = demo
     t0 = time.perf_counter()
     model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim",
-                       FeatureConfig(resize_long_edge=0, refine_keypoints=refine), PoseConfig(),
-                       PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
+                       FeatureConfig(resize_long_edge=0, refine_keypoints=refine, max_keypoints=max_keypoints),
+                       PoseConfig(), PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
     t = time.perf_counter() - t0
     span = cfg.aircraft.span_m
     e = evaluate_poses(model.cam_from_world, truth, span_m=span)
     rng = np.random.default_rng(0)
     priors = {k: camera_center(T) + rng.normal(0, 0.01 * span, 3) for k, T in truth.items()}
     scale, _ = scale_from_pose_priors(model, priors)
-    print(f"simulated flight, keypoint refinement {'on' if refine else 'off (peer)'}: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
+    label = f"keypoint refinement {'on' if refine else 'off (peer)'}" if max_keypoints == 2048 else \
+        f"fast setting ({max_keypoints} keypoints)"
+    print(f"simulated flight, {label}: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
     print(f"  centre error median {100 * e.center_median_frac:.3f} % of span (target 0.1 %), max {1000 * e.center_max_m:.1f} mm;"
           f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
     print(f"  metric scale from priors (1 % of span noise): {scale.metres_per_unit:.5f} m/unit +- {100 * scale.std / scale.metres_per_unit:.2f} %,"
           f" error against truth {100 * (scale.metres_per_unit / e.scale - 1):+.2f} %")
 
 
-def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> None:
+def colmap_simulated(tmp: Path, demo) -> None:
+    """The accuracy peer of the fast setting: the COLMAP CLI on the demo flight, calibrated cameras fixed."""
+    cfg, images, cams, truth = demo
+    peer = colmap_sparse_calibrated(images, cams, tmp / "colmap_sim")
+    if peer is None:
+        print("simulated flight: COLMAP CLI not run (missing)")
+        return
+    t, poses, rec = peer
+    e = evaluate_poses(poses, truth, span_m=cfg.aircraft.span_m)
+    print(f"simulated flight, COLMAP CLI (exhaustive, calibrated cameras fixed): {e.registered}/{e.total} registered in "
+          f"{t:.0f} s, reprojection {rec.compute_mean_reprojection_error() if rec else float('nan'):.2f} px")
+    print(f"  centre error median {100 * e.center_median_frac:.3f} % of span, max {1000 * e.center_max_m:.1f} mm;"
+          f" rotation median {e.rotation_median_deg:.3f} deg, max {e.rotation_max_deg:.3f}")
+    # COLMAP sometimes registers a few images far off (mirrored); the least-squares alignment above then smears
+    # them over every camera, so also align robustly and count them
+    ids = sorted(set(poses) & set(truth))
+    if len(ids) >= 3:
+        ce = np.array([camera_center(poses[i]) for i in ids])
+        ct = np.array([camera_center(truth[i]) for i in ids])
+        sc, R, tr = robust_similarity(ce, ct, min_inlier=0.01 * cfg.aircraft.span_m)
+        err = np.linalg.norm(sc * ce @ R.T + tr - ct, axis=1)
+        far = int((err > 0.05 * cfg.aircraft.span_m).sum())
+        print(f"  robust alignment: centre error median {100 * np.median(err) / cfg.aircraft.span_m:.3f} % of span; "
+              f"{far} registered image(s) more than 5 % of span off")
+
+
+def sceaux_fast(tmp: Path, t_colmap: float | None) -> None:
+    import cv2
+
+    files = sorted(DATA.glob("*.JPG"))
+    images = {f.name: cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files}
+    from wing_inspection.core.camera import CameraModel
+    K = np.loadtxt(DATA / "K.txt")
+    cams = {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in images}
+    t0 = time.perf_counter()
+    model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "fast", FeatureConfig(max_keypoints=FAST_KEYPOINTS),
+                       PoseConfig(refine_intrinsics=True), FAST_PAIRS, progress=False)
+    t = time.perf_counter() - t0
+    ratio = f"wall-time ratio ours/COLMAP {t / t_colmap:.2f} (target <= 0.33)" if t_colmap else "no COLMAP peer"
+    print(f"sceaux, fast setting ({FAST_KEYPOINTS} keypoints, window {FAST_PAIRS.window} + {FAST_PAIRS.retrieval_k} "
+          f"retrieved): {t:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} points, "
+          f"{model.mean_reproj_error_px:.3f} px; {ratio}")
+
+
+def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> float | None:
     import cv2
 
     files = sorted(DATA.glob("*.JPG"))
@@ -67,24 +125,39 @@ def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> None:
           f"{model.mean_reproj_error_px:.3f} px")
     peer = colmap_sparse(DATA, tmp / "colmap") if run_colmap and refine else None
     if not refine:
-        return
+        return None
     if peer is None:
         print("  COLMAP CLI not run (missing or --skip-colmap)")
-        return
+        return None
     t_colmap, rec = peer
     print(f"sceaux: COLMAP CLI {t_colmap:6.1f} s, {rec.num_reg_images()}/11 registered, {rec.num_points3D()} points, "
           f"{rec.compute_mean_reprojection_error():.3f} px;  wall-time ratio ours/COLMAP {t_ours / t_colmap:.2f} (target <= 0.33)")
+    return t_colmap
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--skip-colmap", action="store_true")
+    ap.add_argument("--fast-only", action="store_true", help="the fast setting and the COLMAP peers only")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        for refine in (True, False):   # the refinement's peer: the detector's keypoints as they are
-            simulated(Path(tmp) / f"r{int(refine)}", refine)
-        for refine in (True, False):
-            sceaux(Path(tmp) / f"r{int(refine)}", not args.skip_colmap, refine)
+        demo = render_demo()
+        if not args.fast_only:
+            for refine in (True, False):   # the refinement's peer: the detector's keypoints as they are
+                simulated(Path(tmp) / f"r{int(refine)}", demo, refine)
+        simulated(Path(tmp) / "fast", demo, True, FAST_KEYPOINTS)
+        if not args.skip_colmap:
+            colmap_simulated(Path(tmp), demo)
+        t_colmap = None
+        for refine in (True, False) if not args.fast_only else (True,):
+            t = sceaux(Path(tmp) / f"r{int(refine)}", not args.skip_colmap, refine) if not args.fast_only else None
+            t_colmap = t_colmap or t
+        if args.fast_only and not args.skip_colmap:
+            peer = colmap_sparse(DATA, Path(tmp) / "colmap_fast")
+            t_colmap = peer[0] if peer else None
+            if peer:
+                print(f"sceaux: COLMAP CLI {peer[0]:6.1f} s, {peer[1].num_reg_images()}/11 registered")
+        sceaux_fast(Path(tmp), t_colmap)
 
 
 if __name__ == "__main__":

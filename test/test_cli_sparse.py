@@ -6,26 +6,56 @@ import json
 
 import numpy as np
 import pycolmap
+import pytest
 
 from wing_inspection.cli import main as cli_main
 
 
 def test_sparse_registers_every_real_photo(shared_data, tmp_path):
+    """The fast setting (bench/bench_poses.py: a fifth of the COLMAP CLI's time here) still registers every photo."""
     folder = shared_data / "sceaux_castle"
     out = tmp_path / "sparse_run"
     code = cli_main(["sparse", "--images", str(folder), "--camera-info", str(folder / "K.txt"), "--refine-intrinsics",
-                     "--pairs", "sequential", "--out", str(out)])
+                     "--pairs", "sequential", "--window", "2", "--retrieval-k", "2", "--max-keypoints", "1024",
+                     "--known-length", "100_7100.JPG", "100_7110.JPG", "10.0", "--known-length-std", "0.05",
+                     "--out", str(out)])
     assert code == 0
     rec = pycolmap.Reconstruction(str(out / "sparse"))
     assert rec.num_reg_images() == 11 and rec.compute_mean_reprojection_error() < 1.0
     stats = json.loads((out / "sparse_stats.json").read_text())
     assert stats["registered"] == 11 and stats["points"] > 1000 and stats["mean_track_length"] > 3
+    assert max(s["keypoints"] for s in stats["per_image"].values()) <= 1024
     poses = json.loads((out / "poses.json").read_text())
-    assert len(poses["cam_from_world"]) == 11 and "up to scale" in poses["note"]
-    assert np.asarray(poses["cam_from_world"]["100_7100.JPG"]).shape == (4, 4)
+    assert len(poses["cam_from_world"]) == 11 and poses["frame"] == "metric" and poses["note"] == ""
+    assert poses["scale"]["metres_per_unit"] == 1.0 and poses["scale"]["relative_std"] == pytest.approx(0.005)
+    centre = {k: -np.asarray(T)[:3, :3].T @ np.asarray(T)[:3, 3] for k, T in poses["cam_from_world"].items()}
+    assert np.linalg.norm(centre["100_7100.JPG"] - centre["100_7110.JPG"]) == pytest.approx(10.0, rel=1e-6)
+    # the COLMAP model on disk is in metres too
+    by_name = {im.name: im for im in rec.images.values()}
+    assert np.linalg.norm(by_name["100_7100.JPG"].projection_center() - by_name["100_7110.JPG"].projection_center()) \
+        == pytest.approx(10.0, rel=1e-4)
     assert (out / "poses.png").stat().st_size > 20_000 and (out / "sparse_points.ply").stat().st_size > 10_000
 
 
 def test_sparse_without_camera_info_is_refused(shared_data, tmp_path, capsys):
     assert cli_main(["sparse", "--images", str(shared_data / "sceaux_castle"), "--out", str(tmp_path / "x")]) == 2
     assert "missing camera_info" in capsys.readouterr().err
+
+
+def test_sparse_with_an_unreadable_scale_input_is_refused(shared_data, tmp_path, capsys):
+    folder = shared_data / "sceaux_castle"
+    base = ["sparse", "--images", str(folder), "--camera-info", str(folder / "K.txt"), "--out", str(tmp_path / "x")]
+    assert cli_main(base + ["--pose-priors", str(tmp_path / "none.json")]) == 2
+    assert "pose priors file" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    assert cli_main(base + ["--known-length", "100_7100.JPG", "100_7110.JPG", "ten"]) == 2
+    assert "is not a number" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_sparse_options_default_to_the_stage_configs():
+    from wing_inspection.cli import build_parser
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.sparse_pipeline import PairConfig
+
+    args = build_parser().parse_args(["sparse", "--images", "x", "--out", "y"])
+    assert (args.pairs, args.window, args.retrieval_k) == (PairConfig.mode, PairConfig.window, PairConfig.retrieval_k)
+    assert (args.max_keypoints, args.resize) == (FeatureConfig.max_keypoints, FeatureConfig.resize_long_edge)

@@ -205,9 +205,18 @@ def _read_camera(path: str, width: int, height: int):
 
 def _cmd_sparse(args: argparse.Namespace) -> int:
     from wing_inspection.core.features import FeatureConfig
-    from wing_inspection.core.poses import PoseConfig
+    from wing_inspection.core.poses import PoseConfig, read_pose_priors
     from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
     from wing_inspection.io.convert import camera_info_to_model
+
+    priors = read_pose_priors(args.pose_priors) if args.pose_priors else None
+    known = None
+    if args.known_length:
+        a, b, metres = args.known_length
+        try:
+            known = (a, b, float(metres), args.known_length_std)
+        except ValueError:
+            raise WingInspectionError(f"--known-length IMAGE_A IMAGE_B METRES: {metres!r} is not a number") from None
 
     images, cameras, sequences = {}, {}, {}
     if args.images:
@@ -244,11 +253,20 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
                     cameras[name] = cam or _read_camera(args.camera_info, rgb.shape[1], rgb.shape[0])
                     sequences.setdefault(drone, []).append(name)
     print(f"{len(images)} images from {len(sequences)} camera(s)")
+    unknown = [n for n in (known or ())[:2] if n not in images]
+    if unknown:
+        raise WingInspectionError(f"--known-length names image(s) not in the input: {', '.join(unknown)} (e.g. "
+                                  f"{next(iter(images), '-')})")
     model = run_sparse(images, cameras, sequences, Path(args.out),
-                       FeatureConfig(resize_long_edge=args.resize, refine_keypoints=not args.no_refine_keypoints),
-                       PoseConfig(refine_intrinsics=args.refine_intrinsics), PairConfig(mode=args.pairs))
+                       FeatureConfig(resize_long_edge=args.resize, max_keypoints=args.max_keypoints,
+                                     refine_keypoints=not args.no_refine_keypoints),
+                       PoseConfig(refine_intrinsics=args.refine_intrinsics),
+                       PairConfig(mode=args.pairs, window=args.window, retrieval_k=args.retrieval_k),
+                       pose_priors=priors, known_length=known)
+    frame = ("model up to scale (no pose priors or known length)" if model.scale is None else
+             f"metric: {model.scale.source}, scale +- {100 * model.scale.std / model.scale.metres_per_unit:.2f} %")
     print(f"registered {len(model.registered)}/{len(images)} images, {len(model.points)} points, mean reprojection "
-          f"error {model.mean_reproj_error_px:.3f} px; model up to scale (no pose priors or known length)")
+          f"error {model.mean_reproj_error_px:.3f} px; {frame}")
     print(f"wrote {Path(args.out) / 'sparse'} (COLMAP), poses.json, sparse_points.ply, poses.png, sparse_stats.json")
     return 0 if len(model.registered) == len(images) else 3
 
@@ -464,8 +482,20 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--bag", help="bag: every non-calibration image topic, camera_info beside each")
     p.add_argument("--camera-info", help="camera_info YAML (or a 3x3 K matrix file) for all images")
     p.add_argument("--refine-intrinsics", action="store_true", help="refine focal, principal point, distortion")
-    p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential"])
+    p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential"],
+                   help="auto: exhaustive up to 30 images, else sequential")
+    p.add_argument("--window", type=int, default=4, help="sequential: next images of the same camera matched")
+    p.add_argument("--retrieval-k", type=int, default=4,
+                   help="sequential: plus the k most similar images (loops, other drones)")
+    p.add_argument("--max-keypoints", type=int, default=2048,
+                   help="keypoints per image; 1024 with --pairs sequential --window 2 --retrieval-k 2 is the fast "
+                        "setting (bench/bench_poses.py)")
     p.add_argument("--resize", type=int, default=1024, help="long edge the feature network sees")
+    p.add_argument("--pose-priors", help="camera centres in metres (RTK-GNSS): JSON {image: [x, y, z]} or CSV "
+                                         "image,x,y,z; the model is written in their frame")
+    p.add_argument("--known-length", nargs=3, metavar=("IMAGE_A", "IMAGE_B", "METRES"),
+                   help="measured distance between two images' camera positions: the model is written in metres")
+    p.add_argument("--known-length-std", type=float, default=0.0, help="standard deviation of --known-length (m)")
     p.add_argument("--no-refine-keypoints", action="store_true",
                    help="keep the detector's keypoint positions (no local-affine refinement against earlier views)")
     p.add_argument("--max-images", type=int, default=500)

@@ -101,6 +101,36 @@ def test_metric_scale_from_priors_and_known_length(tmp_path):
         scale_from_pose_priors(model, dict(list(priors.items())[:2]))
 
 
+def test_to_metric_puts_the_model_in_metres(tmp_path):
+    from wing_inspection.core.poses import read_pose_priors, to_metric
+    feats, matches, cams, truth, _ = synthetic_flight(seed=1)
+    model = reconstruct(feats, matches, cams, tmp_path / "work", PoseConfig())
+    assert to_metric(model) == (model, None)
+    rng = np.random.default_rng(4)
+    priors = {k: camera_center(T) + rng.normal(0, 0.01, 3) for k, T in truth.items()}
+    # the priors from a CSV file, as wing-inspect sparse --pose-priors reads them
+    (tmp_path / "priors.csv").write_text("# image,x,y,z\n" + "".join(f"{k},{c[0]},{c[1]},{c[2]}\n" for k, c in priors.items()))
+    read = read_pose_priors(tmp_path / "priors.csv")
+    assert set(read) == set(priors) and np.allclose(read[sorted(priors)[0]], priors[sorted(priors)[0]])
+    metric, (s, R, t) = to_metric(model, read)
+    err = evaluate_poses(metric.cam_from_world, truth, span_m=2.0, with_scale=False)  # no scale left to fit
+    assert err.center_median_m < 0.01 and metric.scale.metres_per_unit == pytest.approx(1.0)
+    assert 0 < metric.scale.std < 0.01 and "pose priors" in metric.scale.source
+    assert np.allclose(metric.points, s * model.points @ R.T + t)
+    # a known baseline between two cameras: the same scale, the model's own frame
+    a, b = sorted(truth)[0], sorted(truth)[-1]
+    length = float(np.linalg.norm(camera_center(truth[a]) - camera_center(truth[b])))
+    by_length, (s2, R2, _) = to_metric(model, known_length=(a, b, length, 0.01))
+    assert s2 == pytest.approx(s, rel=0.01) and np.allclose(R2, np.eye(3))
+    d = np.linalg.norm(camera_center(by_length.cam_from_world[a]) - camera_center(by_length.cam_from_world[b]))
+    assert d == pytest.approx(length, rel=1e-9) and by_length.scale.std == pytest.approx(0.01 / length)
+    with pytest.raises(PoseError, match="not registered"):
+        to_metric(model, known_length=(a, "drone9/000000", 1.0, 0.0))
+    (tmp_path / "bad.json").write_text('{"drone1/000000": [1, 2]}')
+    with pytest.raises(PoseError, match="not 3 finite numbers"):
+        read_pose_priors(tmp_path / "bad.json")
+
+
 def test_bad_input(tmp_path):
     feats, matches, cams, _, _ = synthetic_flight(n_per_drone=4)
     with pytest.raises(PoseError, match="no camera_info"):

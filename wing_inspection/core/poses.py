@@ -11,6 +11,7 @@ COLMAP does when given an input model. Metric scale comes from pose priors or a 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import shutil
 import time
@@ -326,6 +327,61 @@ def scale_from_known_length(model_a: np.ndarray, model_b: np.ndarray, length_m: 
     s = length_m / d
     rel = np.hypot(np.std(s) / np.sqrt(len(s)) / np.mean(s) if len(s) > 1 else 0.0, length_std_m / length_m)
     return ScaleEstimate(float(np.mean(s)), float(rel * np.mean(s)), f"known length {length_m} m ({len(d)} pair(s))")
+
+
+def to_metric(model: SparseModel, pose_priors: Mapping[str, np.ndarray] | None = None,
+              known_length: tuple[str, str, float, float] | None = None
+              ) -> tuple[SparseModel, tuple[float, np.ndarray, np.ndarray] | None]:
+    """The model in metres, and the similarity ``(s, R, t)`` that took it there (None: no metric input given).
+
+    ``pose_priors`` (image id -> camera centre in metres, e.g. RTK-GNSS): the model goes into the priors' frame
+    (:func:`scale_from_pose_priors`). Else ``known_length`` ``(image_a, image_b, metres, std)``: the distance
+    between two registered cameras' centres (a measured baseline) fixes the scale; the frame stays the model's.
+    The result's ``scale`` is 1 m per unit with the relative standard deviation of the estimate (priors: bootstrap;
+    known length: the given std only, not the centres' own error).
+    """
+    if pose_priors:
+        est, (s, R, t) = scale_from_pose_priors(model, pose_priors)
+    elif known_length is not None:
+        a, b, length_m, length_std = known_length
+        missing = [i for i in (a, b) if i not in model.cam_from_world]
+        if missing:
+            raise PoseError(f"known length: image(s) {', '.join(missing)} not registered (registered: "
+                            f"{len(model.cam_from_world)}, e.g. {next(iter(sorted(model.cam_from_world)), '-')})")
+        if not length_m > 0:
+            raise PoseError(f"known length must be positive, got {length_m}")
+        est = scale_from_known_length(camera_center(model.cam_from_world[a]), camera_center(model.cam_from_world[b]),
+                                      float(length_m), float(length_std))
+        est.source = f"known length {length_m} m between the cameras of {a} and {b}"
+        s, R, t = est.metres_per_unit, np.eye(3), np.zeros(3)
+    else:
+        return model, None
+    return dataclasses.replace(model, scale=est).transformed(s, R, t), (s, R, t)
+
+
+def read_pose_priors(path: str | Path) -> dict[str, np.ndarray]:
+    """Camera centres in metres: JSON ``{image: [x, y, z]}`` or CSV lines ``image,x,y,z`` (``#`` comments)."""
+    p = Path(path)
+    if not p.is_file():
+        raise PoseError(f"pose priors file {p} not found")
+    text = p.read_text()
+    try:
+        if p.suffix.lower() == ".json":
+            rows = [(k, v) for k, v in json.loads(text).items()]
+        else:
+            rows = []
+            for line in text.splitlines():
+                line = line.split("#")[0].strip()
+                if line:
+                    name, *xyz = [c.strip() for c in line.split(",")]
+                    rows.append((name, xyz))
+        out = {str(k): np.asarray(v, float) for k, v in rows}
+    except (ValueError, TypeError, AttributeError) as e:
+        raise PoseError(f"pose priors file {p}: expected JSON {{image: [x, y, z]}} or CSV image,x,y,z lines ({e})") from e
+    bad = [k for k, v in out.items() if v.shape != (3,) or not np.all(np.isfinite(v))]
+    if bad:
+        raise PoseError(f"pose priors file {p}: {len(bad)} entries are not 3 finite numbers, e.g. {bad[0]}")
+    return out
 
 
 def plot_poses(model: SparseModel, path: Path, max_points: int = 20000) -> None:

@@ -17,7 +17,7 @@ from wing_inspection.core.features import (
     FeatureConfig, Features, exhaustive_pairs, global_descriptors, make_extractor, match_features, retrieval_pairs,
     sequential_pairs)
 from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, refine_stream
-from wing_inspection.core.poses import PoseConfig, SparseModel, plot_poses, reconstruct
+from wing_inspection.core.poses import PoseConfig, PoseError, SparseModel, plot_poses, reconstruct, to_metric
 
 log = logging.getLogger(__name__)
 
@@ -52,9 +52,13 @@ def _progress(items, desc: str, enabled: bool):
 def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraModel], sequences: Mapping[str, list[str]],
                out: Path, feature_cfg: FeatureConfig = FeatureConfig(), pose_cfg: PoseConfig = PoseConfig(),
                pair_cfg: PairConfig = PairConfig(), masks: Mapping[str, np.ndarray] | None = None,
-               progress: bool = True) -> SparseModel:
+               progress: bool = True, pose_priors: Mapping[str, np.ndarray] | None = None,
+               known_length: tuple[str, str, float, float] | None = None) -> SparseModel:
     """Features, matches and poses of ``images`` (id -> RGB); writes ``out/sparse/`` (COLMAP), ``out/poses.json``,
-    ``out/sparse_points.ply``, ``out/poses.png`` (Fig. 14) and ``out/sparse_stats.json``."""
+    ``out/sparse_points.ply``, ``out/poses.png`` (Fig. 14) and ``out/sparse_stats.json``.
+
+    With ``pose_priors`` or a ``known_length`` (see :func:`~wing_inspection.core.poses.to_metric`) everything
+    is written in metres, the scale's uncertainty in ``poses.json``; without, the model is up to scale."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     extractor = make_extractor(feature_cfg)
@@ -74,7 +78,12 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
     if feature_cfg.resize_long_edge and long_edge > feature_cfg.resize_long_edge:
         pose_cfg = dataclasses.replace(pose_cfg, max_error_px=pose_cfg.max_error_px * long_edge / feature_cfg.resize_long_edge)
     model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
-    write_model(model, out)
+    try:
+        model, frame = to_metric(model, pose_priors, known_length)
+    except PoseError as e:  # keep the work: the model up to scale, then the reason
+        write_model(model, out)
+        raise PoseError(f"{e}; the model was written up to scale to {out}") from e
+    write_model(model, out, frame)
     return model
 
 
