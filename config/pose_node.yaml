@@ -9,6 +9,7 @@ pose_node:
     settle_s: 1.0
     output_dir: ''
     frame_id: world
+    pose_priors_file: ''
     refine_intrinsics: false
     min_num_matches: 15
     max_error_px: 2.0

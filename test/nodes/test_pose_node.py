@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import subprocess
 from pathlib import Path
 
@@ -35,9 +36,15 @@ def test_pose_node_builds_one_model_from_two_drones(node, tmp_path, venv_bin):
                     node.create_publisher(kit.cls("sensor_msgs/msg/CameraInfo"), f"/{ns}/camera_info", reliable_qos(5, True)))
     out = tmp_path / "poses"
     log = tmp_path / "node.log"
+    # RTK-grade centres (1 cm) for drone1's images only: the metric frame comes once 3 of them are registered
+    rng = np.random.default_rng(5)
+    priors = {f"{n.split('/')[0]}/camera/{n.split('/')[1]}": (-T[:3, :3].T @ T[:3, 3] + rng.normal(0, 0.01, 3)).tolist()
+              for n, T in truth.items() if n.startswith("drone1")}
+    (tmp_path / "priors.json").write_text(json.dumps(priors))
     with open(log, "w") as f:
         proc = subprocess.Popen([str(venv_bin / "pose_node"), "--ros-args", "-p", "min_images:=20",
-                                 "-p", f"output_dir:={out}"], stdout=f, stderr=subprocess.STDOUT)
+                                 "-p", f"output_dir:={out}", "-p", f"pose_priors_file:={tmp_path / 'priors.json'}"],
+                                stdout=f, stderr=subprocess.STDOUT)
     try:
         assert spin_until(node, lambda: all(p[0].get_subscription_count() > 0 for p in pubs.values()), 60), log.read_text()
         order = sorted(feats, key=lambda n: (int(n.split("/")[1]), n))
@@ -65,7 +72,10 @@ def test_pose_node_builds_one_model_from_two_drones(node, tmp_path, venv_bin):
     assert any("no camera_info yet for drone2/camera" in s for s in status), status
     assert any(s.startswith("registered 20/20 images") for s in status), status
     assert (out / "sparse").is_dir() and (out / "poses.json").is_file()
-    import json
-    est = {ids[k]: np.array(v) for k, v in json.loads((out / "poses.json").read_text())["cam_from_world"].items() if k in ids}
+    written = json.loads((out / "poses.json").read_text())
+    est = {ids[k]: np.array(v) for k, v in written["cam_from_world"].items() if k in ids}
     err = evaluate_poses(est, truth, span_m=2.0)
     assert err.registered == len(truth) and err.center_median_frac < 1e-3 and err.rotation_median_deg < 0.1
+    # in the priors' frame, in metres: no similarity left to fit
+    assert written["frame"] == "metric" and written["scale"]["relative_std"] < 0.01
+    assert evaluate_poses(est, truth, span_m=2.0, with_scale=False).center_median_m < 0.01

@@ -5,7 +5,8 @@ Subscribes ``<ns>/features``, ``<ns>/matches`` and ``<ns>/camera_info`` for each
 model every ``update_every`` new images (online mode) on a worker thread. Publishes ``poses``
 (PoseArray, the model frame), ``<ns>/path`` (nav_msgs/Path per drone), ``sparse_points``
 (PointCloud2 x y z rgb, transient local) and ``poses/status`` (what it is doing or waiting for);
-writes the COLMAP model to ``output_dir``. Bad input is reported on the status topic, never fatal.
+writes the COLMAP model to ``output_dir``. With ``pose_priors_file`` (RTK-GNSS centres) everything is in
+metres in the priors' frame, else in the first model's frame, up to scale. Bad input is reported on the status topic, never fatal.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from wing_inspection.core.poses import PoseConfig, SparseModel, extend, reconstruct
+from wing_inspection.core.poses import (
+    PoseConfig, PoseError, SparseModel, extend, read_pose_priors, reconstruct, to_metric)
 from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import (
     MessageConversionError, cam_from_world_to_pose, camera_info_to_model, numpy_to_pointcloud2, points_to_fields)
@@ -38,6 +40,9 @@ class PoseNodeConfig:
         "help": "also update when new features/matches have come and nothing else for this long"})
     output_dir: str = field(default="", metadata={"help": "write the COLMAP model and poses.json here"})
     frame_id: str = field(default="world", metadata={"help": "frame of poses, paths and points"})
+    pose_priors_file: str = field(default="", metadata={
+        "help": "camera centres in metres (JSON {image_id: [x, y, z]} or CSV image_id,x,y,z; image ids as "
+                "<ns>/<index>): once 3 registered images have one, everything is published in their frame, in metres"})
 
 
 class PoseNode(Node):
@@ -74,6 +79,7 @@ class PoseNode(Node):
             self.create_subscription(k.cls("sensor_msgs/msg/CameraInfo"), f"{ns}/camera_info",
                                      lambda msg, ns=ns: self._on_camera_info(ns, msg), reliable_qos(5, True))
             self.pub_paths[ns] = self.create_publisher(k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
+        self.priors = read_pose_priors(self.node_cfg.pose_priors_file) if self.node_cfg.pose_priors_file else None
         self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
         self._worker.start()
         self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
@@ -163,7 +169,9 @@ class PoseNode(Node):
         else:
             model = extend(self.model, feats, matches, cams, work / "online", self.cfg)
         self.model = model
-        out, sim = self._stable_frame(model)
+        out, sim = self._metric_frame(model) if self.priors else (None, None)
+        if out is None:
+            out, sim = self._stable_frame(model)
         self.published = out
         self._publish(out)
         if self.node_cfg.output_dir:
@@ -172,6 +180,15 @@ class PoseNode(Node):
             write_model(out, Path(self.node_cfg.output_dir), frame=sim)
         self._status(f"registered {len(model.registered)}/{len(feats)} images, {len(model.points)} points, "
                      f"mean reprojection error {model.mean_reproj_error_px:.3f} px")
+
+    def _metric_frame(self, model: SparseModel):
+        """``model`` in the pose priors' frame (metres, stable by construction); (None, None) until 3 registered
+        images have priors."""
+        try:
+            return to_metric(model, self.priors)
+        except PoseError as err:
+            self._status(f"metric frame not yet: {err}")
+            return None, None
 
     def _stable_frame(self, model: SparseModel):
         """``model`` in the frame already published: COLMAP's global adjustment re-normalises the gauge (centre
