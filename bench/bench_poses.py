@@ -25,7 +25,7 @@ from colmap_cli import colmap_sparse, colmap_sparse_calibrated
 
 from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
 from wing_inspection.core.features import FeatureConfig
-from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors
+from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors, to_metric
 from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
 from wing_inspection.sim.flight import SimConfig, render_flight
 
@@ -63,6 +63,20 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048) -
           f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
     print(f"  metric scale from priors (1 % of span noise): {scale.metres_per_unit:.5f} m/unit +- {100 * scale.std / scale.metres_per_unit:.2f} %,"
           f" error against truth {100 * (scale.metres_per_unit / e.scale - 1):+.2f} %")
+    a, b = known_baseline(model, truth)
+    length = float(np.linalg.norm(camera_center(truth[a]) - camera_center(truth[b])))
+    metric, (s_len, _, _) = to_metric(model, known_length=(a, b, length, 0.0))
+    print(f"  metric scale from a known length ({length:.3f} m between the cameras of {a} and {b}): "
+          f"error against truth {100 * (s_len / e.scale - 1):+.2f} % (target 0.5 %)")
+
+
+def known_baseline(model, truth) -> tuple[str, str]:
+    """The two registered images farthest apart: a baseline measured between two of the flight's positions."""
+    ids = sorted(set(model.cam_from_world) & set(truth))
+    c = np.array([camera_center(truth[i]) for i in ids])
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    i, j = np.unravel_index(np.argmax(d), d.shape)
+    return ids[i], ids[j]
 
 
 def colmap_simulated(tmp: Path, demo) -> None:
