@@ -801,11 +801,17 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
             bvec[:, i] = centred(Sz, a1, b1) / scale[i]
         support = A[:, 0, 0]
         ok = support > 0.02
-        # a well-spread support: the scaled normal matrix far from singular (det against its diagonal)
-        det = np.linalg.det(np.where(ok[:, None, None], A, np.eye(n)))
-        ok &= det > 1e-6 * np.prod(np.diagonal(A, axis1=1, axis2=2).clip(1e-12), axis=1)
+        # a well-spread support: the scaled normal matrix far from singular (det against its diagonal). The
+        # systems are symmetric positive (semi-)definite: one Cholesky gives the det and the solve (half the time
+        # of numpy's LU det + LU solve)
+        import torch
+
+        L, info = torch.linalg.cholesky_ex(torch.from_numpy(np.where(ok[:, None, None], A, np.eye(n))))
+        det = (torch.diagonal(L, dim1=1, dim2=2).prod(1) ** 2).numpy()
+        ok &= (info.numpy() == 0) & (det > 1e-6 * np.prod(np.diagonal(A, axis1=1, axis2=2).clip(1e-12), axis=1))
         beta = np.zeros_like(bvec)
-        beta[ok] = np.linalg.solve(A[ok], bvec[ok][..., None])[..., 0]
+        if ok.any():
+            beta[ok] = torch.cholesky_solve(torch.from_numpy(bvec[ok][..., None]), L[torch.from_numpy(ok)]).numpy()[..., 0]
         val = beta[:, 0]                                             # the fit at the hole pixel itself
         resid = np.sqrt(np.maximum(zz - np.sum(beta * bvec, 1), 0) / np.maximum(support, 1e-12))
         cx = A[:, 0, basis.index((1, 0))] * r100 / np.maximum(support, 1e-12)
@@ -842,10 +848,8 @@ def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
     """World-frame unit normals from the depth map's neighbours, facing the camera (float32, computed over the
     box that holds depths; elsewhere the normal faces the camera)."""
     h, w = depth.shape
-    Kinv = np.linalg.inv(v.K).astype(np.float32)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ Kinv.T
-    n = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    rays, facing = _pixel_rays(tuple(np.asarray(v.K, float).ravel()), h, w)
+    n = facing.copy()
     rows, cols = np.nonzero(np.isfinite(depth).any(1))[0], np.nonzero(np.isfinite(depth).any(0))[0]
     if len(rows):
         y0, y1 = max(rows[0] - 1, 0), min(rows[-1] + 2, h)
@@ -865,6 +869,19 @@ def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
         flip = np.sum(sub * np.nan_to_num(P), -1) > 0
         sub[flip] *= -1
     return (n.reshape(-1, 3) @ v.R.astype(np.float32)).reshape(h, w, 3).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_rays(K: tuple, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rays ``K^-1 (u, v, 1)`` of every pixel [h x w x 3] and their unit opposites (camera-facing normals),
+    float32, read-only: a view's depth map is turned into normals several times (after each fill and pass)."""
+    Kinv = np.linalg.inv(np.asarray(K, float).reshape(3, 3)).astype(np.float32)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ Kinv.T
+    facing = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    rays.flags.writeable = False
+    facing.flags.writeable = False
+    return rays, facing
 
 
 def _box(x, k: int):
@@ -1146,9 +1163,15 @@ def _noise_sigma(g, roi) -> float:
 
 
 def _median(x, k: int):
-    """k x k median filter of a 2-D tensor (edges replicated)."""
+    """k x k median filter of a 2-D tensor (edges replicated).
+
+    On CPU for k = 3 or 5, OpenCV's float median (the same values, ~20x faster than unfold + median: 2.5 s of a
+    20-view run); elsewhere unfold + median (any k, CUDA)."""
+    import torch
     import torch.nn.functional as F
 
+    if x.device.type == "cpu" and k in (3, 5) and x.dtype == torch.float32 and bool(torch.isfinite(x).all()):
+        return torch.from_numpy(cv2.medianBlur(np.ascontiguousarray(x.numpy()), k))
     pad = k // 2
     xp = F.pad(x[None, None], (pad, pad, pad, pad), mode="replicate")
     return F.unfold(xp, k).median(dim=1).values.reshape(x.shape)
