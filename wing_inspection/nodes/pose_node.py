@@ -6,7 +6,8 @@ model every ``update_every`` new images (online mode) on a worker thread. Publis
 (PoseArray, the model frame), ``<ns>/path`` (nav_msgs/Path per drone), ``sparse_points``
 (PointCloud2 x y z rgb, transient local) and ``poses/status`` (what it is doing or waiting for);
 writes the COLMAP model to ``output_dir``. With ``pose_priors_file`` (RTK-GNSS centres) everything is in
-metres in the priors' frame, else in the first model's frame, up to scale. Bad input is reported on the status topic, never fatal.
+metres in the priors' frame, else in the first model's frame, up to scale. Bad input is reported on the status
+topic, never fatal.
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ class PoseNode(Node):
         super().__init__("pose_node", **node_kwargs)
         self.node_cfg = declare_config(self, PoseNodeConfig)
         self.cfg = declare_config(self, PoseConfig)
+        # a bad priors file is a bad parameter: one line and exit code 2 (run_node), before anything is set up
+        self.priors = read_pose_priors(self.node_cfg.pose_priors_file) if self.node_cfg.pose_priors_file else None
         self.kit = RclpyKit()
         k = self.kit
         self.features: dict = {}
@@ -79,7 +82,6 @@ class PoseNode(Node):
             self.create_subscription(k.cls("sensor_msgs/msg/CameraInfo"), f"{ns}/camera_info",
                                      lambda msg, ns=ns: self._on_camera_info(ns, msg), reliable_qos(5, True))
             self.pub_paths[ns] = self.create_publisher(k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
-        self.priors = read_pose_priors(self.node_cfg.pose_priors_file) if self.node_cfg.pose_priors_file else None
         self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
         self._worker.start()
         self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
