@@ -105,14 +105,19 @@ def colmap_simulated(tmp: Path, demo) -> None:
               f"{far} registered image(s) more than 5 % of span off")
 
 
-def sceaux_fast(tmp: Path, t_colmap: float | None) -> None:
+def load_sceaux():
+    """The 11 photos (name -> RGB) and their camera (K.txt, no distortion)."""
     import cv2
 
-    files = sorted(DATA.glob("*.JPG"))
-    images = {f.name: cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files}
     from wing_inspection.core.camera import CameraModel
+
+    images = {f.name: cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in sorted(DATA.glob("*.JPG"))}
     K = np.loadtxt(DATA / "K.txt")
-    cams = {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in images}
+    return images, {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in images}
+
+
+def sceaux_fast(tmp: Path, t_colmap: float | None) -> None:
+    images, cams = load_sceaux()
     t0 = time.perf_counter()
     model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "fast", FeatureConfig(max_keypoints=FAST_KEYPOINTS),
                        PoseConfig(refine_intrinsics=True), FAST_PAIRS, progress=False)
@@ -124,13 +129,7 @@ def sceaux_fast(tmp: Path, t_colmap: float | None) -> None:
 
 
 def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> float | None:
-    import cv2
-
-    files = sorted(DATA.glob("*.JPG"))
-    images = {f.name: cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files}
-    from wing_inspection.core.camera import CameraModel
-    K = np.loadtxt(DATA / "K.txt")
-    cams = {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in images}
+    images, cams = load_sceaux()
     t0 = time.perf_counter()
     model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "ours", FeatureConfig(refine_keypoints=refine),
                        PoseConfig(refine_intrinsics=True), PairConfig(mode="exhaustive"), progress=False)
@@ -162,12 +161,11 @@ def main() -> None:
         simulated(Path(tmp) / "fast", demo, True, FAST_KEYPOINTS)
         if not args.skip_colmap:
             colmap_simulated(Path(tmp), demo)
-        t_colmap = None
-        for refine in (True, False) if not args.fast_only else (True,):
-            t = sceaux(Path(tmp) / f"r{int(refine)}", not args.skip_colmap, refine) if not args.fast_only else None
-            t_colmap = t_colmap or t
-        if args.fast_only and not args.skip_colmap:
-            peer = colmap_sparse(DATA, Path(tmp) / "colmap_fast")
+        if not args.fast_only:
+            t_colmap = sceaux(Path(tmp) / "r1", not args.skip_colmap, True)
+            sceaux(Path(tmp) / "r0", False, False)
+        else:
+            peer = None if args.skip_colmap else colmap_sparse(DATA, Path(tmp) / "colmap_fast")
             t_colmap = peer[0] if peer else None
             if peer:
                 print(f"sceaux: COLMAP CLI {peer[0]:6.1f} s, {peer[1].num_reg_images()}/11 registered")

@@ -27,11 +27,10 @@ def colmap_sparse(images: Path, work: Path):
     return seconds, pycolmap.Reconstruction(str(work / "sparse" / "0"))
 
 
-def colmap_sparse_calibrated(images: dict, cameras: dict, work: Path, sequential_overlap: int = 0):
+def colmap_sparse_calibrated(images: dict, cameras: dict, work: Path):
     """The same pipeline on in-memory images (id -> RGB, ids may hold a ``drone/`` folder) with their calibrated
     cameras given and kept fixed (OPENCV model, one camera per drone), as wing-inspect maps them.
 
-    ``sequential_overlap`` > 0: ``sequential_matcher`` with that overlap instead of ``exhaustive_matcher``.
     Returns (seconds without writing the images, {id: cam_from_world 4x4}, pycolmap.Reconstruction) or None when
     ``colmap`` is not installed."""
     if not shutil.which("colmap"):
@@ -62,9 +61,7 @@ def colmap_sparse_calibrated(images: dict, cameras: dict, work: Path, sequential
                         "--image_list_path", str(lst), "--ImageReader.single_camera", "1",
                         "--ImageReader.camera_model", "OPENCV", "--ImageReader.camera_params", params,
                         "--SiftExtraction.use_gpu", "0"], check=True, capture_output=True)
-    matcher = (["sequential_matcher", "--SequentialMatching.overlap", str(sequential_overlap)] if sequential_overlap
-               else ["exhaustive_matcher"])
-    subprocess.run(["colmap", *matcher, "--database_path", db, "--SiftMatching.use_gpu", "0"], check=True,
+    subprocess.run(["colmap", "exhaustive_matcher", "--database_path", db, "--SiftMatching.use_gpu", "0"], check=True,
                    capture_output=True)
     subprocess.run(["colmap", "mapper", "--database_path", db, "--image_path", str(imgdir), "--output_path",
                     str(work / "sparse"), "--Mapper.ba_refine_focal_length", "0", "--Mapper.ba_refine_principal_point",

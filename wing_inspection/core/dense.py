@@ -738,6 +738,8 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
     """One radius of :func:`fill_depth_holes`: fits on ``depth``'s measured pixels, fills ``out``'s holes."""
     from math import comb
 
+    import torch
+
     h, w = depth.shape
     r100 = radius_px / 100.0
     ksize = 2 * int(radius_px) + 1
@@ -804,8 +806,6 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
         # a well-spread support: the scaled normal matrix far from singular (det against its diagonal). The
         # systems are symmetric positive (semi-)definite: one Cholesky gives the det and the solve (half the time
         # of numpy's LU det + LU solve)
-        import torch
-
         L, info = torch.linalg.cholesky_ex(torch.from_numpy(np.where(ok[:, None, None], A, np.eye(n))))
         det = (torch.diagonal(L, dim1=1, dim2=2).prod(1) ** 2).numpy()
         ok &= (info.numpy() == 0) & (det > 1e-6 * np.prod(np.diagonal(A, axis1=1, axis2=2).clip(1e-12), axis=1))
