@@ -19,6 +19,7 @@ feature_node:
     ratio_test: 0.0
     superpoint_weights: ''
     lightglue_threshold: 0.1
+    aliked_sparse_maps: true
     lightglue_sdpa_cross: true
     lightglue_precision: auto
     min_local_contrast: 2.0

@@ -53,6 +53,9 @@ class FeatureConfig:
     ratio_test: float = field(default=0.0, metadata={"help": "mutual_nn: Lowe ratio (0 disables; 0.8 for SIFT)"})
     superpoint_weights: str = field(default="", metadata={"help": "SuperPoint weights file (official layout)"})
     lightglue_threshold: float = field(default=0.1, metadata={"help": "LightGlue match confidence threshold"})
+    aliked_sparse_maps: bool = field(default=True, metadata={
+        "help": "ALIKED on CPU without its full-resolution 128-channel feature map (core/aliked_fast.py): the same "
+                "keypoints and descriptors up to rounding, ~1.6x faster per image"})
     lightglue_sdpa_cross: bool = field(default=True, metadata={
         "help": "LightGlue's cross-attention through torch's fused scaled_dot_product_attention on CPU too (same "
                 "attention up to rounding, ~1.6x faster per pair)"})
@@ -234,7 +237,12 @@ class AlikedExtractor(Extractor):
         x = torch.from_numpy(rgb).to(self.device).permute(2, 0, 1)[None].float() / 255.0
         x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            out = self.model.extract(x, resize=None)
+            if self.cfg.aliked_sparse_maps and x.device.type == "cpu":
+                from wing_inspection.core.aliked_fast import aliked_forward
+
+                out = aliked_forward(self.model, x)
+            else:
+                out = self.model.extract(x, resize=None)
         kp = out["keypoints"][0].cpu().numpy().astype(np.float32)
         sx, sy = rgb.shape[1] / w, rgb.shape[0] / h
         kp = (kp + 0.5) / np.array([sx, sy], np.float32) - 0.5
