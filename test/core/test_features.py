@@ -80,11 +80,12 @@ def test_fast_aliked_gives_the_same_features(flight_views):
     from wing_inspection.core.aliked_fast import aliked_forward
     from wing_inspection.core.features import make_extractor
 
-    model = make_extractor(FeatureConfig()).model
     rgb = flight_views[0][0].rgb
     images = [rgb, rgb[:461, :599], np.full((200, 300, 3), 128, np.uint8)]  # 461 x 599 pads to 480 x 608
+    models = [make_extractor(FeatureConfig()).model,  # score threshold, then the best 2048
+              make_extractor(FeatureConfig(detection_threshold=-1, max_keypoints=500)).model]  # top-k mode
     with torch.inference_mode():
-        for im in images:
+        for model, im in [(m, im) for m in models for im in images]:
             x = torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1)[None].float() / 255.0
             x = x.contiguous(memory_format=torch.channels_last)
             ref, fast = model.extract(x, resize=None), aliked_forward(model, x)

@@ -112,9 +112,10 @@ def _detect(dkd, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if len(idx) > dkd.n_limit:
             idx = idx[flat_scores[idx].sort(descending=True)[1][: dkd.n_limit]]
     iy, ix = torch.div(idx, w, rounding_mode="trunc"), idx % w
-    # 5x5 score patches (unfold order: row-major, zero padding never reached: borders are suppressed)
-    d = torch.arange(-r, r + 1)
-    patch = score[(iy[:, None, None] + d[None, :, None]), (ix[:, None, None] + d[None, None, :])]
+    # 5x5 score patches in unfold's order (row-major) and zero padding (top-k mode may pick suppressed borders)
+    d = torch.arange(0, 2 * r + 1)
+    padded = F.pad(score, (r, r, r, r))
+    patch = padded[(iy[:, None, None] + d[None, :, None]), (ix[:, None, None] + d[None, None, :])]
     patch = patch.reshape(len(idx), -1)
     grid = dkd.hw_grid.to(score)
     x_exp = ((patch - patch.max(dim=1).values[:, None]) / dkd.temperature).exp()
