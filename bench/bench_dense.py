@@ -68,6 +68,8 @@ def main() -> None:
     e70 = evaluate_cloud(res.cloud.points, truth, 0.003 * span, truth_samples=vis70)
     print(f"completeness of the surface seen by >= 3 views at <= 70 deg incidence ({100 * len(vis70) / len(samples):.0f} "
           f"% of it): {100 * e70.completeness:.1f} %")
+    completeness_breakdown(res.cloud.points, samples[seen >= 3], seen[seen >= 3],
+                           truth.face_normals()[faces][seen >= 3], 0.003 * span)
     if not args.skip_unmasked:
         sub = views[::4]
         t0 = time.perf_counter()
@@ -80,6 +82,25 @@ def main() -> None:
               f"off the aircraft ({t_un:.0f} s); with masks {len(sub_m.cloud)} points, "
               f"{100 * np.mean(d_m > 0.01 * span):.2f} % off")
     speed()
+
+
+def completeness_breakdown(points, samples, seen, normals, threshold_m) -> None:
+    """Where the missing surface is: skin facing down (normal z < -0.5: the belly and lower sides, seen only from
+    the side by cameras that all look down) against the rest, by the number of views that see it."""
+    from scipy.spatial import cKDTree
+
+    nn, _ = cKDTree(points).query(samples, k=1, distance_upper_bound=threshold_m)
+    cov = np.isfinite(nn)
+    down = normals[:, 2] < -0.5
+    print(f"completeness by facing: down {100 * cov[down].mean():.1f} % ({100 * down.mean():.0f} % of the surface "
+          f"seen by >= 3 views), the rest {100 * cov[~down].mean():.1f} %")
+    for lo, hi in ((3, 8), (8, 20), (20, 40), (40, 10_000)):
+        sel = (seen >= lo) & (seen < hi)
+        d, r = sel & down, sel & ~down
+        span = f"{lo}+" if hi >= 10_000 else f"{lo}-{hi - 1}"
+        print(f"  seen by {span} views: down {100 * d.sum() / max(down.sum(), 1):4.1f} % of it, "
+              f"{100 * cov[d].mean() if d.any() else 0:5.1f} % covered; the rest {100 * r.sum() / max((~down).sum(), 1):4.1f} "
+              f"% of it, {100 * cov[r].mean() if r.any() else 0:5.1f} % covered")
 
 
 def speed() -> None:
