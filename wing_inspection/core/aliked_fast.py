@@ -116,7 +116,7 @@ def _detect(dkd, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     d = torch.arange(0, 2 * r + 1)
     padded = F.pad(score, (r, r, r, r))
     patch = padded[(iy[:, None, None] + d[None, :, None]), (ix[:, None, None] + d[None, None, :])]
-    patch = patch.reshape(len(idx), -1)
+    patch = patch.reshape(len(idx), (2 * r + 1) ** 2)
     grid = dkd.hw_grid.to(score)
     x_exp = ((patch - patch.max(dim=1).values[:, None]) / dkd.temperature).exp()
     xy = torch.stack([ix, iy], 1) + x_exp @ grid / x_exp.sum(dim=1)[:, None]
