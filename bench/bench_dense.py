@@ -97,8 +97,8 @@ def completeness_breakdown(points, samples, seen, normals, threshold_m) -> None:
     for lo, hi in ((3, 8), (8, 20), (20, 40), (40, 10_000)):
         sel = (seen >= lo) & (seen < hi)
         d, r = sel & down, sel & ~down
-        span = f"{lo}+" if hi >= 10_000 else f"{lo}-{hi - 1}"
-        print(f"  seen by {span} views: down {100 * d.sum() / max(down.sum(), 1):4.1f} % of it, "
+        views = f"{lo}+" if hi >= 10_000 else f"{lo}-{hi - 1}"
+        print(f"  seen by {views} views: down {100 * d.sum() / max(down.sum(), 1):4.1f} % of it, "
               f"{100 * cov[d].mean() if d.any() else 0:5.1f} % covered; the rest {100 * r.sum() / max((~down).sum(), 1):4.1f} "
               f"% of it, {100 * cov[r].mean() if r.any() else 0:5.1f} % covered")
 
