@@ -221,6 +221,12 @@ class AlikedExtractor(Extractor):
         self.model = ALIKED(model_name="aliked-n16", max_num_keypoints=cfg.max_keypoints,
                             detection_threshold=cfg.detection_threshold).eval().to(self.device)
         self.model = self.model.to(memory_format=torch.channels_last)
+        if cfg.aliked_sparse_maps and self.device == "cpu":  # core/aliked_fast.py: same features, CPU only
+            from wing_inspection.core.aliked_fast import aliked_forward
+
+            self._forward = lambda x: aliked_forward(self.model, x)
+        else:
+            self._forward = lambda x: self.model.extract(x, resize=None)
 
     def _extract(self, image: np.ndarray) -> Features:
         torch = self.torch
@@ -237,12 +243,7 @@ class AlikedExtractor(Extractor):
         x = torch.from_numpy(rgb).to(self.device).permute(2, 0, 1)[None].float() / 255.0
         x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            if self.cfg.aliked_sparse_maps and x.device.type == "cpu":
-                from wing_inspection.core.aliked_fast import aliked_forward
-
-                out = aliked_forward(self.model, x)
-            else:
-                out = self.model.extract(x, resize=None)
+            out = self._forward(x)
         kp = out["keypoints"][0].cpu().numpy().astype(np.float32)
         sx, sy = rgb.shape[1] / w, rgb.shape[0] / h
         kp = (kp + 0.5) / np.array([sx, sy], np.float32) - 0.5
