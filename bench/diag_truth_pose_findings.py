@@ -2,9 +2,14 @@
 remain. Prints the dense accuracy, the deviation statistics and the findings graded against the damage list.
 
 Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=value ...] [--matte] [--pose-noise F]
+                                                           [--undamaged]
   --set        a DenseConfig field, e.g. --set fill_radius_px=0 --set min_detail_snr=0
   --matte      render the skin without its specular term (is a finding a highlight's virtual image?)
   --pose-noise camera-centre noise as a share of the span (what pose error alone does to the findings)
+  --undamaged  the same flight over the aircraft without damage: every finding is false (issue 9 wants none)
+
+Besides the findings it prints where the dense error lies: the fused points' signed distance to the truth split
+into measured points and hole fills per part, and the views' measured depths by the incidence of their rays.
 """
 
 from __future__ import annotations
@@ -38,13 +43,14 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="DenseConfig field=value")
     ap.add_argument("--matte", action="store_true")
     ap.add_argument("--pose-noise", type=float, default=0.0)
+    ap.add_argument("--undamaged", action="store_true")
     args = ap.parse_args()
     if args.matte:
         import wing_inspection.sim.render as render
 
         shiny = render.skin_albedo
         render.skin_albedo = lambda *a, **k: (shiny(*a, **k)[0], 0.0 * shiny(*a, **k)[1])
-    cfg = SimConfig.from_preset("demo")
+    cfg = SimConfig.from_preset("demo", **({"damage": ()} if args.undamaged else {}))
     scene, reference, damages = build_flight_scene(cfg)
     truth = apply_geometric_damage(reference, damages)
     span = cfg.aircraft.span_m
@@ -64,6 +70,7 @@ def main() -> None:
     print(f"dense ({len(views)} views, truth poses{' + noise' if args.pose_noise else ''}): "
           f"{time.perf_counter() - t0:.0f} s, {len(dense.cloud)} points, median {100 * np.median(d) / span:.3f} % "
           f"p90 {100 * np.percentile(d, 90) / span:.3f} % of span")
+    error_breakdown(dense, views, truth)
     mesh, _ = poisson_mesh(dense.cloud, MeshConfig())
     dev = compare_to_reference(mesh, reference, DeviationConfig(), dense.cloud)
     st = dev.stats
@@ -76,6 +83,50 @@ def main() -> None:
     for f, tag in [(f, "") for f in dev.findings] + [(f, " (elongated)") for f in dev.elongated]:
         print(f"  {f['kind']:5s} {f['part']:11s} {f['depth_mm']:+7.2f} mm {f['area_mm2']:7.0f} mm2 compactness "
               f"{f['compactness']:.2f}{tag} at {f['center_m']}")
+
+
+def error_breakdown(dense, views, truth) -> None:
+    """Signed distance (mm, negative: into the skin) of the fused points, measured against filled, per part; and of
+    every third view's measured depths by the incidence of the view's ray on the truth surface."""
+    from wing_inspection.core.deviation import signed_distance
+    from wing_inspection.core.parts import Part
+
+    c = dense.cloud
+    sd, face = signed_distance(c.points, truth)
+    sd *= 1000
+    measured = c.confidence >= DeviationConfig().measured_confidence
+    part = truth.face_part[face]
+    print("fused points, signed distance to the truth (mm): share, median, p10, p90")
+    for p in (Part.FUSELAGE, Part.LEFT_WING, Part.RIGHT_WING, Part.TAIL):
+        for name, m in (("measured", measured), ("filled", ~measured)):
+            x = sd[(part == int(p)) & m]
+            if len(x):
+                print(f"  {p.label:10s} {name:8s} {100 * len(x) / len(sd):5.1f} %  {np.median(x):+6.2f} "
+                      f"{np.percentile(x, 10):+6.2f} {np.percentile(x, 90):+6.2f}")
+    bins = (0, 50, 60, 65, 70, 75, 80, 90)
+    acc = [[] for _ in bins[:-1]]
+    fn = truth.face_normals()
+    for v in views[::3]:
+        dm = dense.depth_maps.get(v.name)
+        if dm is None:
+            continue
+        ok = np.isfinite(dm.depth) & (dm.measured if dm.measured is not None else True)
+        ys, xs = np.nonzero(ok)
+        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
+        X = (rays * dm.depth[ys, xs, None] - v.t) @ v.R
+        d, f = signed_distance(X, truth)
+        r = X - v.center
+        inc = np.degrees(np.arccos(np.clip(-np.sum(r * fn[f], 1) / np.linalg.norm(r, axis=1), -1, 1)))
+        near = np.abs(d) < 0.02   # wrong matches aside
+        for k, (lo, hi) in enumerate(zip(bins[:-1], bins[1:])):
+            acc[k].append(1000 * d[near & (inc >= lo) & (inc < hi)])
+    tot = sum(len(np.concatenate(a)) for a in acc)
+    print("views' measured depths by incidence: share, signed distance median, |distance| median and p90 (mm)")
+    for k, (lo, hi) in enumerate(zip(bins[:-1], bins[1:])):
+        x = np.concatenate(acc[k])
+        if len(x):
+            print(f"  {lo:2d}-{hi:2d} deg {100 * len(x) / tot:5.1f} %  {np.median(x):+6.2f}  {np.median(np.abs(x)):5.2f} "
+                  f"{np.percentile(np.abs(x), 90):5.2f}")
 
 
 if __name__ == "__main__":
