@@ -28,6 +28,7 @@ dense_node:
     refine_iters: 1
     propagation_iters: 0
     window: 7
+    masked_windows: true
     min_ncc: 0.5
     min_texture: 1.0
     min_detail_snr: 2.5

@@ -329,3 +329,41 @@ def test_mean_of_the_best_sources_is_the_mean_of_the_largest_scores(n_src, n_bes
     scores = [torch.rand(3, 7, 5, generator=g) * 2 - 1 for _ in range(n_src)]
     want = np.sort(np.stack([s.numpy() for s in scores]), axis=0)[-n_best:].mean(0)
     np.testing.assert_allclose(_mean_of_best(scores, n_best).numpy(), want, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("crop", [0, 3])
+def test_masked_windows_match_the_aircraft_and_ignore_the_background(crop):
+    """A source that repeats the reference's aircraft pixels exactly but shows another background (what a view
+    from elsewhere sees behind a silhouette) scores NCC 1 with windows weighted by the mask, not without."""
+    import torch
+
+    from wing_inspection.core.dense import _box, _box_valid, _ncc_for_hypotheses
+
+    S, k = 38, 7
+    g = torch.Generator().manual_seed(5)
+    rg = torch.rand(1, 1, S, S, generator=g) * 100
+    fg = torch.zeros(1, 1, S, S)
+    fg[..., :, :20] = 1.0                                          # aircraft left of column 20
+    sg = torch.where(fg > 0, rg, torch.rand(1, 1, S, S, generator=g) * 100)
+    # identity warp: gx = Ax / (Cz d + tz) with Cz = 1, tz = 0 and d = 1 lands on the same pixel centre
+    u = (2 * torch.arange(S, dtype=torch.float32) + 1) / S - 1
+    coef = (u[None, None, :].expand(1, S, S), torch.tensor(0.0), u[None, :, None].expand(1, S, S),
+            torch.tensor(0.0), torch.ones(1, S, S), torch.tensor(0.0))
+    depth = torch.ones(1, 1, S, S)
+    box = (lambda x: _box_valid(x, k)) if crop else (lambda x: _box(x, k))
+    cut = (lambda x: x[..., crop:S - crop, crop:S - crop]) if crop else (lambda x: x)
+    mr = box(rg)
+    plain = _ncc_for_hypotheses(rg[0:1], mr, box(rg * rg) - mr * mr, sg, coef, depth, k, crop)[0, 0]
+    wsum = box(fg)
+    mw = box(rg * fg) / wsum
+    masked = _ncc_for_hypotheses(rg[0:1], mw, box(rg * rg * fg) / wsum - mw * mw, sg, coef, depth, k, crop,
+                                 fg[0:1], 1.0 / wsum)[0, 0]
+    col = cut(torch.arange(S)[None, :].expand(S, S))               # full-grid column of each scored pixel
+    row = cut(torch.arange(S)[:, None].expand(S, S))
+    centres = (cut(fg)[0, 0] > 0) & (col >= k) & (row >= k) & (row < S - k)   # windows inside the source
+    assert float(masked[centres].min()) > 0.999
+    edge = centres & (col >= 18)                                   # 2-3 of the window's 7 columns background
+    assert float(plain[edge].max()) < 0.9                          # the background pulls the plain NCC down
+    # away from the silhouette the two agree
+    far = centres & (col < 20 - k // 2 - 1)
+    np.testing.assert_allclose(masked[far].numpy(), plain[far].numpy(), atol=1e-4)

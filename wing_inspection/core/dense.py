@@ -11,7 +11,8 @@ this is our own MVS, written for a laptop CPU:
 3. **Depth**: coarse-to-fine plane sweep over a 3-level image pyramid, cropped to the mask's bounding box.
    Level 0 sweeps ``depth_samples`` fronto-parallel planes uniform in inverse depth; finer levels test
    ``2 * refine_radius + 1`` per-pixel hypotheses around the upsampled estimate. The photometric
-   cost is zero-mean NCC over a ``window`` (gain and offset invariant: shadows, exposure), aggregated as
+   cost is zero-mean NCC over a ``window`` (gain and offset invariant: shadows, exposure) that weighs the
+   aircraft's pixels only (``masked_windows``: no background across a silhouette), aggregated as
    the mean of the best half of the sources (occlusion robust); parabolic sub-sample refinement; pixels
    of too little texture or with low NCC get no depth; so do windows whose only structure is a linear
    ramp (smooth shading, the flanks of a highlight), which zero-mean NCC matches at any shift: their
@@ -71,6 +72,11 @@ class DenseConfig:
     propagation_iters: int = field(default=0, metadata={
         "help": "jump-flooding rounds at full size: pixels try their neighbours' depths (0: off)"})
     window: int = field(default=7, metadata={"help": "NCC window (odd, px)"})
+    masked_windows: bool = field(default=True, metadata={
+        "help": "with masks, the NCC window weighs the reference's aircraft pixels only: a window on a silhouette "
+                "(a thin tail cone, a wing tip) otherwise matches the background edge, which other views see "
+                "elsewhere on a curved skin (demo flight, truth poses: p90 0.209 against 0.219 % of span, false "
+                "findings 9 against 12); the texture gates keep the plain window"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
     min_detail_snr: float = field(default=2.5, metadata={
@@ -972,6 +978,9 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         return torch.from_numpy(g).to(device)[None, None]
 
     ref_full = gray(ref)[..., y0:y1, x0:x1]
+    mask_full = None
+    if cfg.masked_windows and cfg.use_masks and ref.label is not None:
+        mask_full = torch.from_numpy((ref.label[y0:y1, x0:x1] > 0).astype(np.float32)).to(device)[None, None]
     src_full = [gray(s) for s in sources]
     rel = []
     for s in sources:
@@ -1011,7 +1020,19 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         rot_rays = [torch.einsum("ij,jhw->ihw", R, rays) for R, _ in rel]
         tiles = _RoiTiles(roi[y0:y1, x0:x1], hh, ww, k // 2, device)
         rg_t = tiles.maps(rg[0])                                                     # n x 1 x S x S
-        mr_t, vr_t = tiles.interior(tiles.maps(mr[0])), tiles.interior(tiles.maps(vr[0]))  # n x 1 x T x T
+        wt_t = winv_t = None
+        if mask_full is None:
+            mr_t, vr_t = tiles.interior(tiles.maps(mr[0])), tiles.interior(tiles.maps(vr[0]))  # n x 1 x T x T
+        else:
+            # weighted window moments (weights: the aircraft's share of each pixel at this level); the texture
+            # gates below keep the plain ones
+            mk = F.interpolate(mask_full, scale_factor=f, mode="area", recompute_scale_factor=False) if f < 1 \
+                else mask_full
+            wsum = _box(mk, k).clamp_min(1e-3)
+            mrw = _box(rg * mk, k) / wsum
+            vrw = (_box(rg * rg * mk, k) / wsum - mrw * mrw).clamp_min(0)
+            mr_t, vr_t = tiles.interior(tiles.maps(mrw[0])), tiles.interior(tiles.maps(vrw[0]))
+            wt_t, winv_t = tiles.maps(mk[0]), tiles.interior(tiles.maps(1.0 / wsum[0]))
         coefs = [_warp_coefficients(tiles.maps(rr), t.cpu().numpy(), s.K, f, *sg.shape[-2:])
                  for rr, (_, t), s, sg in zip(rot_rays, rel, sources, srcs, strict=True)]
         if candidates is not None:
@@ -1051,7 +1072,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             chunk = max(1, int(4e6 // max(tiles.pixels, 1)))
             for c0 in range(0, D, chunk):
                 dep = 1.0 / tiles.hyps(hyps_inv[c0:c0 + chunk])                    # d x n x S x S
-                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k, tiles.crop) for sg, cf in zip(srcs, coefs, strict=True)]
+                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k, tiles.crop, wt_t, winv_t)
+                           for sg, cf in zip(srcs, coefs, strict=True)]
                 # S sources x d x n x S' x S'
                 agg = _mean_of_best(per_src, n_best) if len(per_src) > n_best else torch.stack(per_src, 0).mean(0)
                 tiles.scatter(out[c0:c0 + chunk], agg)
@@ -1282,7 +1304,7 @@ def _warp_coefficients(Rrays, t, Ks: np.ndarray, f: float, Hs: int, Ws: int):
     return Ax, Bx, Ay, By, r2, t2
 
 
-def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0):
+def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=None, winv=None):
     """NCC between reference windows and the source warped by per-pixel depth hypotheses.
 
     ``depths`` [d x n x S x S] (d hypotheses on n tiles); ``rg`` [n x 1 x S x S] the reference grey level,
@@ -1290,6 +1312,8 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0):
     With ``crop`` (a tile's halo, k // 2) only the interiors [S - 2 crop] are scored: their windows lie inside
     the tile, so the window sums need no edge handling. A window counts only when it lies inside the source
     image (its centre half a window in); else -1. Returns [d x n x S' x S'], S' = S - 2 crop.
+    With ``wt`` [n x 1 x S x S] (pixel weights) and ``winv`` (1 / their window mean, on the interiors) the window
+    moments are weighted means; ``mr``, ``vr`` must then be weighted the same way.
     """
     import torch
     import torch.nn.functional as F
@@ -1306,12 +1330,18 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0):
     grid = torch.stack([gx, gy], -1).reshape(d * n, hh, ww, 2)
     warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
                            align_corners=False).reshape(d, n, 1, hh, ww)
-    stacked = torch.cat([warped, warped * warped, warped * rg[None]], 2).reshape(d * n, 3, hh, ww)
+    if wt is not None:
+        ww_ = warped * wt[None]
+        stacked = torch.cat([ww_, ww_ * warped, ww_ * rg[None]], 2).reshape(d * n, 3, hh, ww)
+    else:
+        stacked = torch.cat([warped, warped * warped, warped * rg[None]], 2).reshape(d * n, 3, hh, ww)
     if crop:
         moments = _box_valid(stacked, k).reshape(d, n, 3, hh - 2 * crop, ww - 2 * crop)
         inside = inside[..., crop:hh - crop, crop:ww - crop]
     else:
         moments = _box(stacked, k).reshape(d, n, 3, hh, ww)
+    if winv is not None:
+        moments = moments * winv[None]
     ms = moments[:, :, 0:1]
     vs = (moments[:, :, 1:2] - ms * ms).clamp_min(0)
     cov = moments[:, :, 2:3] - ms * mr[None]
