@@ -1331,8 +1331,8 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=
     warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
                            align_corners=False).reshape(d, n, 1, hh, ww)
     if wt is not None:
-        ww_ = warped * wt[None]
-        stacked = torch.cat([ww_, ww_ * warped, ww_ * rg[None]], 2).reshape(d * n, 3, hh, ww)
+        wwarp = warped * wt[None]
+        stacked = torch.cat([wwarp, wwarp * warped, wwarp * rg[None]], 2).reshape(d * n, 3, hh, ww)
     else:
         stacked = torch.cat([warped, warped * warped, warped * rg[None]], 2).reshape(d * n, 3, hh, ww)
     if crop:
