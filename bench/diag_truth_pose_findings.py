@@ -2,11 +2,14 @@
 remain. Prints the dense accuracy, the deviation statistics and the findings graded against the damage list.
 
 Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=value ...] [--matte] [--pose-noise F]
-                                                           [--undamaged]
+                                                           [--undamaged] [--flight-seed S]
   --set        a DenseConfig field, e.g. --set fill_radius_px=0 --set min_detail_snr=0
   --matte      render the skin without its specular term (is a finding a highlight's virtual image?)
   --pose-noise camera-centre noise as a share of the span (what pose error alone does to the findings)
   --undamaged  the same flight over the aircraft without damage: every finding is false (issue 9 wants none)
+  --flight-seed another flight over the same aircraft and scene (the plan's jitter, the sensor noise): the false
+               findings change by several from flight to flight (11 on seed 0 in session 15, 17 on seed 1 in 16,
+               undamaged), so judge a change on two flights or more
 
 Besides the findings it prints where the dense error lies: the fused points' signed distance to the truth split
 into measured points and hole fills per part, and the views' measured depths by the incidence of their rays.
@@ -44,6 +47,7 @@ def main() -> None:
     ap.add_argument("--matte", action="store_true")
     ap.add_argument("--pose-noise", type=float, default=0.0)
     ap.add_argument("--undamaged", action="store_true")
+    ap.add_argument("--flight-seed", type=int, default=0)
     args = ap.parse_args()
     if args.matte:
         import wing_inspection.sim.render as render
@@ -56,7 +60,7 @@ def main() -> None:
     span = cfg.aircraft.span_m
     rng = np.random.default_rng(0)
     views = []
-    for f, cam, r in render_flight(cfg, scene):
+    for f, cam, r in render_flight(dataclasses.replace(cfg, seed=args.flight_seed), scene):
         T = f.cam_from_world.copy()
         if args.pose_noise:
             c = -T[:3, :3].T @ T[:3, 3] + rng.normal(0, args.pose_noise * span, 3)
