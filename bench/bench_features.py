@@ -1,8 +1,8 @@
 """Module 2: speed and accuracy of ALIKED + LightGlue against mutual NN and OpenCV SIFT, in one run.
 
 * speed on the 11 real photos of ../shared/data/sceaux_castle (2832x2128) at 1024 px long edge;
-* share of matches within 3 px of the truth on adjacent views of the simulated demo flight, as matched and after
-  the keypoint refinement (what feature_node publishes);
+* share of matches within 3 px of the truth on adjacent views of the simulated demo flight, on each of its three
+  orbits and over all, as matched and after the keypoint refinement (what feature_node publishes);
 * geometrically verified matches (MAGSAC++ essential matrix, 1.5 px) on every adjacent real pair.
 Usage: .venv/bin/python bench/bench_features.py [--speed-only]
 """
@@ -84,9 +84,12 @@ def main() -> None:
         return
 
     cfg = SimConfig.from_preset("demo")
-    views = [(r, cam, f.cam_from_world) for f, cam, r in render_flight(cfg, keep=lambda f: f.orbit == 1)[:7]]
-    print(f"simulated demo flight, {len(views) - 1} adjacent pairs ({cfg.width}x{cfg.height}, 15 deg, two drones):")
-    def share(name, feats, matches):
+    flight = render_flight(cfg)
+    # 6 adjacent pairs on each orbit (15 deg apart, the two drones interleaved): the high and middle orbits look
+    # down on the skin; the low one sees it and the floor at grazing angles, where matches are hardest
+    totals: dict[str, list[int]] = {}
+
+    def share(name, orbit, views, feats, matches):
         good = checked = total = 0
         for k, m in enumerate(matches):
             (r0, c0, T0), (r1, c1, T1) = views[k], views[k + 1]
@@ -96,21 +99,32 @@ def main() -> None:
             good += int(np.sum(e[ok] < 3))
             checked += int(ok.sum())
             total += len(m)
-        print(f"  {name:<26} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within "
-              f"3 px ({good} correct)")
+        t = totals.setdefault(name, [0, 0, 0])
+        t[0], t[1], t[2] = t[0] + good, t[1] + checked, t[2] + total
+        print(f"  orbit {orbit} {name:<26} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} "
+              f"% within 3 px ({good} correct)")
 
-    for name, fc in CONFIGS.items():
-        feats = [extract_features(r.rgb, fc) for r, _, _ in views]
-        matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
-        share(name, feats, matches)
-        if name == "aliked+lightglue":
-            # what feature_node publishes: the matched keypoints refined along the stream (core/keypoint_refine)
-            rc = RefineConfig.from_features(fc)
-            ids = [str(k) for k in range(len(views))]
-            refined, _ = refine_stream(dict(zip(ids, feats)), {(ids[k], ids[k + 1]): m for k, m in enumerate(matches)},
-                                       {i: RefineImage.from_image(r.rgb, fc.resize_long_edge, rc.blur_sigma)
-                                        for i, (r, _, _) in zip(ids, views)}, ids, rc)
-            share(name + " refined", [refined[i] for i in ids], matches)
+    for orbit, dep in enumerate(cfg.depression_deg):
+        views = [(r, cam, f.cam_from_world) for f, cam, r in flight if f.orbit == orbit][:7]
+        print(f"simulated demo flight, orbit {orbit} ({dep:g} deg down), {len(views) - 1} adjacent pairs "
+              f"({cfg.width}x{cfg.height}, 15 deg, two drones):")
+        for name, fc in CONFIGS.items():
+            feats = [extract_features(r.rgb, fc) for r, _, _ in views]
+            matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
+            share(name, orbit, views, feats, matches)
+            if name.startswith("aliked+lightglue"):
+                # what feature_node publishes: the matched keypoints refined along the stream (core/keypoint_refine)
+                rc = RefineConfig.from_features(fc)
+                ids = [str(k) for k in range(len(views))]
+                refined, _ = refine_stream(dict(zip(ids, feats)),
+                                           {(ids[k], ids[k + 1]): m for k, m in enumerate(matches)},
+                                           {i: RefineImage.from_image(r.rgb, fc.resize_long_edge, rc.blur_sigma)
+                                            for i, (r, _, _) in zip(ids, views)}, ids, rc)
+                share(name + " refined", orbit, views, [refined[i] for i in ids], matches)
+    print("simulated demo flight, the three orbits together (target >= 90 % for LightGlue):")
+    for name, (good, checked, total) in totals.items():
+        print(f"  {name:<34} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within "
+              f"3 px ({good} correct)")
     print("real photos, geometrically verified matches per adjacent pair:")
     for name in ("aliked+lightglue", "sift+mutual_nn"):
         fc = CONFIGS[name]
