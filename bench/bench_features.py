@@ -99,8 +99,7 @@ def main() -> None:
             good += int(np.sum(e[ok] < 3))
             checked += int(ok.sum())
             total += len(m)
-        t = totals.setdefault(name, [0, 0, 0])
-        t[0], t[1], t[2] = t[0] + good, t[1] + checked, t[2] + total
+        totals[name] = [a + b for a, b in zip(totals.get(name, [0, 0, 0]), (good, checked, total))]
         print(f"  orbit {orbit} {name:<26} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} "
               f"% within 3 px ({good} correct)")
 
@@ -108,8 +107,11 @@ def main() -> None:
         views = [(r, cam, f.cam_from_world) for f, cam, r in flight if f.orbit == orbit][:7]
         print(f"simulated demo flight, orbit {orbit} ({dep:g} deg down), {len(views) - 1} adjacent pairs "
               f"({cfg.width}x{cfg.height}, 15 deg, two drones):")
+        by_extractor: dict[str, list] = {}   # the three ALIKED configs differ only in their matchers
         for name, fc in CONFIGS.items():
-            feats = [extract_features(r.rgb, fc) for r, _, _ in views]
+            if fc.extractor not in by_extractor:
+                by_extractor[fc.extractor] = [extract_features(r.rgb, fc) for r, _, _ in views]
+            feats = by_extractor[fc.extractor]
             matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
             share(name, orbit, views, feats, matches)
             if name.startswith("aliked+lightglue"):

@@ -8,8 +8,8 @@ Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=val
   --pose-noise camera-centre noise as a share of the span (what pose error alone does to the findings)
   --undamaged  the same flight over the aircraft without damage: every finding is false (issue 9 wants none)
   --flight-seed another flight over the same aircraft and scene (the plan's jitter, the sensor noise): the false
-               findings change by several from flight to flight (11 on seed 0 in session 15, 17 on seed 1 in 16,
-               undamaged), so judge a change on two flights or more
+               findings change by several from flight to flight (undamaged: 11 on seed 0 in session 15,
+               17 on seed 1 and 12 on seed 2 in session 16), so judge a change on two flights or more
 
 Besides the findings it prints where the dense error lies: the fused points' signed distance to the truth split
 into measured points and hole fills per part, and the views' measured depths by the incidence of their rays.
