@@ -123,6 +123,46 @@ def test_voxel_fusion_and_ply_round_trip(tmp_path):
     assert np.array_equal(back.views, f.views) and np.array_equal(back.colors, f.colors)
 
 
+def test_voxel_fusion_equals_a_plain_per_voxel_loop():
+    rng = np.random.default_rng(4)
+    n = 3000
+    pts = rng.normal(0, 0.02, (n, 3)) - [0.3, 0, 0.1]                # negative coordinates included
+    c = LabelledCloud(pts, rng.integers(0, 256, (n, 3)).astype(np.uint8), rng.normal(size=(n, 3)),
+                      rng.integers(0, 5, n).astype(np.uint8), rng.integers(1, 9, n), rng.random(n).astype(np.float32))
+    vox = 0.004
+    f = voxel_fuse(c, vox)
+    groups: dict = {}
+    for i, k in enumerate(map(tuple, np.floor(pts / vox).astype(int))):
+        groups.setdefault(k, []).append(i)
+    assert len(f) == len(groups)
+    for row, k in enumerate(sorted(groups)):                           # voxels in the order of their indices
+        g = groups[k]
+        assert np.allclose(f.points[row], pts[g].mean(0), atol=1e-12)
+        assert np.array_equal(f.colors[row], np.round(c.colors[g].astype(float).mean(0)).astype(np.uint8))
+        nm = c.normals[g].mean(0)
+        assert np.allclose(f.normals[row], nm / np.linalg.norm(nm), atol=1e-9)
+        votes = np.bincount(c.parts[g], minlength=5)
+        assert f.parts[row] == int(np.argmax(votes))                   # a tie goes to the lowest label
+        assert f.views[row] == c.views[g].max()
+        assert abs(f.confidence[row] - c.confidence[g].mean()) < 1e-6
+
+
+def test_batched_cholesky_solves_and_flags_what_is_not_positive_definite():
+    from wing_inspection.core.dense import _batched_cholesky_solve
+
+    rng = np.random.default_rng(5)
+    N, n = 200, 6
+    M = rng.normal(size=(N, n, n))
+    A = M @ M.transpose(0, 2, 1) + 0.1 * np.eye(n)
+    A[:20, 3, 3] = -1.0                                              # 20 indefinite systems
+    b = rng.normal(size=(N, n))
+    x, det, pd = _batched_cholesky_solve({(i, j): A[:, i, j] for i in range(n) for j in range(i + 1)},
+                                         [b[:, i] for i in range(n)], n)
+    assert not pd[:20].any() and pd[20:].all()
+    assert np.allclose(np.stack(x, 1)[20:], np.linalg.solve(A[20:], b[20:][..., None])[..., 0], rtol=1e-8, atol=1e-10)
+    assert np.allclose(det[20:], np.linalg.det(A[20:]), rtol=1e-8)
+
+
 def _similarity_pose(T: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``cam_from_world`` of the same camera once the world is mapped by ``x -> s R x + t`` (units scale too)."""
     out = np.eye(4)

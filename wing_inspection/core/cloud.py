@@ -126,32 +126,36 @@ def voxel_fuse(cloud: LabelledCloud, voxel_m: float) -> LabelledCloud:
     if len(cloud) == 0 or voxel_m <= 0:
         return cloud
     keys = np.floor(cloud.points / voxel_m).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    keys -= keys.min(0)
+    ext = keys.max(0) + 1
+    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
+        # one integer per voxel, ordered as the rows (x, y, z) are: a 1-D unique is 5x faster than axis=0
+        _, inv, counts = np.unique((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2],
+                                   return_inverse=True, return_counts=True)
+    else:
+        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inv = inv.ravel()
     m = len(counts)
 
     def mean(a):
-        out = np.zeros((m, a.shape[1]))
-        np.add.at(out, inv, a)
-        return out / counts[:, None]
+        a = np.asarray(a, np.float64).reshape(len(inv), -1)
+        return np.stack([np.bincount(inv, weights=a[:, c], minlength=m) for c in range(a.shape[1])], 1) / counts[:, None]
 
     pts = mean(cloud.points)
-    cols = mean(cloud.colors.astype(np.float64)).round().clip(0, 255).astype(np.uint8) if cloud.colors is not None \
-        else None
+    cols = mean(cloud.colors).round().clip(0, 255).astype(np.uint8) if cloud.colors is not None else None
     nrm = None
     if cloud.normals is not None:
         nrm = mean(cloud.normals)
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     parts = None
     if cloud.parts is not None:
-        votes = np.zeros((m, 256), np.int32)
-        np.add.at(votes, (inv, cloud.parts.astype(np.int64)), 1)
-        parts = votes.argmax(axis=1).astype(np.uint8)
+        p = cloud.parts.astype(np.int64)
+        nl = int(p.max()) + 1
+        parts = np.bincount(inv * nl + p, minlength=m * nl).reshape(m, nl).argmax(axis=1).astype(np.uint8)
     views = None
     if cloud.views is not None:
-        views = np.zeros(m, np.int64)
-        np.maximum.at(views, inv, cloud.views.astype(np.int64))
-        views = views.astype(np.int32)
-    conf = mean(cloud.confidence.reshape(-1, 1).astype(np.float64))[:, 0].astype(np.float32) \
-        if cloud.confidence is not None else None
+        order = np.argsort(inv, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        views = np.maximum.reduceat(cloud.views.astype(np.int64)[order], starts).astype(np.int32)
+    conf = mean(cloud.confidence)[:, 0].astype(np.float32) if cloud.confidence is not None else None
     return LabelledCloud(pts, cols, nrm, parts, views, conf, dict(cloud.extra))

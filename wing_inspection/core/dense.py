@@ -126,7 +126,8 @@ class DenseConfig:
     min_mask_pixels: int = field(default=400, metadata={"help": "skip a view whose mask has fewer pixels"})
     depth_margin: float = field(default=0.15, metadata={"help": "widen the sparse points' depth range by this share"})
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
+    threads: int = field(default=0, metadata={
+        "help": "torch CPU threads, and the threads that fill the views' holes (0: torch's default)"})
 
 
 @dataclass
@@ -469,15 +470,32 @@ class DenseReconstructor:
             for i in todo:
                 if i not in self.refined:
                     self.refine_depth(i)
-        if self.cfg.fill_from_confirmed:  # the views and every view that may confirm them
-            for i in sorted({*todo, *(j for i in todo for j in self.check_views(i) if j in self.depth_maps)}):
-                self._fill_from_confirmed(i)
+        fill = (sorted({*todo, *(j for i in todo for j in self.check_views(i) if j in self.depth_maps)})
+                if self.cfg.fill_from_confirmed else [])  # the views and every view that may confirm them
+        # the supports first (torch, which uses every core itself), then the fills (numpy and OpenCV, which
+        # release the GIL: a thread per core). A fill changes only the view's own holes, never a measured depth
+        # another view's support reads, so the order the threads run in does not matter
+        supports = {i: self._fill_support(i) for i in fill}
+        self._each(lambda i: self._fill_holes(i, supports[i]), [i for i in fill if supports[i] is not None])
         for i in todo:
             pts = self._consistent_points(i)
             self.view_clouds[i] = pts
             out.append(pts)
             self.fused.add(i)
         return LabelledCloud.concatenate(out)
+
+    def _each(self, fn, items: list) -> list:
+        """``[fn(i) for i in items]`` on one thread per torch CPU thread (``threads``): for numpy and OpenCV
+        work, which runs on one core per call."""
+        import torch
+
+        n = min(torch.get_num_threads(), len(items))
+        if n <= 1:
+            return [fn(i) for i in items]
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            return list(pool.map(fn, items))
 
     def fused_points(self) -> LabelledCloud:
         """Every fused view's consistency-checked points (before voxel fusion)."""
@@ -569,68 +587,111 @@ class DenseReconstructor:
         many hold an unoccluded depth there at all, and the sum of the agreeing 3-D points (the view's own
         included). ``filled_ok``: per pixel, may a filled depth of another view confirm it; ``measured_only``: use
         the other views' measured depths alone; ``normals`` (world, per pixel): with ``occlusion_gap_rel``, a view
-        whose surface lies just in front of the point and faces it counts as holding a depth there."""
-        v = self.views[i]
-        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
-        Xw = (rays * d[:, None] - v.t) @ v.R
-        acc = Xw.copy()
-        count = np.zeros(len(d), np.int32)
-        seen = np.zeros(len(d), np.int32)
+        whose surface lies just in front of the point and faces it counts as holding a depth there.
+
+        In torch float32 (every core; 0.3 um at 3 m, far below the check's tolerances): the same test in numpy
+        float64 took 3x as long and, with BLAS threads spinning on the small matrix products, kept the views'
+        fusion from running on several threads."""
+        import torch
+
+        def t32(a):
+            return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+
+        v, cfg = self.views[i], self.cfg
+        x, y, d_t = t32(xs), t32(ys), t32(d)
+        rays = torch.stack([x, y, torch.ones_like(x)], 1) @ t32(np.linalg.inv(v.K).T)
+        Xw = (rays * d_t[:, None] - t32(v.t)) @ t32(v.R)
+        acc = Xw.clone()
+        count = torch.zeros(len(d), dtype=torch.int32)
+        seen = torch.zeros(len(d), dtype=torch.int32)
+        filled_ok = torch.from_numpy(np.broadcast_to(np.asarray(filled_ok, bool), (len(d),)).copy())
+        M_i, b_i = t32(v.K @ v.R), t32(v.K @ v.t)
+        facing_test = cfg.occlusion_gap_rel > 0 and normals is not None
+        if facing_test:
+            nrm = t32(normals)
+            nX, X2 = (nrm * Xw).sum(1), (Xw * Xw).sum(1)
         for j in self.check_views(i):
             if j not in self.depth_maps:
                 continue
-            s = self.views[j]
-            ds = self._measured_depth(j) if measured_only else self.depth_maps[j].depth
-            uv, z = s.project(Xw)
-            ok = (z > 0) & np.all(np.isfinite(uv), 1)
-            uv = np.where(ok[:, None], uv, -10.0)
-            ok &= (uv[:, 0] > -0.5) & (uv[:, 0] < s.shape[1] - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < s.shape[0] - 0.5)
-            ui = np.round(uv[:, 0]).astype(np.int64).clip(0, s.shape[1] - 1)
-            vi = np.round(uv[:, 1]).astype(np.int64).clip(0, s.shape[0] - 1)
-            dsrc, subpx = _bilinear_depth(ds, uv, ui, vi)
-            ok &= np.isfinite(dsrc)
-            # the depth of view j where view i's point lands, at that sub-pixel position (nearest pixel where
-            # the four neighbours do not all hold a depth): rounding alone moves a correct match ~0.5 px
-            pj = np.where(subpx[:, None], uv, np.stack([ui, vi], 1))
-            raysj = np.concatenate([pj, np.ones((len(pj), 1))], 1) @ np.linalg.inv(s.K).T
-            Xj = (raysj * np.where(ok, dsrc, 1.0)[:, None] - s.t) @ s.R
-            uvr, zr = v.project(Xj)
-            err = np.hypot(uvr[:, 0] - xs, uvr[:, 1] - ys)
-            good = ok & (err < self.cfg.geo_px) & (np.abs(zr - d) < self.cfg.geo_rel_depth * d)
-            src_measured = self.depth_maps[j].measured
-            if src_measured is not None and not measured_only:
-                good &= filled_ok | src_measured[vi, ui]
+            s, dmj = self.views[j], self.depth_maps[j]
+            h, w = s.shape
+            ds = torch.from_numpy(self._measured_depth(j) if measured_only else dmj.depth).float().reshape(-1)
+            uvw = Xw @ t32(s.K @ s.R).T + t32(s.K @ s.t)      # K (R X + t): a pinhole K's last row is (0, 0, 1)
+            z = uvw[:, 2]
+            uv = uvw[:, :2] / z[:, None]
+            ok = (z > 0) & torch.isfinite(uv).all(1)
+            uv = torch.where(ok[:, None], uv, -10.0)
+            ok &= (uv[:, 0] > -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < h - 0.5)
+            ui = torch.round(uv[:, 0]).long().clamp_(0, w - 1)
+            vi = torch.round(uv[:, 1]).long().clamp_(0, h - 1)
+            # the depth of view j where view i's point lands, bilinear where the four neighbours hold depths within
+            # 2 % of each other, else the nearest pixel's: rounding alone moves a correct match ~0.5 px
+            x0f, y0f = torch.floor(uv[:, 0]), torch.floor(uv[:, 1])
+            fx, fy = uv[:, 0] - x0f, uv[:, 1] - y0f
+            x0, y0 = x0f.long(), y0f.long()
+            xa, xb = x0.clamp(0, w - 1), (x0 + 1).clamp_(0, w - 1)
+            ya, yb = y0.clamp(0, h - 1) * w, (y0 + 1).clamp_(0, h - 1) * w
+            d00, d01, d10, d11 = ds[ya + xa], ds[ya + xb], ds[yb + xa], ds[yb + xb]
+            lo = torch.minimum(torch.minimum(d00, d01), torch.minimum(d10, d11))   # NaN propagates
+            hi = torch.maximum(torch.maximum(d00, d01), torch.maximum(d10, d11))
+            bil = torch.isfinite(lo) & (hi <= 1.02 * lo)
+            pix = vi * w + ui
+            dsrc = torch.where(bil, (d00 * (1 - fx) + d01 * fx) * (1 - fy) + (d10 * (1 - fx) + d11 * fx) * fy, ds[pix])
+            ok &= torch.isfinite(dsrc)
+            pj = torch.where(bil[:, None], uv, torch.stack([ui, vi], 1).float())
+            raysj = torch.cat([pj, torch.ones(len(pj), 1)], 1) @ t32(np.linalg.inv(s.K).T)
+            Xj = (raysj * torch.where(ok, dsrc, 1.0)[:, None] - t32(s.t)) @ t32(s.R)
+            uvr = Xj @ M_i.T + b_i
+            zr = uvr[:, 2]
+            err = torch.hypot(uvr[:, 0] / zr - x, uvr[:, 1] / zr - y)
+            good = ok & (err < cfg.geo_px) & ((zr - d_t).abs() < cfg.geo_rel_depth * d_t)
+            if dmj.measured is not None and not measured_only:
+                good &= filled_ok | torch.from_numpy(dmj.measured).reshape(-1)[pix]
             count += good
             # views that have a depth there and are not occluded in front of the point (a depth beyond it is
             # a disagreement: view j sees through where the point would be)
-            near = dsrc > z * (1 - 3 * self.cfg.geo_rel_depth)
-            if self.cfg.occlusion_gap_rel > 0 and normals is not None:
+            near = dsrc > z * (1 - 3 * cfg.geo_rel_depth)
+            if facing_test:
                 # ... and a surface just in front of the point, facing view j as the point does, is the same skin
-                # seen where the point is not: the point lies behind the skin (a mirror image), not behind a wing
-                to_j = s.center - Xw
-                facing = np.einsum("nd,nd->n", normals, to_j) > 0.2 * np.linalg.norm(to_j, axis=1)
-                near |= facing & (dsrc > z * (1 - self.cfg.occlusion_gap_rel))
+                # seen where the point is not: the point lies behind the skin (a mirror image), not behind a wing.
+                # n . (c - X) > 0.2 |c - X|, expanded so the per-view part is two matrix-vector products
+                c = t32(s.center)
+                dot = nrm @ c - nX
+                dist2 = (c @ c) - 2 * (Xw @ c) + X2
+                near |= (dot > 0) & (dot * dot > 0.04 * dist2) & (dsrc > z * (1 - cfg.occlusion_gap_rel))
             seen += ok & near
-            acc[good] += Xj[good]
-        return count, seen, acc
+            acc += torch.where(good[:, None], Xj, 0.0)
+        return count.numpy(), seen.numpy(), acc.double().numpy()
 
     def _fill_from_confirmed(self, i: int) -> None:
         """Fill view ``i``'s holes from its measured depths that another view's measured depths confirm.
 
         Wrong matches (repeated seams, grazing skin) would bend the local fits; confirmed ones are what a planar
         prior should rest on (ACMP, Xu and Tao 2020, triangulates only reliable points for its priors)."""
+        support = self._fill_support(i)
+        if support is not None:
+            self._fill_holes(i, support)
+
+    def _fill_support(self, i: int) -> np.ndarray | None:
+        """View ``i``'s measured depths that enough other views' measured depths confirm (NaN elsewhere); None
+        when the view needs no fill."""
         dm = self.depth_maps[i]
         if dm.filled or self.cfg.fill_radius_px <= 0:
-            return
-        v = self.views[i]
+            return None
         own = self._measured_depth(i)
         ys, xs = np.nonzero(np.isfinite(own))
-        support = np.full(v.shape, np.nan, np.float32)
+        support = np.full(own.shape, np.nan, np.float32)
         if len(ys):
             count, seen, _ = self._confirm(i, ys, xs, own[ys, xs], True, measured_only=True,
                                            normals=dm.normal[ys, xs])
             k = (count >= self.cfg.fill_support_views) & (count >= self.cfg.fill_support_ratio * seen)
             support[ys[k], xs[k]] = own[ys[k], xs[k]]
+        return support
+
+    def _fill_holes(self, i: int, support: np.ndarray) -> None:
+        """Fill view ``i``'s holes from the local fits through ``support`` (numpy and OpenCV only)."""
+        dm, v = self.depth_maps[i], self.views[i]
+        own = self._measured_depth(i)
         roi = self._roi(v)
         label = v.label if (self.cfg.use_masks and v.label is not None) else roi.astype(np.uint8)
         filled = fill_depth_holes(support, label, self.cfg.fill_radius_px, self.cfg.fill_max_residual,
@@ -665,7 +726,7 @@ class DenseReconstructor:
             from scipy.spatial import cKDTree
 
             tree = cKDTree(cloud.points)
-            counts = tree.query_ball_point(cloud.points, 3 * voxel, return_length=True)
+            counts = tree.query_ball_point(cloud.points, 3 * voxel, return_length=True, workers=-1)
             cloud = cloud.select(counts > self.cfg.outlier_neighbors)
         return cloud
 
@@ -744,8 +805,6 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
     """One radius of :func:`fill_depth_holes`: fits on ``depth``'s measured pixels, fills ``out``'s holes."""
     from math import comb
 
-    import torch
-
     h, w = depth.shape
     r100 = radius_px / 100.0
     ksize = 2 * int(radius_px) + 1
@@ -785,69 +844,64 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
         # centred on each hole pixel, the basis is (1, dx, dy[, dx^2, dx dy, dy^2]) with dx = x' - x: the
         # window sums of x'^a y'^b give those moments by the binomial expansion, so one box filter per monomial
         G = (lambda a: cv2.boxFilter(a, -1, (ksize, ksize), normalize=True, borderType=cv2.BORDER_CONSTANT)[todo])
-        Sw = {(a, b): G(wgt * yp[b][:, None] * xp[a][None, :])
-              for a in range(2 * order + 1) for b in range(2 * order + 1 - a)}
+        wx = [wgt * xp[a][None, :] for a in range(2 * order + 1)]
+        Sw = {(a, b): G(wx[a] * yp[b][:, None]) for a in range(2 * order + 1) for b in range(2 * order + 1 - a)}
         wz = wgt * z
         Sz = {(a, b): G(wz * yp[b][:, None] * xp[a][None, :]) for a, b in basis}
         zz = G(wz * z)
         ty, tx = np.nonzero(todo)
-        npx = [np.ones(len(tx))] + [(-x1d[tx]) ** k for k in range(1, 2 * order + 1)]
-        npy = [np.ones(len(ty))] + [(-y1d[ty]) ** k for k in range(1, 2 * order + 1)]
+        npx, npy = [np.ones(len(tx)), -x1d[tx]], [np.ones(len(ty)), -y1d[ty]]
+        for _ in range(2, 2 * order + 1):
+            npx.append(npx[-1] * npx[1])
+            npy.append(npy[-1] * npy[1])
 
-        def centred(S, a, b):  # window mean of wgt * (x'-x)^a (y'-y)^b [* z]
-            acc = 0.0
-            for i in range(a + 1):
-                for j in range(b + 1):
-                    acc = acc + (comb(a, i) * comb(b, j)) * (npx[a - i] * npy[b - j]) * S[(i, j)]
-            return acc
-        A = np.empty((len(tx), n, n))
-        bvec = np.empty((len(tx), n))
-        for i, (a1, b1) in enumerate(basis):
-            for j, (a2, b2) in enumerate(basis):
-                if j >= i:
-                    A[:, i, j] = A[:, j, i] = centred(Sw, a1 + a2, b1 + b2) / (scale[i] * scale[j])
-            bvec[:, i] = centred(Sz, a1, b1) / scale[i]
-        support = A[:, 0, 0]
-        ok = support > 0.02
+        def centred(S: dict, top: int) -> dict:
+            """Window means of wgt * (x'-x)^a (y'-y)^b [* z] for a + b <= top from the raw moments ``S``: the
+            binomial expansion in x, then in y (separable, so each term is summed once)."""
+            T = {(a, j): sum(comb(a, i) * npx[a - i] * S[(i, j)] for i in range(a + 1))
+                 for a in range(top + 1) for j in range(top + 1 - a)}
+            return {(a, b): sum(comb(b, j) * npy[b - j] * T[(a, j)] for j in range(b + 1))
+                    for a in range(top + 1) for b in range(top + 1 - a)}
+        Cw, Cz = centred(Sw, 2 * order), centred(Sz, order)
+        A = {(i, j): Cw[(a1 + a2, b1 + b2)] / (scale[i] * scale[j])
+             for i, (a1, b1) in enumerate(basis) for j, (a2, b2) in enumerate(basis) if j <= i}
+        bvec = [Cz[ab] / scale[i] for i, ab in enumerate(basis)]
+        support = A[(0, 0)]
         # a well-spread support: the scaled normal matrix far from singular (det against its diagonal). The
-        # systems are symmetric positive (semi-)definite: one Cholesky gives the det and the solve (half the time
-        # of numpy's LU det + LU solve)
-        L, info = torch.linalg.cholesky_ex(torch.from_numpy(np.where(ok[:, None, None], A, np.eye(n))))
-        det = (torch.diagonal(L, dim1=1, dim2=2).prod(1) ** 2).numpy()
-        ok &= (info.numpy() == 0) & (det > 1e-6 * np.prod(np.diagonal(A, axis1=1, axis2=2).clip(1e-12), axis=1))
-        beta = np.zeros_like(bvec)
-        if ok.any():
-            beta[ok] = torch.cholesky_solve(torch.from_numpy(bvec[ok][..., None]), L[torch.from_numpy(ok)]).numpy()[..., 0]
-        val = beta[:, 0]                                             # the fit at the hole pixel itself
-        resid = np.sqrt(np.maximum(zz - np.sum(beta * bvec, 1), 0) / np.maximum(support, 1e-12))
-        cx = A[:, 0, basis.index((1, 0))] * r100 / np.maximum(support, 1e-12)
-        cy = A[:, 0, basis.index((0, 1))] * r100 / np.maximum(support, 1e-12)
+        # systems are small and symmetric positive (semi-)definite: a Cholesky factorisation written out over the
+        # batch gives the det and the solve (5x faster than torch's batched LAPACK calls for 6 x 6)
+        beta, det, pd = _batched_cholesky_solve(A, bvec, n)
+        ok = (support > 0.02) & pd & (det > 1e-6 * np.prod([A[(i, i)].clip(1e-12) for i in range(n)], axis=0))
+        beta = [np.where(ok, bt, 0.0) for bt in beta]
+        val = beta[0]                                                 # the fit at the hole pixel itself
+        resid = np.sqrt(np.maximum(zz - sum(bt * bv for bt, bv in zip(beta, bvec)), 0) / np.maximum(support, 1e-12))
+        cx = A[(basis.index((1, 0)), 0)] * r100 / np.maximum(support, 1e-12)
+        cy = A[(basis.index((0, 1)), 0)] * r100 / np.maximum(support, 1e-12)
         ok &= np.hypot(cx, cy) <= max_offcentre * r100
         ok &= (val > 0) & (resid < max_residual * np.maximum(val, 1e-12))
         out[ty[ok] + y0, tx[ok] + x0] = 1.0 / val[ok]
 
 
-def _bilinear_depth(depth: np.ndarray, uv: np.ndarray, ui: np.ndarray, vi: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """``depth`` at sub-pixel positions ``uv`` [N x 2] -> (depths [N], bilinear [N] bool).
-
-    Bilinear where the four neighbours hold depths within 2 % of each other; else the nearest pixel's
-    (``ui``, ``vi``: ``uv`` rounded and clipped; NaN where it has none). Positions must lie within half a pixel
-    of the image.
-    """
-    h, w = depth.shape
-    x0 = np.floor(uv[:, 0]).astype(np.int64)
-    y0 = np.floor(uv[:, 1]).astype(np.int64)
-    fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
-    xa, xb = x0.clip(0, w - 1), (x0 + 1).clip(0, w - 1)
-    ya, yb = y0.clip(0, h - 1), (y0 + 1).clip(0, h - 1)
-    d00, d01, d10, d11 = depth[ya, xa], depth[ya, xb], depth[yb, xa], depth[yb, xb]
-    with np.errstate(invalid="ignore"):   # NaN propagates through minimum / maximum
-        lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
-        hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
-        bil = np.isfinite(lo) & (hi <= 1.02 * lo)
-    val = (d00 * (1 - fx) + d01 * fx) * (1 - fy) + (d10 * (1 - fx) + d11 * fx) * fy
-    return np.where(bil, val, depth[vi, ui]), bil
+def _batched_cholesky_solve(A: dict, b: list, n: int) -> tuple[list, np.ndarray, np.ndarray]:
+    """Solve ``A x = b`` for a batch of symmetric n x n systems given as their lower entries ``A[(i, j)]``, j <= i
+    (arrays [N]), by Cholesky. Returns (x as n arrays, det A, positive definite); where a system is not positive
+    definite its x and det are meaningless (finite)."""
+    L: dict = {}
+    pd = np.ones(len(A[(0, 0)]), bool)
+    for j in range(n):
+        s = A[(j, j)] - sum(L[(j, k)] ** 2 for k in range(j))
+        pd &= s > 0
+        L[(j, j)] = np.sqrt(np.where(s > 0, s, 1.0))
+        for i in range(j + 1, n):
+            L[(i, j)] = (A[(i, j)] - sum(L[(i, k)] * L[(j, k)] for k in range(j))) / L[(j, j)]
+    y: list = []
+    for i in range(n):
+        y.append((b[i] - sum(L[(i, k)] * y[k] for k in range(i))) / L[(i, i)])
+    x: list = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[(k, i)] * x[k] for k in range(i + 1, n))) / L[(i, i)]
+    det = np.prod([L[(i, i)] for i in range(n)], axis=0) ** 2
+    return x, det, pd
 
 
 def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
@@ -860,19 +914,23 @@ def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
     if len(rows):
         y0, y1 = max(rows[0] - 1, 0), min(rows[-1] + 2, h)
         x0, x1 = max(cols[0] - 1, 0), min(cols[-1] + 2, w)
-        r = rays[y0:y1, x0:x1]
-        P = r * depth[y0:y1, x0:x1, None].astype(np.float32)
-        dx = np.zeros_like(P)
-        dy = np.zeros_like(P)
-        dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
-        dy[1:-1] = P[2:] - P[:-2]
-        c = np.cross(dx, dy)
-        norm = np.linalg.norm(c, axis=-1, keepdims=True)
-        good = np.isfinite(norm[..., 0]) & (norm[..., 0] >= 1e-12)
+        dep = depth[y0:y1, x0:x1].astype(np.float32)
+        P = [rays[y0:y1, x0:x1, c] * dep for c in range(3)]          # camera-frame points, one plane per axis
+        dx = [np.zeros_like(dep) for _ in range(3)]
+        dy = [np.zeros_like(dep) for _ in range(3)]
+        for c in range(3):
+            np.subtract(P[c][:, 2:], P[c][:, :-2], out=dx[c][:, 1:-1])
+            np.subtract(P[c][2:], P[c][:-2], out=dy[c][1:-1])
+        c = [dx[1] * dy[2] - dx[2] * dy[1], dx[2] * dy[0] - dx[0] * dy[2], dx[0] * dy[1] - dx[1] * dy[0]]
+        norm = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+        good = np.isfinite(norm) & (norm >= 1e-12)
+        inv = np.where(good, 1.0 / np.where(good, norm, 1.0), 0.0).astype(np.float32)
         sub = n[y0:y1, x0:x1]
-        sub[good] = c[good] / norm[good]
+        for k in range(3):
+            sub[..., k] = np.where(good, c[k] * inv, sub[..., k])
         # no two measured neighbours (borders of holes) keep the camera-facing normal
-        flip = np.sum(sub * np.nan_to_num(P), -1) > 0
+        Pz = [np.nan_to_num(p) for p in P]
+        flip = (sub[..., 0] * Pz[0] + sub[..., 1] * Pz[1] + sub[..., 2] * Pz[2]) > 0
         sub[flip] *= -1
     return (n.reshape(-1, 3) @ v.R.astype(np.float32)).reshape(h, w, 3).astype(np.float32)
 
