@@ -590,8 +590,8 @@ class DenseReconstructor:
         whose surface lies just in front of the point and faces it counts as holding a depth there.
 
         In torch float32 (every core; 0.3 um at 3 m, far below the check's tolerances): the same test in numpy
-        float64 took 3x as long and, with BLAS threads spinning on the small matrix products, kept the views'
-        fusion from running on several threads."""
+        float64 took twice as long, and its BLAS threads spinning on the small matrix products slowed any other thread
+        down (20-view set: 6.8 against 3.7 s for the views' consistent points)."""
         import torch
 
         def t32(a):
@@ -663,18 +663,12 @@ class DenseReconstructor:
             acc += torch.where(good[:, None], Xj, 0.0)
         return count.numpy(), seen.numpy(), acc.double().numpy()
 
-    def _fill_from_confirmed(self, i: int) -> None:
-        """Fill view ``i``'s holes from its measured depths that another view's measured depths confirm.
+    def _fill_support(self, i: int) -> np.ndarray | None:
+        """View ``i``'s measured depths that enough other views' measured depths confirm (NaN elsewhere): what its
+        holes are filled from (:meth:`_fill_holes`); None when the view needs no fill.
 
         Wrong matches (repeated seams, grazing skin) would bend the local fits; confirmed ones are what a planar
         prior should rest on (ACMP, Xu and Tao 2020, triangulates only reliable points for its priors)."""
-        support = self._fill_support(i)
-        if support is not None:
-            self._fill_holes(i, support)
-
-    def _fill_support(self, i: int) -> np.ndarray | None:
-        """View ``i``'s measured depths that enough other views' measured depths confirm (NaN elsewhere); None
-        when the view needs no fill."""
         dm = self.depth_maps[i]
         if dm.filled or self.cfg.fill_radius_px <= 0:
             return None
@@ -869,7 +863,7 @@ def _fill_pass(depth, out, label, radius_px, max_residual, order, max_offcentre)
         support = A[(0, 0)]
         # a well-spread support: the scaled normal matrix far from singular (det against its diagonal). The
         # systems are small and symmetric positive (semi-)definite: a Cholesky factorisation written out over the
-        # batch gives the det and the solve (5x faster than torch's batched LAPACK calls for 6 x 6)
+        # batch gives the det and the solve (0.5 s against torch's batched LAPACK calls' 1.6 s, 8 views at 1 MP)
         beta, det, pd = _batched_cholesky_solve(A, bvec, n)
         ok = (support > 0.02) & pd & (det > 1e-6 * np.prod([A[(i, i)].clip(1e-12) for i in range(n)], axis=0))
         beta = [np.where(ok, bt, 0.0) for bt in beta]
