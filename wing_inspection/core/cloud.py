@@ -129,7 +129,8 @@ def voxel_fuse(cloud: LabelledCloud, voxel_m: float) -> LabelledCloud:
     keys -= keys.min(0)
     ext = keys.max(0) + 1
     if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
-        # one integer per voxel, ordered as the rows (x, y, z) are: a 1-D unique is 5x faster than axis=0
+        # one integer per voxel, ordered as the rows (x, y, z) are; a 1-D unique and the bincounts below take
+        # 0.35 s for 700k points, against 1.5 s for unique(axis=0) and np.add.at
         _, inv, counts = np.unique((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2],
                                    return_inverse=True, return_counts=True)
     else:
