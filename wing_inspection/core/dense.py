@@ -909,12 +909,12 @@ def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
         y0, y1 = max(rows[0] - 1, 0), min(rows[-1] + 2, h)
         x0, x1 = max(cols[0] - 1, 0), min(cols[-1] + 2, w)
         dep = depth[y0:y1, x0:x1].astype(np.float32)
-        P = [rays[y0:y1, x0:x1, c] * dep for c in range(3)]          # camera-frame points, one plane per axis
+        P = [rays[y0:y1, x0:x1, a] * dep for a in range(3)]          # camera-frame points, one plane per axis
         dx = [np.zeros_like(dep) for _ in range(3)]
         dy = [np.zeros_like(dep) for _ in range(3)]
-        for c in range(3):
-            np.subtract(P[c][:, 2:], P[c][:, :-2], out=dx[c][:, 1:-1])
-            np.subtract(P[c][2:], P[c][:-2], out=dy[c][1:-1])
+        for a in range(3):
+            np.subtract(P[a][:, 2:], P[a][:, :-2], out=dx[a][:, 1:-1])
+            np.subtract(P[a][2:], P[a][:-2], out=dy[a][1:-1])
         c = [dx[1] * dy[2] - dx[2] * dy[1], dx[2] * dy[0] - dx[0] * dy[2], dx[0] * dy[1] - dx[1] * dy[0]]
         norm = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
         good = np.isfinite(norm) & (norm >= 1e-12)
