@@ -29,6 +29,7 @@ dense_node:
     propagation_iters: 0
     window: 7
     masked_windows: true
+    part_windows: true
     min_ncc: 0.5
     min_texture: 1.0
     min_detail_snr: 2.5
@@ -40,6 +41,10 @@ dense_node:
     fill_support_views: 2
     fill_support_ratio: 0.4
     fill_confirm_fills: true
+    hull_fill: true
+    hull_max_outside: 2
+    hull_search_rel: 0.06
+    hull_rim_rel: 0.003
     min_consistent: 3
     min_consistent_ratio: 0.6
     cross_view: false

@@ -10,7 +10,7 @@ import pytest
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.cloud import LabelledCloud, read_cloud_ply, voxel_fuse, write_cloud_ply
 from wing_inspection.core.dense import (
-    DenseConfig, DenseError, DenseReconstructor, dense_reconstruct, fill_depth_holes, prepare_view)
+    DenseConfig, DenseError, DenseReconstructor, DenseView, dense_reconstruct, fill_depth_holes, prepare_view)
 from wing_inspection.core.evaluation import closest_face, distance_to_mesh, part_label_agreement, sample_surface
 from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
@@ -407,3 +407,163 @@ def test_masked_windows_match_the_aircraft_and_ignore_the_background(crop):
     # away from the silhouette the two agree
     far = centres & (col < 20 - k // 2 - 1)
     np.testing.assert_allclose(masked[far].numpy(), plain[far].numpy(), atol=1e-4)
+
+
+def _two_skins(H=96, W=128, f=150.0, z_far=1.0, z_near=0.85, baseline=0.06):
+    """Three views along the x axis of two textured fronto-parallel skins: part 1 at ``z_far`` and part 2, nearer,
+    over world x >= 0 (a horizontal tail over the fuselage), with the depth of each view's pixels."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    tex = [cv2.GaussianBlur(rng.uniform(0, 255, (400, 400)).astype(np.float32), (0, 0), 1.5) for _ in range(2)]
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    x, y = (u - K[0, 2]) / f, (v - K[1, 2]) / f
+    views, depths = [], []
+    for c in (-baseline, 0.0, baseline):
+        near = c + x * z_near >= 0
+        Z = np.where(near, z_near, z_far)
+        mx, my = (200 + (c + x * Z) * 150).astype(np.float32), (200 + y * Z * 150).astype(np.float32)
+        g = np.where(near, cv2.remap(tex[1], mx, my, cv2.INTER_LINEAR), cv2.remap(tex[0], mx, my, cv2.INTER_LINEAR))
+        T = np.eye(4)
+        T[0, 3] = -c
+        views.append(DenseView(f"v{len(views)}", np.repeat(np.clip(g, 0, 255).astype(np.uint8)[..., None], 3, 2), K,
+                               T, np.where(near, 2, 1).astype(np.uint8)))
+        depths.append(Z)
+    return views, depths
+
+
+def test_part_windows_keep_a_skin_next_to_a_nearer_part_at_its_own_depth():
+    """Where a nearer part borders a skin (the fuselage under a horizontal tail), a window that weighs both parts
+    matches neither depth; windows of the pixel's own part hold the skin's depth."""
+    import cv2
+
+    from wing_inspection.core.dense import _sweep_by_part
+
+    views, depths = _two_skins()
+    ref = views[1]
+    roi = np.zeros(ref.shape, bool)
+    roi[8:-8, 8:-8] = True
+    far_edge = (ref.label == 1) & cv2.dilate((ref.label == 2).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    interior = cv2.erode((ref.label == 1).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool) | \
+        cv2.erode((ref.label == 2).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    ok = {}
+    for part_windows in (False, True):
+        cfg = DenseConfig(part_windows=part_windows, levels=1, min_detail_snr=0.0, depth_samples=64)
+        d, _ = _sweep_by_part(ref, [views[0], views[2]], roi, (0.7, 1.2), cfg, "cpu")
+        good = np.abs(d - depths[1]) < 0.005 * depths[1]
+        ok[part_windows] = (good[far_edge & roi].mean(), good[interior & roi].mean())
+    print(ok)
+    assert ok[False][0] < 0.3 and ok[True][0] > 0.95            # the 4 px next to the nearer part
+    assert ok[True][1] > 0.9 and abs(ok[True][1] - ok[False][1]) < 0.03   # away from the junction: the same
+
+
+def _ring_views(shape_depth, n_az=24, elevations=(12.0, 28.0, 45.0), dist=1.2, f=600.0, W=640, H=480):
+    """Views on rings around the origin looking at it, with the mask and depth of an analytic object:
+    ``shape_depth(centre, rays [N x 3] unit, world)`` -> ray length to the surface (inf: miss)."""
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    cam_rays = np.stack([(u - W / 2) / f, (v - H / 2) / f, np.ones_like(u)], -1).reshape(-1, 3)
+    views, depths = [], []
+    for e in elevations:
+        for k in range(n_az):
+            a, el = np.radians(360.0 * k / n_az + e), np.radians(e)
+            c = dist * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)])
+            z = -c / np.linalg.norm(c)
+            x = np.cross(z, [0.0, 0.0, 1.0])
+            x /= np.linalg.norm(x)
+            R = np.stack([x, np.cross(z, x), z])                                # rows: camera axes in the world
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, -R @ c
+            world = cam_rays @ R
+            t = shape_depth(c, world / np.linalg.norm(world, axis=1, keepdims=True))
+            depth = (t / np.linalg.norm(cam_rays, axis=1)).reshape(H, W)      # along the optical axis
+            hit = np.isfinite(depth)
+            views.append(DenseView(f"e{e:g}a{k}", np.zeros((H, W, 3), np.uint8), K, T, hit.astype(np.uint8)))
+            depths.append(np.where(hit, depth, np.nan))
+    return views, depths
+
+
+def _sphere(r):
+    def depth(c, d):
+        b = d @ c
+        disc = b * b - (c @ c - r * r)
+        return np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    return depth
+
+
+def _plate(half, thick):
+    def depth(c, d):
+        lo, hi = np.array([-half, -half, -thick / 2]), np.array([half, half, thick / 2])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (lo - c) / d, (hi - c) / d
+        tn, tf = np.minimum(t0, t1).max(1), np.maximum(t0, t1).min(1)
+        return np.where((tn <= tf) & (tf > 0), tn, np.inf)
+    return depth
+
+
+def test_visual_hull_depth_meets_a_convex_skin_and_tolerates_an_occluded_mask():
+    from wing_inspection.core.dense import _hull_depth, _silhouette_stack
+
+    r = 0.1
+    views, depths = _ring_views(_sphere(r))
+    i = 3                                                                      # low ring
+    ref, truth = views[i], depths[i]
+    ys, xs = np.nonzero(np.isfinite(truth))
+    rays = np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(ref.K).T
+    X = rays * truth[ys, xs, None] @ ref.R - ref.R.T @ ref.t
+    low = X[:, 2] < -0.5 * r                                                   # the underside, seen obliquely
+    ys, xs, z = ys[low], xs[low], truth[ys[low], xs[low]]
+    inner = []
+    for k, v in enumerate(views):
+        m = np.pad(v.label > 0, 1).astype(np.uint8)
+        if k == 10:                                                            # a box in front of the sphere
+            m[300:, :] = 0
+        inner.append(__import__("cv2").distanceTransform(m, __import__("cv2").DIST_L2, 5)[1:-1, 1:-1])
+    stack = _silhouette_stack(inner, "cpu")
+    got = {mo: _hull_depth(ref, ys, xs, views, stack, 0.94 * z, 1.06 * z, mo, "cpu") for mo in (0, 2)}
+    err = np.abs(got[2] - z) * 1000                                            # mm along the optical axis
+    print(len(z), np.nanmedian(err), np.nanpercentile(err, 90), np.isfinite(got[2]).mean())
+    assert np.isfinite(got[2]).mean() > 0.99
+    assert np.nanmedian(err) < 1.5 and np.nanpercentile(err, 90) < 4.0         # 1 px is 2 mm here
+    # the hull holds the skin, up to the masks' pixels (a contour point rounds to a pixel outside the mask)
+    assert np.nanpercentile(got[2] - z, 98) < 0.004
+    # without leave for one bad mask, the occluded view carves part of the sphere away
+    assert np.nanpercentile(np.abs(got[0] - z) * 1000, 99) > 10 or np.isnan(got[0]).mean() > 0.01
+
+
+def test_hull_fills_an_untextured_underside_but_not_a_flat_skin_it_cannot_bound():
+    """The hole under a sphere (the belly) takes the hull's depths, which meet its measured rim; a hole in the top of
+    a plate seen only from above does not: the masks bound it by a roof far above the skin, which its rim refutes."""
+    from wing_inspection.core.dense import DepthMap, _normals_from_depth
+
+    for shape, hole_of, want, i in ((_sphere(0.1), lambda X: X[:, 2] < -0.05, "filled", 5),        # 12 deg ring
+                                    (_plate(0.15, 0.02), lambda X: (np.abs(X[:, :2]).max(1) < 0.06) &
+                                     (X[:, 2] > 0.009), "empty", 24 + 5)):                       # 28 deg ring
+        views, depths = _ring_views(shape)
+        rec = DenseReconstructor(DenseConfig())
+        for v in views:
+            rec.add_view(v)
+        v, truth = views[i], depths[i].astype(np.float32)
+        ys, xs = np.nonzero(np.isfinite(truth))
+        X = (np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(v.K).T) * truth[ys, xs, None] @ v.R - v.R.T @ v.t
+        hole = np.zeros(truth.shape, bool)
+        hole[ys[hole_of(X)], xs[hole_of(X)]] = True
+        measured = np.isfinite(truth) & ~hole
+        depth = np.where(measured, truth, np.nan).astype(np.float32)
+        rec.depth_maps[i] = DepthMap(depth, _normals_from_depth(depth, v), measured.astype(np.float32), [], 0.0,
+                                     measured.copy())
+        rec._hull_fill(i, depth.copy())
+        inside = hole & rec._roi(v)
+        got = rec.depth_maps[i].depth[inside]
+        print(want, inside.sum(), np.isfinite(got).mean())
+        if want == "filled":
+            assert inside.sum() > 500 and np.isfinite(got).mean() > 0.9
+            gy, gx = np.nonzero(inside)
+            P = (np.stack([gx, gy, np.ones_like(gx)], 1) @ np.linalg.inv(v.K).T) * got[:, None] @ v.R - v.R.T @ v.t
+            off = np.abs(np.linalg.norm(P, axis=1) - 0.1)                     # distance to the sphere's skin
+            print(np.nanmedian(off), np.nanpercentile(off, 90))
+            assert np.nanmedian(off) < 0.001 and np.nanpercentile(off, 90) < 0.002
+            assert not rec.depth_maps[i].measured[inside].any()
+        else:
+            assert inside.sum() > 1000 and np.isfinite(got).mean() == 0

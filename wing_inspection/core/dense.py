@@ -12,7 +12,8 @@ this is our own MVS, written for a laptop CPU:
    Level 0 sweeps ``depth_samples`` fronto-parallel planes uniform in inverse depth; finer levels test
    ``2 * refine_radius + 1`` per-pixel hypotheses around the upsampled estimate. The photometric
    cost is zero-mean NCC over a ``window`` (gain and offset invariant: shadows, exposure) that weighs the
-   aircraft's pixels only (``masked_windows``: no background across a silhouette), aggregated as
+   aircraft's pixels only (``masked_windows``: no background across a silhouette; ``part_windows``: only the
+   pixel's own part, so no other skin across a junction), aggregated as
    the mean of the best half of the sources (occlusion robust); parabolic sub-sample refinement; pixels
    of too little texture or with low NCC get no depth; so do windows whose only structure is a linear
    ramp (smooth shading, the flanks of a highlight), which zero-mean NCC matches at any shift: their
@@ -21,7 +22,10 @@ this is our own MVS, written for a laptop CPU:
    holes are filled from a local quadratic fit of inverse depth (:func:`fill_depth_holes`, radii 16 then
    32 px, never across parts, no extrapolation) resting only on its measured depths that another view's
    measured depths confirm (``fill_from_confirmed``): a planar/quadric prior on reliable points, the
-   idea of ACMP (Xu and Tao, AAAI 2020) without its PatchMatch.
+   idea of ACMP (Xu and Tao, AAAI 2020) without its PatchMatch. What stays empty (``hull_fill``): the
+   depth where the ray enters the visual hull of every view's mask, for a hole whose rim of confirmed depths
+   the hull meets (:meth:`DenseReconstructor._hull_fill`): the untextured belly that cameras above see only
+   obliquely is bounded by the silhouettes to about a millimetre; a skin the masks do not bound is left empty.
 5. **Geometric consistency** (:meth:`DenseReconstructor.fuse`): a depth survives if at least
    ``min_consistent`` of the ``check_views`` (any overlapping view up to ``check_max_angle_deg``) reproject
    onto it within ``geo_px`` (their depth sampled bilinearly) and ``geo_rel_depth``, and those are at least
@@ -77,6 +81,10 @@ class DenseConfig:
                 "(a thin tail cone, a wing tip) otherwise matches the background edge, which other views see "
                 "elsewhere on a curved skin (demo flight, truth poses: p90 0.209 against 0.219 % of span, false "
                 "findings 9 against 12); the texture gates keep the plain window"})
+    part_windows: bool = field(default=True, metadata={
+        "help": "with masked windows, a pixel's window weighs the pixels of its own part only: at a junction (the "
+                "fuselage under a horizontal tail, a fin or wing root) the window otherwise straddles two skins "
+                "at different depths"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
     min_detail_snr: float = field(default=2.5, metadata={
@@ -103,6 +111,15 @@ class DenseConfig:
                 "virtual image, confirmed by the few views that see the highlight, must not carry fills)"})
     fill_confirm_fills: bool = field(default=True, metadata={
         "help": "let other views' filled depths confirm a filled depth (else only measured depths do)"})
+    hull_fill: bool = field(default=True, metadata={
+        "help": "fill what holes remain from the visual hull of every view's mask, where the hull meets the "
+                "hole's measured rim (the belly: untextured skin that cameras above see only obliquely)"})
+    hull_max_outside: int = field(default=2, metadata={
+        "help": "views whose mask may miss a point still inside the hull (clutter in front, mask errors)"})
+    hull_search_rel: float = field(default=0.06, metadata={
+        "help": "the hull is searched within this share of the depth around the nearest confirmed depth"})
+    hull_rim_rel: float = field(default=0.003, metadata={
+        "help": "largest median gap between the hull and a hole's confirmed rim depths (share of the depth)"})
     min_consistent: int = field(default=3, metadata={"help": "other views' depth maps that must agree with a depth"})
     min_consistent_ratio: float = field(default=0.6, metadata={
         "help": "share of the check views that hold an unoccluded depth there which must agree with a depth"})
@@ -252,6 +269,8 @@ class DenseReconstructor:
         self.fused: set[int] = set()
         self.view_clouds: dict[int, LabelledCloud] = {}   # consistency-checked points of each fused view
         self._ranked: dict[int, list[int]] = {}
+        self._inner_dist: dict[int, np.ndarray] = {}   # per view: its mask pixels' distance to the silhouette
+        self._sil_stack = None   # (views, _silhouette_stack of their _inner maps) for the hull fills
         self.refined: set[int] = set()
         self.points: np.ndarray | None = None
         self.log = log or (lambda msg: None)
@@ -384,8 +403,8 @@ class DenseReconstructor:
             return None
         t0 = time.perf_counter()
         seen = self._seen_points(i)
-        depth, score = _plane_sweep(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device,
-                                    seen @ v.R.T + v.t if len(seen) >= 10 else None)
+        depth, score = _sweep_by_part(v, [self.views[j] for j in sources], roi, rng, self.cfg, self.device,
+                                      seen @ v.R.T + v.t if len(seen) >= 10 else None)
         dm = self._finish_depth(v, roi, depth, score, sources, time.perf_counter() - t0)
         dm.poses = {j: np.array(self.views[j].cam_from_world, float) for j in [i, *sources]}
         self.depth_maps[i] = dm
@@ -432,8 +451,8 @@ class DenseReconstructor:
         t0 = time.perf_counter()
         own = np.where(dm.measured, dm.depth, np.nan) if dm.measured is not None else dm.depth
         cands = [own] + [self._warp_depth(j, i, roi) for j in others]
-        depth, score = _plane_sweep(v, [self.views[j] for j in dm.sources], roi, rng, self.cfg, self.device,
-                                    candidates=cands)
+        depth, score = _sweep_by_part(v, [self.views[j] for j in dm.sources], roi, rng, self.cfg, self.device,
+                                      candidates=cands)
         new = self._finish_depth(v, roi, depth, score, dm.sources, dm.seconds + time.perf_counter() - t0)
         new.poses = dm.poses
         self.depth_maps[i] = new
@@ -477,6 +496,10 @@ class DenseReconstructor:
         # another view's support reads, so the order the threads run in does not matter
         supports = {i: self._fill_support(i) for i in fill}
         self._each(lambda i: self._fill_holes(i, supports[i]), [i for i in fill if supports[i] is not None])
+        if self.cfg.hull_fill and self.cfg.use_masks:
+            for i in fill:
+                if supports[i] is not None:
+                    self._hull_fill(i, supports[i])
         for i in todo:
             pts = self._consistent_points(i)
             self.view_clouds[i] = pts
@@ -697,6 +720,124 @@ class DenseReconstructor:
                                  np.where(np.isfinite(new), 0.25 * self.cfg.min_ncc, 0)).astype(np.float32)
         dm.filled = True
 
+    def _inner(self, j: int) -> np.ndarray:
+        """View ``j``'s mask pixels' distance (px) to the nearest pixel outside the mask (0 outside), cached."""
+        if j not in self._inner_dist:
+            m = np.pad(self.views[j].label > 0, 1).astype(np.uint8)             # the image border bounds it
+            self._inner_dist[j] = cv2.distanceTransform(m, cv2.DIST_L2, 5)[1:-1, 1:-1]
+        return self._inner_dist[j]
+
+    def _hull_fill(self, i: int, support: np.ndarray) -> None:
+        """Fill view ``i``'s remaining holes (after :meth:`_fill_holes`) from the visual hull of the masks.
+
+        A skin with no texture and no measured depth nearby (the grey belly under the cheat line, which the
+        orbits see only from above and at 50-80 deg) still has a silhouette in every view: the hull of the masks
+        (Laurentini 1994) touches a convex skin along each view's contour, so with views all around it lies within
+        about a millimetre of it. Over a concavity or a flat skin seen from one side it does not (a roof over the
+        wing), so a hole takes the hull's depths only where they meet the hole's rim of confirmed measured depths
+        (``support``) within ``hull_rim_rel`` (silhouette and stereo together: Esteban and Schmitt 2004)."""
+        dm, v, cfg = self.depth_maps[i], self.views[i], self.cfg
+        roi = self._roi(v)
+        if not roi.any():
+            return
+        # everything on the ROI's bounding box (+ the rims' reach)
+        rows, cols = np.nonzero(roi.any(1))[0], np.nonzero(roi.any(0))[0]
+        y0, y1 = max(rows[0] - 4, 0), min(rows[-1] + 5, v.shape[0])
+        x0, x1 = max(cols[0] - 4, 0), min(cols[-1] + 5, v.shape[1])
+        crop = np.s_[y0:y1, x0:x1]
+        roi, sup = roi[crop], support[crop]
+        label = v.label[crop] if v.label is not None else roi.astype(np.uint8)
+        # every pixel without a confirmed depth or a fill from one: a measured depth that no other view confirms is
+        # most likely a wrong match (on the belly nine in ten are), and the final check would drop it
+        known = np.isfinite(sup)
+        filled = (np.isfinite(dm.depth[crop]) & ~dm.measured[crop] if dm.measured is not None
+                  else np.zeros_like(known))
+        holes = roi & ~known & ~filled
+        if holes.sum() < 10 or not known.any():
+            return
+        # the nearest confirmed depth (OpenCV labels each zero pixel in raster order: 5x faster than scipy's)
+        _, nearest = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
+                                                     labelType=cv2.DIST_LABEL_PIXEL)
+        prior = sup[known][np.maximum(nearest, 1) - 1]
+        # connected holes of one part each, and their rims: confirmed depths of the part within 3 px
+        comp = np.zeros(roi.shape, np.int32)
+        rim = np.zeros(roi.shape, np.int32)
+        n_comp = 0
+        for k in np.unique(label[holes]):
+            n, cc, stats, _ = cv2.connectedComponentsWithStats((holes & (label == k)).astype(np.uint8),
+                                                               connectivity=8)
+            big = stats[:, cv2.CC_STAT_AREA] >= 30                                 # not the scattered pixels
+            big[0] = False
+            cc = np.where(big[cc], cc + n_comp, 0).astype(np.int32)
+            grown = cv2.dilate(cc.astype(np.float32), np.ones((7, 7), np.uint8)).astype(np.int32)
+            comp += cc
+            rim += np.where(known & (label == k), grown, 0)
+            n_comp += n - 1
+        sil = tuple(j for j, w in enumerate(self.views) if w.label is not None)
+        if self._sil_stack is None or self._sil_stack[0] != sil:
+            self._sil_stack = (sil, _silhouette_stack([self._inner(j) for j in sil], self.device))
+
+        def hull_at(ys, xs, p):
+            return _hull_depth(v, ys + y0, xs + x0, [self.views[j] for j in sil], self._sil_stack[1],
+                               (1 - cfg.hull_search_rel) * p, (1 + cfg.hull_search_rel) * p, cfg.hull_max_outside,
+                               self.device)
+
+        # a hole takes the hull where at least half of its rim agrees with it (every sixth rim pixel is asked)
+        yy, xx = np.ogrid[:roi.shape[0], :roi.shape[1]]
+        ry, rx = np.nonzero((rim > 0) & ((yy + xx) % 3 == 0) & (yy % 2 == 0))
+        ids = rim[ry, rx]
+        gap = np.abs(hull_at(ry, rx, sup[ry, rx]) - sup[ry, rx])
+        n_rim = np.bincount(ids, minlength=n_comp + 1)
+        good = (n_rim >= 4) & (np.bincount(ids, gap <= cfg.hull_rim_rel * sup[ry, rx], minlength=n_comp + 1)
+                               >= 0.5 * n_rim)                                   # NaN: no agreement
+        good[0] = False
+        # then the hull on every third pixel of those holes (it is smooth), bilinear between
+        grid = good[comp] & (yy % 3 == 0) & (xx % 3 == 0)
+        ys, xs = np.nonzero(grid)
+        if not len(ys):
+            return
+        g = np.full(roi.shape, np.nan, np.float32)
+        g[ys, xs] = hull_at(ys, xs, prior[ys, xs])
+        have = np.isfinite(g)
+        tent = np.array([1 / 3, 2 / 3, 1.0, 2 / 3, 1 / 3], np.float32)
+        w = cv2.sepFilter2D(have.astype(np.float32), -1, tent, tent, borderType=cv2.BORDER_CONSTANT)
+        num = cv2.sepFilter2D(np.where(have, g, 0), -1, tent, tent, borderType=cv2.BORDER_CONSTANT)
+        add = good[comp] & (w > 0)
+        if not add.any():
+            return
+        hull = np.where(add, num / np.maximum(w, 1e-6), np.nan).astype(np.float32)
+        # bilinear interpolation between samples 3 px apart errs by about an eighth of their second difference:
+        # where that may pass a tenth of the rim tolerance (a skin seen edge-on, the end of a hole at a contour)
+        # the pixel gets its own hull depth
+        G = g[::3, ::3]
+        curv = np.full(G.shape, np.nan, np.float32)
+        curv[:, 1:-1] = np.abs(G[:, 2:] - 2 * G[:, 1:-1] + G[:, :-2])
+        curv[1:-1] = np.fmax(curv[1:-1], np.abs(G[2:] - 2 * G[1:-1] + G[:-2]))
+        sharp = ~(curv / 8 <= cfg.hull_rim_rel / 10 * G)                           # NaN (no neighbours): sharp
+        ny = np.minimum((np.arange(roi.shape[0]) + 1) // 3, G.shape[0] - 1)
+        nx = np.minimum((np.arange(roi.shape[1]) + 1) // 3, G.shape[1] - 1)
+        ys, xs = np.nonzero(add & ~grid & sharp[ny[:, None], nx[None, :]])
+        if len(ys):
+            hull[ys, xs] = hull_at(ys, xs, hull[ys, xs])
+            add &= np.isfinite(hull)
+        full = np.zeros(v.shape, bool)
+        full[crop] = add
+        dm.depth = dm.depth.copy()
+        dm.depth[full] = hull[add]
+        if dm.measured is not None:
+            dm.measured = dm.measured & ~full
+        # normals where the depths changed (and their neighbours), from the box around them
+        ay, ax = np.nonzero(full)
+        by0, by1, bx0, bx1 = max(ay.min() - 2, 0), ay.max() + 3, max(ax.min() - 2, 0), ax.max() + 3
+        part = np.full(v.shape, np.nan, np.float32)
+        part[by0:by1, bx0:bx1] = dm.depth[by0:by1, bx0:bx1]
+        near = cv2.dilate(full.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        dm.normal = dm.normal.copy()
+        dm.normal[near] = _normals_from_depth(part, v)[near]
+        dm.confidence = np.where(full, 0.1 * cfg.min_ncc, dm.confidence).astype(np.float32)
+        add = full
+        self.log(f"hull {v.name}: {int(add.sum())} of {int(holes.sum())} px without a confirmed depth")
+
     def _consistent_points(self, i: int) -> LabelledCloud:
         v, dm = self.views[i], self.depth_maps[i]
         ys, xs = np.nonzero(np.isfinite(dm.depth))
@@ -898,6 +1039,100 @@ def _batched_cholesky_solve(A: dict, b: list, n: int) -> tuple[list, np.ndarray,
     return x, det, pd
 
 
+def _silhouette_stack(inner: list[np.ndarray], device: str):
+    """The views' ``inner`` distance maps stacked into one flat int16 tensor (padded to the largest view), its
+    (height, width), and each view's (width, height): what :func:`_hull_depth` reads."""
+    import torch
+
+    H = max(d.shape[0] for d in inner)
+    W = max(d.shape[1] for d in inner)
+    dist = torch.zeros(len(inner), H, W, dtype=torch.int16, device=device)
+    for m, d in enumerate(inner):
+        dist[m, :d.shape[0], :d.shape[1]] = torch.from_numpy(np.minimum(d, 32767).astype(np.int16)).to(device)
+    size = torch.tensor([[d.shape[1], d.shape[0]] for d in inner], dtype=torch.float32, device=device)
+    return dist.reshape(-1), (H, W), size
+
+
+def _hull_depth(v: DenseView, ys: np.ndarray, xs: np.ndarray, views: list[DenseView], stack, lo: np.ndarray,
+                hi: np.ndarray, max_outside: int, device: str, samples: int = 8, bisections: int = 6) -> np.ndarray:
+    """Depth (m, NaN: none) where the rays of view ``v``'s pixels (``ys``, ``xs``) enter the visual hull of the
+    ``views``' masks between the depths ``lo`` and ``hi`` (per pixel): the first depth whose point projects outside
+    the mask of at most ``max_outside`` of the views whose image it falls in (and into at least ``max_outside + 3``
+    images), searched at ``samples`` depths, then bisected (a 1.7 cm step becomes 0.27 mm).
+
+    ``stack``: :func:`_silhouette_stack` of the views' masks, each mask pixel's distance to the nearest pixel
+    outside the mask (0 outside). A view
+    whose mask holds the ray's whole segment [lo, hi] with room to spare cannot carve it and is not tested: only a
+    tenth of the (ray, view) pairs are near a silhouette."""
+    import torch
+
+    out = np.full(len(ys), np.nan, np.float32)
+    M = len(views)
+    if not len(ys) or M < max_outside + 3:
+        return out
+    dist, (H, W), size = stack
+    base = torch.arange(M, device=device) * (H * W)
+    # each view's projection of the ray's point at depth z is A + z B (homogeneous), A the reference's centre
+    P = np.stack([w.K @ np.asarray(w.cam_from_world, float)[:3, :] for w in views])     # M x 3 x 4
+    A = torch.tensor(P[:, :, :3] @ v.center + P[:, :, 3], dtype=torch.float32, device=device)   # M x 3
+    P3 = torch.tensor(P[:, :, :3], dtype=torch.float32, device=device)
+    rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T @ v.R   # z = 1 in v
+
+    def project(h):
+        uv = h[..., :2] / h[..., 2:].clamp_min(1e-9)
+        inimg = (h[..., 2] > 0) & (uv >= -0.5).all(-1) & (uv < size_of(h) - 0.5).all(-1)
+        return uv, inimg
+
+    def lookup(uv, m):
+        px = uv.round().long()
+        return dist[base[m] + px[..., 1].clamp(0, H - 1) * W + px[..., 0].clamp(0, W - 1)]
+
+    chunk = 4096
+    steps = torch.linspace(0, 1, samples, device=device)
+    for c0 in range(0, len(ys), chunk):
+        sl = slice(c0, c0 + chunk)
+        B = torch.einsum("mij,nj->nmi", P3, torch.tensor(rays[sl], dtype=torch.float32, device=device))  # n x M x 3
+        n = len(B)
+        z0 = torch.tensor(lo[sl], dtype=torch.float32, device=device)
+        z1 = torch.tensor(hi[sl], dtype=torch.float32, device=device)
+        mids = 0.5 * (z0 + z1)
+        size_of = lambda h: size                                                # noqa: E731 (all pairs)
+        uv0, in0 = project(A + z0[:, None, None] * B)
+        uv1, in1 = project(A + z1[:, None, None] * B)
+        uvm, inm = project(A + mids[:, None, None] * B)
+        seen = inm.sum(1)                                                        # views whose image holds it
+        half = 0.5 * (uv1 - uv0).norm(dim=-1)
+        mview = torch.arange(M, device=device).expand(n, M)
+        deep = lookup(uvm, mview) > half + 1.5
+        # a pair matters where the segment may leave the mask or the image
+        r_idx, m_idx = torch.nonzero((in0 | in1 | inm) & ~(deep & in0 & in1 & inm), as_tuple=True)
+        Ap, Bp = A[m_idx][:, None], B[r_idx, m_idx][:, None]                    # p x 1 x 3
+        sz, off = size[m_idx][:, None], base[m_idx][:, None]
+        size_of = lambda h: sz                                                  # noqa: E731
+
+        def inside(z):
+            """[n x k] whether the rays' points at depths ``z`` [n x k] lie inside the hull."""
+            uv, inimg = project(Ap + z[r_idx][..., None] * Bp)                   # p x k
+            px = uv.round().long()
+            inner_d = dist[off + px[..., 1].clamp(0, H - 1) * W + px[..., 0].clamp(0, W - 1)]
+            miss = (inimg & (inner_d <= 0)).float()
+            count = torch.zeros(n, z.shape[1], device=device).index_add_(0, r_idx, miss)
+            return (count <= max_outside) & (seen >= max_outside + 3)[:, None]
+
+        zs = z0[:, None] + (z1 - z0)[:, None] * steps                            # n x samples
+        ins = inside(zs)
+        first = ins.float().argmax(1)
+        ok = ins.any(1) & (first > 0)                                            # outside at the near end
+        a = zs.gather(1, (first - 1).clamp_min(0)[:, None])[:, 0]
+        b = zs.gather(1, first[:, None])[:, 0]
+        for _ in range(bisections):
+            mid = 0.5 * (a + b)
+            m = inside(mid[:, None])[:, 0]
+            b, a = torch.where(m, mid, b), torch.where(m, a, mid)
+        out[sl] = torch.where(ok, b, torch.full_like(b, float("nan"))).cpu().numpy()
+    return out
+
+
 def _normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
     """World-frame unit normals from the depth map's neighbours, facing the camera (float32, computed over the
     box that holds depths; elsewhere the normal faces the camera)."""
@@ -1007,13 +1242,41 @@ SLANT_NORMALS = [(0.0, 0.0, 1.0)] + [(0.0, float(np.sin(np.radians(a))), float(n
     [(float(np.sin(np.radians(a))), 0.0, float(np.cos(np.radians(a)))) for a in (-45.0, 45.0)]
 
 
+def _sweep_by_part(ref: DenseView, sources: list[DenseView], roi: np.ndarray, depth_range: tuple[float, float],
+                   cfg: DenseConfig, device: str, points_cam: np.ndarray | None = None,
+                   candidates: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_plane_sweep` of the whole ROI, or with ``part_windows`` one sweep per part of the mask whose
+    windows weigh that part's pixels only (the noise level, an image property, is measured once over the ROI)."""
+    if not (cfg.part_windows and cfg.masked_windows and cfg.use_masks and ref.label is not None):
+        return _plane_sweep(ref, sources, roi, depth_range, cfg, device, points_cam, candidates)
+    parts = [int(k) for k in np.unique(ref.label[roi]) if k > 0]
+    if len(parts) <= 1:
+        return _plane_sweep(ref, sources, roi, depth_range, cfg, device, points_cam, candidates)
+    import torch
+
+    g = torch.from_numpy(cv2.cvtColor(ref.image, cv2.COLOR_RGB2GRAY).astype(np.float32)).to(device)
+    sigma = _noise_sigma(g, torch.from_numpy(roi).to(device))
+    depth = np.full(ref.shape, np.nan, np.float32)
+    score = np.zeros(ref.shape, np.float32)
+    for k in parts:
+        part = ref.label == k
+        rk = roi & part
+        d, s = _plane_sweep(ref, sources, rk, depth_range, cfg, device, points_cam, candidates, window_mask=part,
+                            noise_sigma=sigma)
+        depth[rk], score[rk] = d[rk], s[rk]
+    return depth, score
+
+
 def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, depth_range: tuple[float, float],
                  cfg: DenseConfig, device: str, points_cam: np.ndarray | None = None,
-                 candidates: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 candidates: list[np.ndarray] | None = None, window_mask: np.ndarray | None = None,
+                 noise_sigma: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Coarse-to-fine NCC sweep; returns (depth, score) at the reference's size.
 
     ``candidates`` (full-size depth maps, NaN where none; the first is the view's current depth): skip the
-    sweep, score each candidate per pixel at full size, keep the best, refine it locally.
+    sweep, score each candidate per pixel at full size, keep the best, refine it locally. ``window_mask``
+    (full size): the pixels the NCC windows weigh (default, with ``masked_windows``: the aircraft's);
+    ``noise_sigma``: the image noise for the detail gate (default: measured inside ``roi``).
     """
     import torch
     import torch.nn.functional as F
@@ -1030,9 +1293,11 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         return torch.from_numpy(g).to(device)[None, None]
 
     ref_full = gray(ref)[..., y0:y1, x0:x1]
+    if window_mask is None and cfg.masked_windows and cfg.use_masks and ref.label is not None:
+        window_mask = ref.label > 0
     mask_full = None
-    if cfg.masked_windows and cfg.use_masks and ref.label is not None:
-        mask_full = torch.from_numpy((ref.label[y0:y1, x0:x1] > 0).astype(np.float32)).to(device)[None, None]
+    if window_mask is not None:
+        mask_full = torch.from_numpy(window_mask[y0:y1, x0:x1].astype(np.float32)).to(device)[None, None]
     src_full = [gray(s) for s in sources]
     rel = []
     for s in sources:
@@ -1048,6 +1313,15 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
 
     inv = None
     score = None
+    spread = None  # per level: flat index of each crop pixel's nearest window-mask pixel (None: no mask)
+
+    def smooth(x, near):
+        """5 x 5 median of an inverse-depth map over the window mask's pixels: the others first take the depth
+        of their nearest mask pixel, so a skin's depths are not pulled towards a neighbouring part's."""
+        if near is not None:
+            x = x.reshape(-1)[near].reshape(x.shape)
+        return _median(x, 5)
+
     for level in range(L):
         if candidates is not None and level < L - 1:
             continue
@@ -1085,6 +1359,14 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             vrw = (_box(rg * rg * mk, k) / wsum - mrw * mrw).clamp_min(0)
             mr_t, vr_t = tiles.interior(tiles.maps(mrw[0])), tiles.interior(tiles.maps(vrw[0]))
             wt_t, winv_t = tiles.maps(mk[0]), tiles.interior(tiles.maps(1.0 / wsum[0]))
+        prev_spread, spread = spread, None
+        if mask_full is not None:
+            inside = (mk[0, 0] >= 0.5).cpu().numpy()
+            if inside.any() and not inside.all():
+                from scipy.ndimage import distance_transform_edt
+
+                _, (iy, ix) = distance_transform_edt(~inside, return_indices=True)
+                spread = torch.from_numpy((iy * ww + ix).ravel()).to(device)
         coefs = [_warp_coefficients(tiles.maps(rr), t.cpu().numpy(), s.K, f, *sg.shape[-2:])
                  for rr, (_, t), s, sg in zip(rot_rays, rel, sources, srcs, strict=True)]
         if candidates is not None:
@@ -1109,7 +1391,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
                         extra.append((1.0 / d.clamp(near * 0.5, far * 10)))
                 hyps = torch.cat([hyps, torch.stack(extra)], 0)
         else:
-            inv = F.interpolate(_median(inv, 5)[None, None], size=(hh, ww), mode="bilinear", align_corners=False)[0, 0]
+            inv = F.interpolate(smooth(inv, prev_spread)[None, None], size=(hh, ww), mode="bilinear",
+                                align_corners=False)[0, 0]
             step = step0 * 0.5 ** level * 2 / max(cfg.refine_radius, 1)
             offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
             hyps = (inv[None] + offs[:, None, None] * step).clamp(inv_lo * 0.9, inv_hi * 1.1)
@@ -1172,7 +1455,7 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             for _ in range(cfg.refine_iters):
                 fine = fine / 2
                 offs = torch.arange(-cfg.refine_radius, cfg.refine_radius + 1, device=device, dtype=torch.float32)
-                hyps = (_median(inv, 5)[None] + offs[:, None, None] * fine * 2).clamp(inv_lo * 0.9, inv_hi * 1.1)
+                hyps = (smooth(inv, spread)[None] + offs[:, None, None] * fine * 2).clamp(inv_lo * 0.9, inv_hi * 1.1)
                 inv, score = _best_with_parabola(hyps, cost(hyps), fine * 2)
         if level == L - 1 and cfg.propagation_iters > 0 and candidates is None:
             # jump-flooding propagation: every pixel tries its neighbours' depths at 16, 4 and 1 px, so good
@@ -1194,8 +1477,9 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         tex = vr[0, 0].sqrt()
         keep = tex >= cfg.min_texture
         if cfg.min_detail_snr > 0 and level == L - 1:
-            keep &= _window_detail(rg[0, 0], vr[0, 0], k) >= cfg.min_detail_snr * _noise_sigma(
+            sigma = noise_sigma if noise_sigma is not None else _noise_sigma(
                 rg[0, 0], torch.from_numpy(roi[y0:y1, x0:x1]).to(device))
+            keep &= _window_detail(rg[0, 0], vr[0, 0], k) >= cfg.min_detail_snr * sigma
         score = torch.where(keep, score, torch.full_like(score, -1.0))
     depth = torch.where(score >= cfg.min_ncc, 1.0 / inv, torch.full_like(inv, float("nan")))
     out_d = np.full((h, w), np.nan, np.float32)
