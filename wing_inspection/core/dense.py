@@ -84,7 +84,8 @@ class DenseConfig:
     part_windows: bool = field(default=True, metadata={
         "help": "with masked windows, a pixel's window weighs the pixels of its own part only: at a junction (the "
                 "fuselage under a horizontal tail, a fin or wing root) the window otherwise straddles two skins "
-                "at different depths"})
+                "at different depths (demo flights, truth poses: 13 and 13 false findings against 11 and 17, "
+                "p90 the same)"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
     min_detail_snr: float = field(default=2.5, metadata={
@@ -835,8 +836,7 @@ class DenseReconstructor:
         dm.normal = dm.normal.copy()
         dm.normal[near] = _normals_from_depth(part, v)[near]
         dm.confidence = np.where(full, 0.1 * cfg.min_ncc, dm.confidence).astype(np.float32)
-        add = full
-        self.log(f"hull {v.name}: {int(add.sum())} of {int(holes.sum())} px without a confirmed depth")
+        self.log(f"hull {v.name}: {int(full.sum())} of {int(holes.sum())} px without a confirmed depth")
 
     def _consistent_points(self, i: int) -> LabelledCloud:
         v, dm = self.views[i], self.depth_maps[i]
@@ -1061,9 +1061,8 @@ def _hull_depth(v: DenseView, ys: np.ndarray, xs: np.ndarray, views: list[DenseV
     images), searched at ``samples`` depths, then bisected (a 1.7 cm step becomes 0.27 mm).
 
     ``stack``: :func:`_silhouette_stack` of the views' masks, each mask pixel's distance to the nearest pixel
-    outside the mask (0 outside). A view
-    whose mask holds the ray's whole segment [lo, hi] with room to spare cannot carve it and is not tested: only a
-    tenth of the (ray, view) pairs are near a silhouette."""
+    outside the mask (0 outside). A view whose mask holds the ray's whole segment [lo, hi] with room to spare cannot
+    carve it and is not tested (about a tenth of the pairs on the demo flight: a 12 cm segment projects long)."""
     import torch
 
     out = np.full(len(ys), np.nan, np.float32)
@@ -1078,14 +1077,15 @@ def _hull_depth(v: DenseView, ys: np.ndarray, xs: np.ndarray, views: list[DenseV
     P3 = torch.tensor(P[:, :, :3], dtype=torch.float32, device=device)
     rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T @ v.R   # z = 1 in v
 
-    def project(h):
+    def project(h, wh):
+        """Pixels of homogeneous points ``h`` [... x 3] and whether they fall inside images of size ``wh``."""
         uv = h[..., :2] / h[..., 2:].clamp_min(1e-9)
-        inimg = (h[..., 2] > 0) & (uv >= -0.5).all(-1) & (uv < size_of(h) - 0.5).all(-1)
-        return uv, inimg
+        return uv, (h[..., 2] > 0) & (uv >= -0.5).all(-1) & (uv < wh - 0.5).all(-1)
 
-    def lookup(uv, m):
+    def inner_at(uv, offset):
+        """The masks' inner distance at pixels ``uv`` of the views starting at ``offset`` in the stack."""
         px = uv.round().long()
-        return dist[base[m] + px[..., 1].clamp(0, H - 1) * W + px[..., 0].clamp(0, W - 1)]
+        return dist[offset + px[..., 1].clamp(0, H - 1) * W + px[..., 0].clamp(0, W - 1)]
 
     chunk = 4096
     steps = torch.linspace(0, 1, samples, device=device)
@@ -1096,26 +1096,21 @@ def _hull_depth(v: DenseView, ys: np.ndarray, xs: np.ndarray, views: list[DenseV
         z0 = torch.tensor(lo[sl], dtype=torch.float32, device=device)
         z1 = torch.tensor(hi[sl], dtype=torch.float32, device=device)
         mids = 0.5 * (z0 + z1)
-        size_of = lambda h: size                                                # noqa: E731 (all pairs)
-        uv0, in0 = project(A + z0[:, None, None] * B)
-        uv1, in1 = project(A + z1[:, None, None] * B)
-        uvm, inm = project(A + mids[:, None, None] * B)
+        uv0, in0 = project(A + z0[:, None, None] * B, size)
+        uv1, in1 = project(A + z1[:, None, None] * B, size)
+        uvm, inm = project(A + mids[:, None, None] * B, size)
         seen = inm.sum(1)                                                        # views whose image holds it
         half = 0.5 * (uv1 - uv0).norm(dim=-1)
-        mview = torch.arange(M, device=device).expand(n, M)
-        deep = lookup(uvm, mview) > half + 1.5
+        deep = inner_at(uvm, base) > half + 1.5
         # a pair matters where the segment may leave the mask or the image
         r_idx, m_idx = torch.nonzero((in0 | in1 | inm) & ~(deep & in0 & in1 & inm), as_tuple=True)
         Ap, Bp = A[m_idx][:, None], B[r_idx, m_idx][:, None]                    # p x 1 x 3
         sz, off = size[m_idx][:, None], base[m_idx][:, None]
-        size_of = lambda h: sz                                                  # noqa: E731
 
         def inside(z):
             """[n x k] whether the rays' points at depths ``z`` [n x k] lie inside the hull."""
-            uv, inimg = project(Ap + z[r_idx][..., None] * Bp)                   # p x k
-            px = uv.round().long()
-            inner_d = dist[off + px[..., 1].clamp(0, H - 1) * W + px[..., 0].clamp(0, W - 1)]
-            miss = (inimg & (inner_d <= 0)).float()
+            uv, inimg = project(Ap + z[r_idx][..., None] * Bp, sz)               # p x k
+            miss = (inimg & (inner_at(uv, off) <= 0)).float()
             count = torch.zeros(n, z.shape[1], device=device).index_add_(0, r_idx, miss)
             return (count <= max_outside) & (seen >= max_outside + 3)[:, None]
 
