@@ -503,6 +503,8 @@ def _plate(half, thick):
 
 
 def test_visual_hull_depth_meets_a_convex_skin_and_tolerates_an_occluded_mask():
+    import cv2
+
     from wing_inspection.core.dense import _hull_depth, _silhouette_stack
 
     r = 0.1
@@ -519,7 +521,7 @@ def test_visual_hull_depth_meets_a_convex_skin_and_tolerates_an_occluded_mask():
         m = np.pad(v.label > 0, 1).astype(np.uint8)
         if k == 10:                                                            # a box in front of the sphere
             m[300:, :] = 0
-        inner.append(__import__("cv2").distanceTransform(m, __import__("cv2").DIST_L2, 5)[1:-1, 1:-1])
+        inner.append(cv2.distanceTransform(m, cv2.DIST_L2, 5)[1:-1, 1:-1])
     stack = _silhouette_stack(inner, "cpu")
     got = {mo: _hull_depth(ref, ys, xs, views, stack, 0.94 * z, 1.06 * z, mo, "cpu") for mo in (0, 2)}
     err = np.abs(got[2] - z) * 1000                                            # mm along the optical axis
