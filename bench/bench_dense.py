@@ -2,8 +2,8 @@
 
 1. Demo flight (2 drones x 36 images, 960x720) with the truth poses (module 5 on its own) and the
    truth part masks: accuracy (median / 90th percentile distance to the truth surface, in % of the
-   wingspan; targets 0.1 % / 0.3 %), completeness of the surface seen by >= 3 views within 0.3 % of the span
-   (target 85 %), share of points off the aircraft (> 1 % of the span from it; target <= 2 %) with masks and
+   wingspan; targets 0.1 % / 0.3 %), completeness of the surface seen by >= 3 views (facing them) within 0.3 %
+   of the span (target 85 %), share of points off the aircraft (> 1 % of the span from it; target <= 2 %) with masks and
    the same without masks, part labels against the nearest truth face (target 95 %).
 2. Speed: 20 views at 1152x864 (~1 MP) in <= 60 s on 2 cores; peak resident memory of the process.
 Usage: .venv/bin/python bench/bench_dense.py [--views N] [--skip-unmasked] [--speed-only]
@@ -54,13 +54,18 @@ def main() -> None:
         flight = [flight[int(k)] for k in np.linspace(0, len(flight) - 1, args.views).round()]
     samples, faces = sample_surface(truth, 100_000, np.random.default_rng(1))
     cams, poses, depths = [c for _, c, _ in flight], [f.cam_from_world for f, _, _ in flight], [r.depth for _, _, r in flight]
-    seen = views_seeing(samples, cams, poses, depths)
+    normals = truth.face_normals()[faces]
+    # a view sees a sample only where the sample faces it: the depth test alone also counts the underside of a thin
+    # wing or tail behind its top skin (within its 1 % tolerance), which no view sees (printed beside it)
+    seen = views_seeing(samples, cams, poses, depths, normals=normals)
     vis = samples[seen >= 3]
+    depth_only = views_seeing(samples, cams, poses, depths) >= 3
     # the same surface seen by >= 3 views within 70 deg of its normal: what grazing views add is printed beside it
-    seen70 = views_seeing(samples, cams, poses, depths, normals=truth.face_normals()[faces], max_incidence_deg=70.0)
+    seen70 = views_seeing(samples, cams, poses, depths, normals=normals, max_incidence_deg=70.0)
     vis70 = samples[seen70 >= 3]
     sparse, _ = sample_surface(truth, 3000, np.random.default_rng(0))   # stands in for the sparse cloud
-    print(f"{len(flight)} views 960x720; {100 * len(vis) / len(samples):.0f} % of the truth surface seen by >= 3")
+    print(f"{len(flight)} views 960x720; {100 * len(vis) / len(samples):.0f} % of the truth surface seen by >= 3 "
+          f"(by the depth test alone, without the facing test: {100 * depth_only.mean():.0f} %)")
     views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in flight]
     t0 = time.perf_counter()
     res = dense_reconstruct(views, sparse, DenseConfig())
@@ -68,8 +73,10 @@ def main() -> None:
     e70 = evaluate_cloud(res.cloud.points, truth, 0.003 * span, truth_samples=vis70)
     print(f"completeness of the surface seen by >= 3 views at <= 70 deg incidence ({100 * len(vis70) / len(samples):.0f} "
           f"% of it): {100 * e70.completeness:.1f} %")
-    completeness_breakdown(res.cloud.points, samples[seen >= 3], seen[seen >= 3],
-                           truth.face_normals()[faces][seen >= 3], 0.003 * span)
+    e_d = evaluate_cloud(res.cloud.points, truth, 0.003 * span, truth_samples=samples[depth_only])
+    print(f"completeness counted as before session 19 (depth test alone, the hidden undersides of thin parts "
+          f"included): {100 * e_d.completeness:.1f} %")
+    completeness_breakdown(res.cloud.points, samples[seen >= 3], seen[seen >= 3], normals[seen >= 3], 0.003 * span)
     if not args.skip_unmasked:
         sub = views[::4]
         t0 = time.perf_counter()

@@ -92,7 +92,8 @@ def test_findings_matching():
 
 def test_views_seeing_counts_depth_matches_and_limits_the_incidence():
     """A plane z = 0 seen by cameras straight above and at 60 and 80 deg from its normal: all see it; with a 70 deg
-    limit the grazing one drops out; a point hidden behind the depth map's surface is seen by none."""
+    limit the grazing one drops out; a point hidden behind the depth map's surface is seen by none. The underside
+    of a 5 mm plate (within the depth tolerance of its top) passes the depth test in every view, but faces none."""
     from wing_inspection.core.camera import CameraModel
 
     cam = CameraModel(640, 480, np.array([[500.0, 0, 320.0], [0, 500.0, 240.0], [0, 0, 1]]))
@@ -107,4 +108,7 @@ def test_views_seeing_counts_depth_matches_and_limits_the_incidence():
     normals = np.array([[0.0, 0.0, 1.0]] * 2)
     assert views_seeing(pts, [cam] * 3, poses, depths).tolist() == [3, 0]
     assert views_seeing(pts, [cam] * 3, poses, depths, normals=normals, max_incidence_deg=70.0).tolist() == [2, 0]
-    assert views_seeing(pts, [cam] * 3, poses, depths, normals=-normals, max_incidence_deg=85.0).tolist() == [3, 0]
+    assert views_seeing(pts, [cam] * 3, poses, depths, normals=normals, max_incidence_deg=85.0).tolist() == [3, 0]
+    under = np.array([[0.0, 0.0, -0.005]])
+    assert views_seeing(under, [cam] * 3, poses, depths).tolist() == [3]
+    assert views_seeing(under, [cam] * 3, poses, depths, normals=-normals[:1]).tolist() == [0]

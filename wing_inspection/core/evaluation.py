@@ -292,8 +292,11 @@ def views_seeing(points: np.ndarray, cameras: Iterable, cam_from_world: Iterable
                  max_incidence_deg: float = 90.0) -> np.ndarray:
     """``[N]`` number of views in which each point is visible (projects inside and matches the truth depth).
 
-    With ``normals`` ``[N x 3]``, a view counts only where its ray meets the surface within ``max_incidence_deg``
-    of the normal (either side): a skin seen edge-on fills a pixel or two that no stereo method measures.
+    With ``normals`` ``[N x 3]`` (outward), a view counts only where the point faces it and its ray meets the
+    surface within ``max_incidence_deg`` of the normal. Without them, the depth test alone cannot tell a thin
+    part's far skin from its near one: the underside of a wing lies within ``rel_tol`` of its top (15 mm at
+    1.5 m), so every view of the top would count it (on the demo flight 13 % of the "seen" surface faced no view).
+    A skin seen edge-on fills a pixel or two that no stereo method measures: ``max_incidence_deg`` < 90 drops it.
     """
     points = np.asarray(points, float).reshape(-1, 3)
     count = np.zeros(len(points), np.int32)
@@ -314,7 +317,7 @@ def views_seeing(points: np.ndarray, cameras: Iterable, cam_from_world: Iterable
         vis = ok & (dz < rel_tol * np.maximum(pc[:, 2], 1e-9))
         if normals is not None:
             ray = (-T[:3, :3].T @ T[:3, 3]) - points
-            cos = np.abs(np.sum(ray * normals, 1)) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12)
-            vis &= cos >= min_cos - 1e-12
+            cos = np.sum(ray * normals, 1) / np.maximum(np.linalg.norm(ray, axis=1), 1e-12)
+            vis &= (cos > 0) & (cos >= min_cos - 1e-12)
         count += vis
     return count
