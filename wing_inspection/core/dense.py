@@ -1253,25 +1253,51 @@ def _sweep_by_part(ref: DenseView, sources: list[DenseView], roi: np.ndarray, de
     sigma = _noise_sigma(g, torch.from_numpy(roi).to(device))
     depth = np.full(ref.shape, np.nan, np.float32)
     score = np.zeros(ref.shape, np.float32)
+    step = (1.0 / depth_range[0] - 1.0 / depth_range[1]) / max(cfg.depth_samples - 1, 1)
     for k in parts:
         part = ref.label == k
         rk = roi & part
-        d, s = _plane_sweep(ref, sources, rk, depth_range, cfg, device, points_cam, candidates, window_mask=part,
-                            noise_sigma=sigma)
+        rng = depth_range if candidates is not None else _part_depth_range(ref, points_cam, part, depth_range,
+                                                                           cfg.depth_margin)
+        d, s = _plane_sweep(ref, sources, rk, rng, cfg, device, points_cam, candidates, window_mask=part,
+                            noise_sigma=sigma, step=step)
         depth[rk], score[rk] = d[rk], s[rk]
     return depth, score
+
+
+def _part_depth_range(ref: DenseView, points_cam: np.ndarray | None, part: np.ndarray,
+                      depth_range: tuple[float, float], margin: float) -> tuple[float, float]:
+    """The depths of the scene points (camera frame) that land in ``part``, widened by ``margin`` and kept inside
+    ``depth_range``; ``depth_range`` itself with fewer than 10 such points. A wing spans a fraction of the
+    aircraft's depths: swept at the view's step, its planes are 62 % of the view's on the 20-view set."""
+    if points_cam is None or not len(points_cam):
+        return depth_range
+    z = points_cam[:, 2]
+    front = z > 0
+    uvw = points_cam[front] @ ref.K.T
+    u = np.round(uvw[:, 0] / uvw[:, 2]).astype(np.int64)
+    v = np.round(uvw[:, 1] / uvw[:, 2]).astype(np.int64)
+    h, w = part.shape
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ok[ok] = part[v[ok], u[ok]]
+    if ok.sum() < 10:
+        return depth_range
+    lo, hi = np.percentile(z[front][ok], [1, 99])
+    lo, hi = max(depth_range[0], lo * (1 - margin)), min(depth_range[1], hi * (1 + margin))
+    return (float(lo), float(hi)) if hi > lo else depth_range
 
 
 def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, depth_range: tuple[float, float],
                  cfg: DenseConfig, device: str, points_cam: np.ndarray | None = None,
                  candidates: list[np.ndarray] | None = None, window_mask: np.ndarray | None = None,
-                 noise_sigma: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 noise_sigma: float | None = None, step: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Coarse-to-fine NCC sweep; returns (depth, score) at the reference's size.
 
     ``candidates`` (full-size depth maps, NaN where none; the first is the view's current depth): skip the
     sweep, score each candidate per pixel at full size, keep the best, refine it locally. ``window_mask``
     (full size): the pixels the NCC windows weigh (default, with ``masked_windows``: the aircraft's);
-    ``noise_sigma``: the image noise for the detail gate (default: measured inside ``roi``).
+    ``noise_sigma``: the image noise for the detail gate (default: measured inside ``roi``); ``step``: the
+    largest inverse-depth step of the coarse sweep (default: ``depth_samples`` planes over ``depth_range``).
     """
     import torch
     import torch.nn.functional as F
@@ -1302,7 +1328,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
                                                                                         device=device)))
     near, far = depth_range
     inv_hi, inv_lo = 1.0 / near, 1.0 / far
-    step0 = (inv_hi - inv_lo) / max(cfg.depth_samples - 1, 1)
+    n_planes = cfg.depth_samples if step is None else max(2, math.ceil((inv_hi - inv_lo) / step - 1e-9) + 1)
+    step0 = (inv_hi - inv_lo) / max(n_planes - 1, 1)
     k = cfg.window
     n_best = max(1, math.ceil(len(sources) / 2))
 
@@ -1367,7 +1394,7 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         if candidates is not None:
             pass  # hypotheses are the candidates (below)
         elif level == 0:
-            hyps = torch.linspace(inv_lo, inv_hi, cfg.depth_samples, device=device)[:, None, None].expand(
+            hyps = torch.linspace(inv_lo, inv_hi, n_planes, device=device)[:, None, None].expand(
                 -1, hh, ww)
             step = step0
             if cfg.slanted_sweeps and points_cam is not None:
@@ -1437,7 +1464,7 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             better = score2 > score
             inv, score = torch.where(better, inv2, inv), torch.where(better, score2, score)
             score = torch.where(have.any(0), score, torch.full_like(score, -1.0))
-        elif level == 0 and len(hyps) > cfg.depth_samples:
+        elif level == 0 and len(hyps) > n_planes:
             c = cost(hyps)
             score, idx = c.max(0)
             inv = hyps.gather(0, idx[None])[0]
