@@ -569,3 +569,36 @@ def test_hull_fills_an_untextured_underside_but_not_a_flat_skin_it_cannot_bound(
             assert not rec.depth_maps[i].measured[inside].any()
         else:
             assert inside.sum() > 1000 and np.isfinite(got).mean() == 0
+
+
+def test_each_part_is_swept_over_its_own_scene_points_depths():
+    """The two skins (far part 1 at 1.0 m, near part 2 at 0.85 m): each part's sweep range holds its own scene
+    points' depths (+ the margin) inside the view's range; a part with fewer than 10 points keeps the view's. Swept
+    so, each skin still gets its depth."""
+    import cv2
+
+    from wing_inspection.core.dense import _part_depth_range, _sweep_by_part
+
+    views, depths = _two_skins()
+    ref = views[1]
+    rng = np.random.default_rng(0)
+    ys, xs = rng.integers(8, ref.shape[0] - 8, 400), rng.integers(8, ref.shape[1] - 8, 400)
+    z = depths[1][ys, xs]
+    pts = np.stack([(xs - ref.K[0, 2]) / ref.K[0, 0] * z, (ys - ref.K[1, 2]) / ref.K[1, 1] * z, z], 1)
+    far = _part_depth_range(ref, pts, ref.label == 1, (0.7, 1.2), 0.05)
+    near = _part_depth_range(ref, pts, ref.label == 2, (0.7, 1.2), 0.05)
+    assert far == pytest.approx((0.95, 1.05), abs=1e-6) and near == pytest.approx((0.8075, 0.8925), abs=1e-6)
+    assert _part_depth_range(ref, pts[:9], ref.label == 1, (0.7, 1.2), 0.05) == (0.7, 1.2)
+    assert _part_depth_range(ref, pts, ref.label == 1, (0.7, 0.99), 0.05) == pytest.approx((0.95, 0.99))
+    roi = np.zeros(ref.shape, bool)
+    roi[12:-12, 12:-12] = True
+    near2 = (ref.label == 2).astype(np.uint8)
+    band = cv2.dilate(near2, np.ones((9, 9), np.uint8)) > cv2.erode(near2, np.ones((9, 9), np.uint8))
+    cfg = DenseConfig(levels=1, min_detail_snr=0.0, depth_samples=64, depth_margin=0.05)
+    share = {}
+    for p in (None, pts):    # the view's range for every part; each part's own
+        d, _ = _sweep_by_part(ref, [views[0], views[2]], roi, (0.7, 1.2), cfg, "cpu", p)
+        good = np.abs(d - depths[1]) < 0.005 * depths[1]
+        share[p is None] = [good[roi & ~band & (ref.label == k)].mean() for k in (1, 2)]
+    print(share)
+    assert share[False][0] > 0.95 and share[False][1] > 0.8 and np.allclose(share[False], share[True], atol=0.02)
