@@ -2,7 +2,8 @@
 
 * speed on the 11 real photos of ../shared/data/sceaux_castle (2832x2128) at 1024 px long edge;
 * share of matches within 3 px of the truth on adjacent views of the simulated demo flight, on each of its three
-  orbits and over all, as matched and after the keypoint refinement (what feature_node publishes);
+  orbits and over all, as matched, after the keypoint refinement, and after the two-view verification (``verify_px``:
+  what feature_node publishes);
 * geometrically verified matches (MAGSAC++ essential matrix, 1.5 px) on every adjacent real pair.
 Usage: .venv/bin/python bench/bench_features.py [--speed-only]
 """
@@ -20,7 +21,7 @@ import torch
 
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
-    FeatureConfig, extract_features, lightglue_uses_bf16, match_features, verify_matches)
+    FeatureConfig, extract_features, lightglue_uses_bf16, match_features, verified, verify_matches)
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, refine_stream
 from wing_inspection.sim.flight import SimConfig, render_flight
 
@@ -115,14 +116,19 @@ def main() -> None:
             matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
             share(name, orbit, views, feats, matches)
             if name.startswith("aliked+lightglue"):
-                # what feature_node publishes: the matched keypoints refined along the stream (core/keypoint_refine)
+                # the matched keypoints refined along the stream (core/keypoint_refine), then verified: what
+                # feature_node publishes and the sparse pipeline maps from
                 rc = RefineConfig.from_features(fc)
                 ids = [str(k) for k in range(len(views))]
                 refined, _ = refine_stream(dict(zip(ids, feats)),
                                            {(ids[k], ids[k + 1]): m for k, m in enumerate(matches)},
                                            {i: RefineImage.from_image(r.rgb, fc.resize_long_edge, rc.blur_sigma)
                                             for i, (r, _, _) in zip(ids, views)}, ids, rc)
-                share(name + " refined", orbit, views, [refined[i] for i in ids], matches)
+                rf = [refined[i] for i in ids]
+                share(name + " refined", orbit, views, rf, matches)
+                # ... and of those, the ones the pair's epipolar geometry explains (verify_px)
+                share(name + " verified", orbit, views, rf,
+                      [verified(rf[k], rf[k + 1], m, fc) for k, m in enumerate(matches)])
     print("simulated demo flight, the three orbits together (target >= 90 % for LightGlue):")
     for name, (good, checked, total) in totals.items():
         print(f"  {name:<34} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within "

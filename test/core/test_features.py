@@ -11,7 +11,7 @@ import torch
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
     FeatureConfig, FeatureError, Features, covisibility_pairs, exhaustive_pairs, extract_features, global_descriptors,
-    match_features, mutual_nn, retrieval_pairs, sequential_pairs, superpoint_network, verify_matches)
+    Matches, match_features, mutual_nn, retrieval_pairs, sequential_pairs, superpoint_network, verified, verify_matches)
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg, msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, RosbagsKit
 from wing_inspection.io.typestore import typestore
@@ -224,3 +224,44 @@ def test_feature_messages_round_trip(kit_name):
     a, b, mm = msg_to_matches(matches_to_msg(m, kit, image_id0="x", image_id1="y", stamp0_ns=1, stamp1_ns=2,
                                              matcher="mutual_nn"))
     assert (a, b) == ("x", "y") and np.array_equal(mm.indices, m.indices)
+
+
+def _epipolar_pair(shift_px: float, n_good: int = 300, n_bad: int = 60, size=(640, 480)):
+    """Exact matches of random points seen by two cameras 0.3 m apart, and ``n_bad`` whose second keypoint is moved
+    ``shift_px`` off its epipolar line (pixel coordinates scaled with ``size`` from 640 x 480)."""
+    rng = np.random.default_rng(3)
+    s = size[0] / 640
+    K = np.array([[500.0 * s, 0, 320 * s], [0, 500.0 * s, 240 * s], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1, 1, n_good + n_bad), rng.uniform(-0.7, 0.7, n_good + n_bad), rng.uniform(2, 3, n_good + n_bad)]
+    a = np.radians(5.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([-0.3, 0.02, 0.0])
+    p0 = (X @ K.T)[:, :2] / X[:, 2:]
+    X1 = X @ R.T + t
+    p1 = (X1 @ K.T)[:, :2] / X1[:, 2:]
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    F = np.linalg.inv(K).T @ E @ np.linalg.inv(K)
+    line = np.c_[p0, np.ones(len(p0))] @ F.T                        # epipolar lines in image 1
+    normal = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+    p1[n_good:] += shift_px * normal[n_good:]
+    p1[:n_good] += rng.normal(0, 0.2 * s, (n_good, 2))
+    f0 = Features(p0.astype(np.float32), np.ones(len(p0), np.float32), np.zeros((len(p0), 4), np.float32), size)
+    f1 = Features(p1.astype(np.float32), np.ones(len(p1), np.float32), np.zeros((len(p1), 4), np.float32), size)
+    idx = np.repeat(np.arange(len(p0))[:, None], 2, 1)
+    return f0, f1, Matches(idx, np.ones(len(p0), np.float32)), n_good
+
+
+def test_two_view_verification_drops_matches_off_their_epipolar_lines():
+    f0, f1, m, n_good = _epipolar_pair(6.0)
+    cfg = FeatureConfig()
+    kept = verified(f0, f1, m, cfg).indices[:, 0]
+    assert np.mean(kept < n_good) > 0.99 and np.sum(kept < n_good) >= 0.97 * n_good
+    assert len(verified(f0, f1, m, dataclasses.replace(cfg, verify_px=0.0))) == len(m)
+    # the tolerance is in pixels of the network's resolution: 2.5 px off the line fails 1 px at 640 px (the cut
+    # lies between 1.5 and 2 px there) and passes at twice the resolution, where the network saw it at 1.25 px
+    f0, f1, m, n_good = _epipolar_pair(2.5)
+    assert np.sum(verified(f0, f1, m, cfg).indices[:, 0] >= n_good) == 0
+    f0, f1, m, n_good = _epipolar_pair(2.5, size=(2048, 1536))
+    assert np.sum(verified(f0, f1, m, cfg).indices[:, 0] >= n_good) == 60
+    f0, f1, m, n_good = _epipolar_pair(5.0, size=(2048, 1536))
+    assert np.sum(verified(f0, f1, m, cfg).indices[:, 0] >= n_good) == 0

@@ -70,6 +70,10 @@ class FeatureConfig:
                 "core/keypoint_refine.py): demo flight poses 0.16 -> 0.08 % of span"})
     refine_half_window: int = field(default=12, metadata={"help": "refinement window: (2 n + 1)^2 px"})
     refine_min_ncc: float = field(default=0.7, metadata={"help": "keep a refined position only at this NCC or more"})
+    verify_px: float = field(default=1.0, metadata={
+        "help": "after the refinement, keep a pair's matches within this distance (px at the network's resolution) "
+                "of their epipolar lines (fundamental matrix, MAGSAC++); 0: every match. Demo flight, adjacent "
+                "views: 87.4 -> 92.9 % within 3 px of the truth, 3.5 % of the right ones lost"})
 
     def __post_init__(self) -> None:
         if self.extractor not in EXTRACTORS:
@@ -501,6 +505,22 @@ def match_features(f0: Features, f1: Features, cfg: FeatureConfig = FeatureConfi
         return _cached_lightglue(cfg)(f0, f1)
     v1 = cfg.keypoint_threshold if cfg.extractor == "superpoint" else 0.0
     return mutual_nn(f0, f1, v1=v1, v2=cfg.nn_threshold, ratio=cfg.ratio_test)
+
+
+def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig) -> Matches:
+    """``matches`` of ``f0`` and ``f1`` that the pair's epipolar geometry explains within ``cfg.verify_px``, scaled
+    from the network's resolution to the images' (all of them with ``verify_px`` 0; none below 8 matches).
+
+    LightGlue's wrong matches between adjacent views are near misses (median 5-6 px on the demo flight's low
+    orbit) on repeated skin and floor texture; the ones off the epipolar line are dropped here, as COLMAP's
+    two-view geometry does before mapping."""
+    if cfg.verify_px <= 0:
+        return matches
+    long_edge = max(*f0.image_size, *f1.image_size)
+    scale = long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
+    keep = verify_matches(f0.keypoints, f1.keypoints, matches, cfg.verify_px * scale)
+    return Matches(matches.indices[keep], matches.scores[keep],
+                   None if matches.distances is None else matches.distances[keep])
 
 
 def verify_matches(k0: np.ndarray, k1: np.ndarray, matches: Matches, threshold_px: float = 1.5,

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from rclpy.node import Node
 
-from wing_inspection.core.features import FeatureConfig, FeatureError, Features, make_extractor, match_features
+from wing_inspection.core.features import (
+    FeatureConfig, FeatureError, Features, make_extractor, match_features, verified)
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, refine_keypoints
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, image_to_numpy
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
@@ -165,6 +166,7 @@ class FeatureNode(Node):
                                                                                      self.refine.blur_sigma), m.indices)
                     for o, m in matches]
             feats, _ = refine_keypoints(feats, prepared, refs, self.refine)
+        matches = [(o, verified(o.features, feats, m, self.cfg)) for o, m in matches]
         self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
         for other, m in matches:
             self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other.image_id, image_id1=image_id,
