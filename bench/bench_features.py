@@ -2,8 +2,8 @@
 
 * speed on the 11 real photos of ../shared/data/sceaux_castle (2832x2128) at 1024 px long edge;
 * share of matches within 3 px of the truth on adjacent views of the simulated demo flight, on each of its three
-  orbits and over all, as matched, after the keypoint refinement, and after the two-view verification (``verify_px``:
-  what feature_node publishes);
+  orbits and over all, as matched, after the keypoint refinement (what feature_node publishes), and after a 1 px
+  two-view verification (``verify_px``, off by default);
 * geometrically verified matches (MAGSAC++ essential matrix, 1.5 px) on every adjacent real pair.
 Usage: .venv/bin/python bench/bench_features.py [--speed-only]
 """
@@ -116,8 +116,7 @@ def main() -> None:
             matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
             share(name, orbit, views, feats, matches)
             if name.startswith("aliked+lightglue"):
-                # the matched keypoints refined along the stream (core/keypoint_refine), then verified: what
-                # feature_node publishes and the sparse pipeline maps from
+                # what feature_node publishes: the matched keypoints refined along the stream (core/keypoint_refine)
                 rc = RefineConfig.from_features(fc)
                 ids = [str(k) for k in range(len(views))]
                 refined, _ = refine_stream(dict(zip(ids, feats)),
@@ -126,9 +125,11 @@ def main() -> None:
                                             for i, (r, _, _) in zip(ids, views)}, ids, rc)
                 rf = [refined[i] for i in ids]
                 share(name + " refined", orbit, views, rf, matches)
-                # ... and of those, the ones the pair's epipolar geometry explains (verify_px)
-                share(name + " verified", orbit, views, rf,
-                      [verified(rf[k], rf[k + 1], m, fc) for k, m in enumerate(matches)])
+                # ... and of those, the ones the pair's epipolar geometry explains within 1 px (verify_px; off by
+                # default: it costs the mapped poses accuracy, bench_poses.py --verify-px)
+                vc = dataclasses.replace(fc, verify_px=1.0)
+                share(name + " verified 1 px", orbit, views, rf,
+                      [verified(rf[k], rf[k + 1], m, vc) for k, m in enumerate(matches)])
     print("simulated demo flight, the three orbits together (target >= 90 % for LightGlue):")
     for name, (good, checked, total) in totals.items():
         print(f"  {name:<34} {total:5d} matches, {checked:5d} checkable, {100 * good / max(checked, 1):5.1f} % within "

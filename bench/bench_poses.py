@@ -10,7 +10,7 @@ Both run with the keypoint refinement (core/keypoint_refine.py) and without it, 
 3. The fast setting, 1024 keypoints with the sequential pair plan (window 2 + 2 retrieved;
    ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
    accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
-Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only]
+Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX]
 """
 
 from __future__ import annotations
@@ -44,11 +44,12 @@ def render_demo():
     return cfg, images, cams, truth
 
 
-def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048) -> None:
+def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, verify_px: float = 0.0) -> None:
     cfg, images, cams, truth = demo
     t0 = time.perf_counter()
     model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim",
-                       FeatureConfig(resize_long_edge=0, refine_keypoints=refine, max_keypoints=max_keypoints),
+                       FeatureConfig(resize_long_edge=0, refine_keypoints=refine, max_keypoints=max_keypoints,
+                                     verify_px=verify_px),
                        PoseConfig(), PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
     t = time.perf_counter() - t0
     span = cfg.aircraft.span_m
@@ -58,6 +59,8 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048) -
     scale, _ = scale_from_pose_priors(model, priors)
     label = f"keypoint refinement {'on' if refine else 'off (peer)'}" if max_keypoints == 2048 else \
         f"fast setting ({max_keypoints} keypoints)"
+    if verify_px:
+        label += f", matches verified within {verify_px:g} px"
     print(f"simulated flight, {label}: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
     print(f"  centre error median {100 * e.center_median_frac:.3f} % of span (target 0.1 %), max {1000 * e.center_max_m:.1f} mm;"
           f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
@@ -152,9 +155,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--skip-colmap", action="store_true")
     ap.add_argument("--fast-only", action="store_true", help="the fast setting and the COLMAP peers only")
+    ap.add_argument("--verify-px", type=float, default=0.0,
+                    help="also map the simulated flight from matches verified within this many px (FeatureConfig."
+                         "verify_px), beside the default")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         demo = render_demo()
+        if args.verify_px > 0:
+            simulated(Path(tmp) / "verified", demo, True, verify_px=args.verify_px)
         if not args.fast_only:
             for refine in (True, False):   # the refinement's peer: the detector's keypoints as they are
                 simulated(Path(tmp) / f"r{int(refine)}", demo, refine)

@@ -27,4 +27,4 @@ feature_node:
     refine_keypoints: true
     refine_half_window: 12
     refine_min_ncc: 0.7
-    verify_px: 1.0
+    verify_px: 0.0

@@ -253,7 +253,7 @@ def _epipolar_pair(shift_px: float, n_good: int = 300, n_bad: int = 60, size=(64
 
 def test_two_view_verification_drops_matches_off_their_epipolar_lines():
     f0, f1, m, n_good = _epipolar_pair(6.0)
-    cfg = FeatureConfig()
+    cfg = FeatureConfig(verify_px=1.0)
     kept = verified(f0, f1, m, cfg).indices[:, 0]
     assert np.mean(kept < n_good) > 0.99 and np.sum(kept < n_good) >= 0.97 * n_good
     assert len(verified(f0, f1, m, dataclasses.replace(cfg, verify_px=0.0))) == len(m)

@@ -70,10 +70,12 @@ class FeatureConfig:
                 "core/keypoint_refine.py): demo flight poses 0.16 -> 0.08 % of span"})
     refine_half_window: int = field(default=12, metadata={"help": "refinement window: (2 n + 1)^2 px"})
     refine_min_ncc: float = field(default=0.7, metadata={"help": "keep a refined position only at this NCC or more"})
-    verify_px: float = field(default=1.0, metadata={
+    verify_px: float = field(default=0.0, metadata={
         "help": "after the refinement, keep a pair's matches within this distance (px at the network's resolution) "
                 "of their epipolar lines (fundamental matrix, MAGSAC++); 0: every match. Demo flight, adjacent "
-                "views: 87.4 -> 92.9 % within 3 px of the truth, 3.5 % of the right ones lost"})
+                "views: 1 px takes the matches within 3 px of the truth from 87.4 to 92.9 % (3.5 % of the right "
+                "ones lost), but the mapped poses from 0.101 to 0.129 % of span (2 px: 90.2 %, 0.113 %; "
+                "bench_poses.py --verify-px)"})
 
     def __post_init__(self) -> None:
         if self.extractor not in EXTRACTORS:
