@@ -127,8 +127,13 @@ def main() -> None:
                 share(name + " refined", orbit, views, rf, matches)
                 # ... and of those, the ones the pair's epipolar geometry explains within 1 px (verify_px; off by
                 # default: it costs the mapped poses accuracy, bench_poses.py --verify-px)
+                # on undistorted keypoints (the cameras given, as the sparse pipeline and feature_node with
+                # camera_info do), and as a peer on the distorted ones, where a fundamental matrix cannot fit the
+                # lens and drops right matches towards the corners
                 vc = dataclasses.replace(fc, verify_px=1.0)
                 share(name + " verified 1 px", orbit, views, rf,
+                      [verified(rf[k], rf[k + 1], m, vc, views[k][1], views[k + 1][1]) for k, m in enumerate(matches)])
+                share(name + " verified 1 px, distorted", orbit, views, rf,
                       [verified(rf[k], rf[k + 1], m, vc) for k, m in enumerate(matches)])
     print("simulated demo flight, the three orbits together (target >= 90 % for LightGlue):")
     for name, (good, checked, total) in totals.items():

@@ -7,6 +7,7 @@ Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=val
   --matte      render the skin without its specular term (is a finding a highlight's virtual image?)
   --pose-noise camera-centre noise as a share of the span (what pose error alone does to the findings)
   --undamaged  the same flight over the aircraft without damage: every finding is false (issue 9 wants none)
+  --save       a .pkl of the dense cloud, the mesh, the deviation and the findings, to study them without re-running
   --flight-seed another flight over the same aircraft and scene (the plan's jitter, the sensor noise): the false
                findings change by several from flight to flight (undamaged: 11 on seed 0 in session 15,
                17 on seed 1 and 12 on seed 2 in session 16), so judge a change on two flights or more
@@ -48,6 +49,7 @@ def main() -> None:
     ap.add_argument("--pose-noise", type=float, default=0.0)
     ap.add_argument("--undamaged", action="store_true")
     ap.add_argument("--flight-seed", type=int, default=0)
+    ap.add_argument("--save", default="")
     args = ap.parse_args()
     if args.matte:
         import wing_inspection.sim.render as render
@@ -86,7 +88,15 @@ def main() -> None:
           f"deviations listed apart (compactness < {DeviationConfig().min_compactness:g})")
     for f, tag in [(f, "") for f in dev.findings] + [(f, " (elongated)") for f in dev.elongated]:
         print(f"  {f['kind']:5s} {f['part']:11s} {f['depth_mm']:+7.2f} mm {f['area_mm2']:7.0f} mm2 compactness "
-              f"{f['compactness']:.2f}{tag} at {f['center_m']}")
+              f"{f['compactness']:.2f} confidence {f['confidence']:.2f} measured {f['measured_share']:.2f}{tag} "
+              f"at {f['center_m']}")
+    if args.save:
+        import pickle
+
+        with open(args.save, "wb") as fh:
+            pickle.dump({"cloud": dense.cloud, "mesh": mesh, "deviation": dev, "truth": truth, "reference": reference,
+                         "damages": [dmg.to_json() for dmg in damages], "false": fm.false}, fh)
+        print(f"saved {args.save}")
 
 
 def error_breakdown(dense, views, truth) -> None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from wing_inspection.core.camera import CameraModel, distort_normalized
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
     FeatureConfig, FeatureError, Features, covisibility_pairs, exhaustive_pairs, extract_features, global_descriptors,
@@ -265,3 +266,41 @@ def test_two_view_verification_drops_matches_off_their_epipolar_lines():
     assert np.sum(verified(f0, f1, m, cfg).indices[:, 0] >= n_good) == 60
     f0, f1, m, n_good = _epipolar_pair(5.0, size=(2048, 1536))
     assert np.sum(verified(f0, f1, m, cfg).indices[:, 0] >= n_good) == 0
+
+
+def test_verification_with_the_cameras_checks_undistorted_keypoints():
+    # two drones' lenses (the simulator's drones 1 and 2: k1 -0.12 and -0.08) 15 deg apart on an orbit: no
+    # fundamental matrix fits the distorted pixels, so the check on them drops right matches, most towards the
+    # corners; on the undistorted keypoints it keeps them and still drops every match 6 px off its epipolar line
+    rng = np.random.default_rng(3)
+    c0 = CameraModel(960, 720, [[826, 0, 481], [0, 826, 357.5], [0, 0, 1]], [-0.12, 0.08, 0.0005, -0.0004, -0.01])
+    c1 = CameraModel(960, 720, [[883, 0, 477], [0, 883, 360.5], [0, 0, 1]], [-0.08, 0.035, -0.0003, 0.0006, 0.0])
+    z = rng.uniform(1.0, 2.5, 800)
+    X = np.c_[rng.uniform(-0.58, 0.58, 800) * z, rng.uniform(-0.43, 0.43, 800) * z, z]
+    a = np.radians(15.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([0, 0, 1.5]) - R @ np.array([0, 0, 1.5])
+    X1 = X @ R.T + t
+    ideal1 = (X1 @ c1.K.T)[:, :2] / X1[:, 2:]
+    inside = (ideal1 > 20).all(1) & (ideal1[:, 0] < 940) & (ideal1[:, 1] < 700)
+    X, X1, ideal1 = X[inside], X1[inside], ideal1[inside]
+    n_bad = 60
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    line = (X / X[:, 2:]) @ E.T @ np.linalg.inv(c1.K)                       # epipolar lines in ideal pixels of 1
+    ideal1[-n_bad:] += 6.0 * line[-n_bad:, :2] / np.linalg.norm(line[-n_bad:, :2], axis=1, keepdims=True)
+    xn = (ideal1 - c1.K[:2, 2]) / np.diag(c1.K)[:2]
+    xd, yd = distort_normalized(xn[:, 0], xn[:, 1], c1.dist)
+    p0, p1 = c0.project(X), np.c_[xd, yd] * np.diag(c1.K)[:2] + c1.K[:2, 2] + rng.normal(0, 0.2, (len(X), 2))
+    n_good = len(X) - n_bad
+
+    def feats(p, cam):
+        return Features(p.astype(np.float32), np.ones(len(p), np.float32), np.zeros((len(p), 4), np.float32),
+                        (cam.width, cam.height))
+    m = Matches(np.repeat(np.arange(len(X))[:, None], 2, 1), np.ones(len(X), np.float32))
+    cfg = FeatureConfig(verify_px=1.0)
+    raw = verified(feats(p0, c0), feats(p1, c1), m, cfg).indices[:, 0]
+    und = verified(feats(p0, c0), feats(p1, c1), m, cfg, c0, c1).indices[:, 0]
+    assert np.sum(raw < n_good) < 0.96 * n_good
+    assert np.sum(und < n_good) >= 0.995 * n_good and np.sum(und >= n_good) == 0
+    # undistort_pixels inverts project's lens to 1e-6 px over the whole image
+    assert np.abs(c0.undistort_pixels(p0) - (X @ c0.K.T)[:, :2] / X[:, 2:]).max() < 1e-6

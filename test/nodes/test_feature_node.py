@@ -7,16 +7,17 @@ import subprocess
 import numpy as np
 
 from helpers.ros import spin_until, stop_node
-from wing_inspection.io.convert import numpy_to_image
+from wing_inspection.io.convert import model_to_camera_info, numpy_to_image
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit
 from wing_inspection.nodes.common import reliable_qos
-from wing_inspection.sim.flight import SimConfig, render_flight
+from wing_inspection.sim.flight import SimConfig, drone_camera, render_flight
+
+SMALL = SimConfig.from_preset("demo", width=480, height=360, drones=1)
 
 
 def frames(n):
-    cfg = SimConfig.from_preset("demo", width=480, height=360, drones=1)
-    return [r.rgb for _, _, r in render_flight(cfg)[:n]]
+    return [r.rgb for _, _, r in render_flight(SMALL)[:n]]
 
 
 def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
@@ -27,14 +28,15 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
     node.create_subscription(kit.cls("wing_inspection_msgs/msg/Matches"), "/drone1/camera/matches", matches.append,
                              reliable_qos(50))
     pub = node.create_publisher(kit.cls("sensor_msgs/msg/Image"), "/drone1/camera/image_raw", reliable_qos(50))
+    info = node.create_publisher(kit.cls("sensor_msgs/msg/CameraInfo"), "/drone1/camera/camera_info", reliable_qos(10))
     log = tmp_path / "node.log"
     with open(log, "w") as out:
         proc = subprocess.Popen([str(venv_bin / "feature_node"), "--ros-args", "-r", "__ns:=/drone1/camera",
                                  "-p", "extractor:=sift", "-p", "matcher:=mutual_nn", "-p", "nn_threshold:=0.9",
-                                 "-p", "window:=2", "-p", "retrieval_k:=1"], stdout=out, stderr=subprocess.STDOUT)
+                                 "-p", "window:=2", "-p", "retrieval_k:=1", "-p", "verify_px:=1.5"], stdout=out, stderr=subprocess.STDOUT)
     try:
         # features/matches are volatile: wait until the node's publishers have matched our subscriptions too
-        ready = lambda: (pub.get_subscription_count() > 0  # noqa: E731
+        ready = lambda: (pub.get_subscription_count() > 0 and info.get_subscription_count() > 0  # noqa: E731
                          and node.count_publishers("/drone1/camera/features") > 0
                          and node.count_publishers("/drone1/camera/matches") > 0)
         assert spin_until(node, ready, 60), log.read_text()
@@ -43,6 +45,10 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
         bad = kit.new("sensor_msgs/msg/Image", {"height": 2, "width": 2, "encoding": "yuv9", "step": 2,
                                                 "data": np.zeros(4, np.uint8)})
         pub.publish(bad)  # the node must log and go on
+        # the lens for the matches' epipolar check; an uncalibrated camera_info (K all zero) is refused, not used
+        info.publish(kit.new("sensor_msgs/msg/CameraInfo", {"width": 480, "height": 360}))
+        info.publish(model_to_camera_info(drone_camera(SMALL, 0), kit, frame_id="drone1/camera"))
+        spin_until(node, lambda: False, 0.5)
         for k, img in enumerate(imgs):
             pub.publish(numpy_to_image(img, "rgb8", kit, stamp_ns=(10 + k) * 10**9, frame_id="drone1/camera"))
         assert spin_until(node, lambda: len(feats) == 4 and len(matches) >= 6, 90), log.read_text()
@@ -56,4 +62,6 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
     # window 2: (0,1) (0,2) (1,2) (1,3) (2,3), plus one retrieval pair for image 3: (0,3)
     assert pairs == {(ids[a], ids[b]) for a, b in [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (0, 3)]}
     assert all(len(msg_to_matches(m)[2]) > 0 for m in matches if m.image_id1 == ids[1])
-    assert "skipping image" in log.read_text() and "unknown image encoding" in log.read_text()
+    text = log.read_text()
+    assert "skipping image" in text and "unknown image encoding" in text
+    assert "bad camera_info" in text and "no camera_info" not in text

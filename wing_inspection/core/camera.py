@@ -63,6 +63,23 @@ class CameraModel:
         uv[z <= 0] = np.nan
         return uv
 
+    def undistort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Distorted pixels [N x 2] to the pixels an ideal pinhole camera with the same ``K`` would see (OpenCV's
+        iterative inversion of :meth:`project`'s distortion): where epipolar geometry holds exactly."""
+        import cv2
+
+        p = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+        if len(p) == 0 or not np.any(self.dist):
+            return p.reshape(-1, 2).copy()
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+        if self.distortion_model == "equidistant":
+            d = np.zeros(4)
+            d[: min(4, len(self.dist))] = self.dist[:4]
+            out = cv2.fisheye.undistortPoints(p, self.K, d, P=self.K, criteria=crit)
+        else:
+            out = cv2.undistortPoints(p, self.K, self.dist, R=None, P=self.K, criteria=crit)
+        return out.reshape(-1, 2)
+
 
 def distort_normalized(
     x: np.ndarray, y: np.ndarray, dist: np.ndarray, model: str = "plumb_bob"

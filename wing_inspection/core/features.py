@@ -509,18 +509,28 @@ def match_features(f0: Features, f1: Features, cfg: FeatureConfig = FeatureConfi
     return mutual_nn(f0, f1, v1=v1, v2=cfg.nn_threshold, ratio=cfg.ratio_test)
 
 
-def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig) -> Matches:
+def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig, cam0=None, cam1=None) -> Matches:
     """``matches`` of ``f0`` and ``f1`` that the pair's epipolar geometry explains within ``cfg.verify_px``, scaled
     from the network's resolution to the images' (all of them with ``verify_px`` 0; none below 8 matches).
 
     LightGlue's wrong matches between adjacent views are near misses (median 5-6 px on the demo flight's low
     orbit) on repeated skin and floor texture; the ones off the epipolar line are dropped here, as COLMAP's
-    two-view geometry does before mapping."""
+    two-view geometry does before mapping. With the cameras (``CameraModel``) the check runs on undistorted
+    keypoints: on a drone lens (k1 -0.12) a fundamental matrix fitted to perfect distorted correspondences still
+    leaves 8-18 % of them beyond 1 px, most in the image's outer third, which are the matches that pin the
+    rotations."""
     if cfg.verify_px <= 0:
         return matches
     long_edge = max(*f0.image_size, *f1.image_size)
     scale = long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
-    keep = verify_matches(f0.keypoints, f1.keypoints, matches, cfg.verify_px * scale)
+    k0, k1, K0, K1 = f0.keypoints, f1.keypoints, None, None
+    if cam0 is not None and cam1 is not None and len(matches):
+        i0, i1 = matches.indices[:, 0], matches.indices[:, 1]
+        k0, k1 = np.zeros((len(k0), 2)), np.zeros((len(k1), 2))
+        k0[i0] = cam0.undistort_pixels(f0.keypoints[i0])
+        k1[i1] = cam1.undistort_pixels(f1.keypoints[i1])
+        K0, K1 = cam0.K, cam1.K
+    keep = verify_matches(k0, k1, matches, cfg.verify_px * scale, K0, K1)
     return Matches(matches.indices[keep], matches.scores[keep],
                    None if matches.distances is None else matches.distances[keep])
 

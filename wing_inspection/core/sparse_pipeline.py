@@ -75,7 +75,8 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
         log.info("keypoint refinement: %d of %d keypoints moved onto their matches", st["moved"], st["keypoints"])
     if feature_cfg.verify_px > 0:
         n0 = sum(len(m) for m in matches.values())
-        matches = {p: verified(features[p[0]], features[p[1]], m, feature_cfg) for p, m in matches.items()}
+        matches = {p: verified(features[p[0]], features[p[1]], m, feature_cfg, cameras.get(p[0]), cameras.get(p[1]))
+                   for p, m in matches.items()}
         log.info("two-view verification: %d of %d matches kept", sum(len(m) for m in matches.values()), n0)
     # keypoints are only as precise as the resolution the network saw: scale the pixel thresholds with it
     long_edge = max(max(im.shape[:2]) for im in images.values())

@@ -5,6 +5,8 @@ Each new image is matched with the previous ``window`` images and with the ``ret
 similar older images in a bounded cache (loops of the orbit); every pair goes out as one Matches.
 Before the features go out, their matched keypoints are refined against the nearest earlier image that
 matched them (``refine_keypoints``, see core/keypoint_refine.py), so features precede their matches.
+With ``verify_px`` each pair's matches are checked against its epipolar geometry; the stream's ``camera_info``
+(latest per namespace) undistorts the keypoints for that check, and without one it runs on the raw pixels.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from rclpy.node import Node
 from wing_inspection.core.features import (
     FeatureConfig, FeatureError, Features, make_extractor, match_features, verified)
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, refine_keypoints
-from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, image_to_numpy
+from wing_inspection.io.convert import (
+    MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy)
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
@@ -54,6 +57,7 @@ class _Cached:
     detected: np.ndarray
     gray: np.ndarray | None
     scale: float
+    camera: object = None   # CameraModel of its stream's camera_info when there was one
 
 
 def _global_descriptor(f: Features) -> np.ndarray:
@@ -82,6 +86,8 @@ class FeatureNode(Node):
         self.prefix = {ns: (ns or own) for ns in streams}
         self.pub_features, self.pub_matches = {}, {}
         self.masks: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
+        self.cameras: dict[str, object] = {}   # namespace -> CameraModel of its latest camera_info
+        self._warned_no_camera: set[str] = set()
         image_cls = self.kit.cls("sensor_msgs/msg/Image")
         for ns in streams:
             rel = (lambda name, ns=ns: f"{ns}/{name}" if ns else name)
@@ -91,6 +97,9 @@ class FeatureNode(Node):
                                                          rel("matches"), reliable_qos(depth=200))
             self.create_subscription(image_cls, rel("image_raw"), lambda m, ns=ns: self._on_image(m, ns),
                                      reliable_qos(50))
+            if self.cfg.verify_px > 0:
+                self.create_subscription(self.kit.cls("sensor_msgs/msg/CameraInfo"), rel("camera_info"),
+                                         lambda m, ns=ns: self._on_camera_info(m, ns), reliable_qos(10))
             if self.node_cfg.use_mask:
                 self.create_subscription(image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
                                          reliable_qos(50))
@@ -111,6 +120,20 @@ class FeatureNode(Node):
             self.get_logger().warning(f"worker behind: dropped the oldest image ({self.dropped} so far)")
         self.queue.append((ns, msg))
         self._wake.set()
+
+    def _on_camera_info(self, msg, ns: str = "") -> None:
+        try:
+            self.cameras[ns] = camera_info_to_model(msg, self.prefix[ns])
+        except MessageConversionError as err:
+            self.get_logger().warning(f"bad camera_info on {ns or 'camera_info'}: {err}")
+
+    def _camera(self, ns: str):
+        cam = self.cameras.get(ns)
+        if cam is None and ns not in self._warned_no_camera:
+            self._warned_no_camera.add(ns)
+            self.get_logger().warning(f"no camera_info for {ns or 'this camera'} yet: verify_px checks its matches on "
+                                      "distorted pixels, which drops right matches towards the image corners")
+        return cam
 
     def _on_mask(self, msg, ns: str = "") -> None:
         try:
@@ -166,13 +189,14 @@ class FeatureNode(Node):
                                                                                      self.refine.blur_sigma), m.indices)
                     for o, m in matches]
             feats, _ = refine_keypoints(feats, prepared, refs, self.refine)
-        matches = [(o, verified(o.features, feats, m, self.cfg)) for o, m in matches]
+        camera = self._camera(ns) if self.cfg.verify_px > 0 else None
+        matches = [(o, verified(o.features, feats, m, self.cfg, o.camera, camera)) for o, m in matches]
         self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
         for other, m in matches:
             self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other.image_id, image_id1=image_id,
                                                     stamp0_ns=other.stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
                                                     frame_id=frame))
-        self.cache.append(_Cached(image_id, stamp, feats, _global_descriptor(feats), detected, gray, scale))
+        self.cache.append(_Cached(image_id, stamp, feats, _global_descriptor(feats), detected, gray, scale, camera))
         self.processed += 1
 
     def destroy_node(self) -> None:
