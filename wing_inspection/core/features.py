@@ -72,10 +72,11 @@ class FeatureConfig:
     refine_min_ncc: float = field(default=0.7, metadata={"help": "keep a refined position only at this NCC or more"})
     verify_px: float = field(default=0.0, metadata={
         "help": "after the refinement, keep a pair's matches within this distance (px at the network's resolution) "
-                "of their epipolar lines (fundamental matrix, MAGSAC++); 0: every match. Demo flight, adjacent "
-                "views: 1 px takes the matches within 3 px of the truth from 87.4 to 92.9 % (3.5 % of the right "
-                "ones lost), but the mapped poses from 0.101 to 0.129 % of span (2 px: 90.2 %, 0.113 %; "
-                "bench_poses.py --verify-px)"})
+                "of their epipolar lines (MAGSAC++: the essential matrix on undistorted keypoints when the cameras "
+                "are known, else a fundamental matrix on the pixels); 0: every match. Demo flight, adjacent views: "
+                "1 px takes the matches within 3 px of the truth from 87.4 to 93.2 % (1.8 % of the right ones lost), "
+                "but the mapped poses' centre error from 0.101 to 0.115 % of span (flight seed 0) and from 0.130 to "
+                "0.152 % (seed 1), so it is off (bench_poses.py --verify-px)"})
 
     def __post_init__(self) -> None:
         if self.extractor not in EXTRACTORS:
@@ -515,10 +516,10 @@ def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig, c
 
     LightGlue's wrong matches between adjacent views are near misses (median 5-6 px on the demo flight's low
     orbit) on repeated skin and floor texture; the ones off the epipolar line are dropped here, as COLMAP's
-    two-view geometry does before mapping. With the cameras (``CameraModel``) the check runs on undistorted
-    keypoints: on a drone lens (k1 -0.12) a fundamental matrix fitted to perfect distorted correspondences still
-    leaves 8-18 % of them beyond 1 px, most in the image's outer third, which are the matches that pin the
-    rotations."""
+    two-view geometry does before mapping. With the cameras (``CameraModel``) the check is the essential matrix on
+    undistorted keypoints: on the drones' lenses (k1 -0.08 to -0.15) a fundamental matrix fitted to exact
+    distorted correspondences of two adjacent views still leaves 8-18 % of them beyond 1 px, most in the image's
+    outer third (demo flight)."""
     if cfg.verify_px <= 0:
         return matches
     long_edge = max(*f0.image_size, *f1.image_size)
