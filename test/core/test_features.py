@@ -302,5 +302,8 @@ def test_verification_with_the_cameras_checks_undistorted_keypoints():
     und = verified(feats(p0, c0), feats(p1, c1), m, cfg, c0, c1).indices[:, 0]
     assert np.sum(raw < n_good) < 0.96 * n_good
     assert np.sum(und < n_good) >= 0.995 * n_good and np.sum(und >= n_good) == 0
+    # a camera for another image size is not used: the check falls back to the pixels
+    half = CameraModel(480, 360, np.diag([0.5, 0.5, 1.0]) @ c1.K, c1.dist)
+    assert np.array_equal(verified(feats(p0, c0), feats(p1, c1), m, cfg, c0, half).indices[:, 0], raw)
     # undistort_pixels inverts project's lens to 1e-6 px over the whole image
     assert np.abs(c0.undistort_pixels(p0) - (X @ c0.K.T)[:, :2] / X[:, 2:]).max() < 1e-6

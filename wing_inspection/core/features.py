@@ -525,7 +525,9 @@ def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig, c
     long_edge = max(*f0.image_size, *f1.image_size)
     scale = long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
     k0, k1, K0, K1 = f0.keypoints, f1.keypoints, None, None
-    if cam0 is not None and cam1 is not None and len(matches):
+    # a camera of another image size (a camera_info for a different resolution) would undistort wrongly: not used
+    fits = (lambda cam, f: cam is not None and (cam.width, cam.height) == tuple(f.image_size))
+    if fits(cam0, f0) and fits(cam1, f1) and len(matches):
         i0, i1 = matches.indices[:, 0], matches.indices[:, 1]
         k0, k1 = np.zeros((len(k0), 2)), np.zeros((len(k1), 2))
         k0[i0] = cam0.undistort_pixels(f0.keypoints[i0])
