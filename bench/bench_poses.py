@@ -10,12 +10,16 @@ Both run with the keypoint refinement (core/keypoint_refine.py) and without it, 
 3. The fast setting, 1024 keypoints with the sequential pair plan (window 2 + 2 retrieved;
    ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
    accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
-Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX]
+Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX] [--flight-seed S]
+  --flight-seed  another flight over the same scene (the plan's jitter, the sensor noise): the centre error moves
+                 from flight to flight (session 20: 0.101 % of span on seed 0, 0.130 % on seed 1), so judge a
+                 change of the matches on two flights or more
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -36,8 +40,8 @@ FAST_KEYPOINTS = 1024
 FAST_PAIRS = PairConfig(mode="sequential", window=2, retrieval_k=2)
 
 
-def render_demo():
-    cfg = SimConfig.from_preset("demo")
+def render_demo(seed: int = 0):
+    cfg = dataclasses.replace(SimConfig.from_preset("demo"), seed=seed)
     images, cams, truth = {}, {}, {}
     for f, cam, r in render_flight(cfg):   # time order: the drones interleave, as in the demo's stream
         images[f.image_id], cams[f.image_id], truth[f.image_id] = r.rgb, cam, f.cam_from_world
@@ -158,9 +162,12 @@ def main() -> None:
     ap.add_argument("--verify-px", type=float, default=0.0,
                     help="also map the simulated flight from matches verified within this many px (FeatureConfig."
                          "verify_px), beside the default")
+    ap.add_argument("--flight-seed", type=int, default=0, help="another flight over the same scene (default 0)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        demo = render_demo()
+        demo = render_demo(args.flight_seed)
+        if args.flight_seed:
+            print(f"simulated flight seed {args.flight_seed}")
         if args.verify_px > 0:
             simulated(Path(tmp) / "verified", demo, True, verify_px=args.verify_px)
         if not args.fast_only:
