@@ -125,11 +125,10 @@ def main() -> None:
                                             for i, (r, _, _) in zip(ids, views)}, ids, rc)
                 rf = [refined[i] for i in ids]
                 share(name + " refined", orbit, views, rf, matches)
-                # ... and of those, the ones the pair's epipolar geometry explains within 1 px (verify_px; off by
-                # default: it costs the mapped poses accuracy, bench_poses.py --verify-px)
-                # with the cameras (essential matrix on undistorted keypoints, as the sparse pipeline and
-                # feature_node with camera_info do), and as a peer without (fundamental matrix on the distorted
-                # pixels, which cannot fit the lens and drops right matches towards the corners)
+                # ... and of those, the ones the pair's epipolar geometry explains within 1 px (verify_px, off by
+                # default: it costs the mapped poses accuracy, bench_poses.py --verify-px): with the cameras (the
+                # essential matrix on undistorted keypoints, as the sparse pipeline and feature_node do), and as a
+                # peer without (a fundamental matrix on the distorted pixels, which drops right ones at the corners)
                 vc = dataclasses.replace(fc, verify_px=1.0)
                 share(name + " verified 1 px", orbit, views, rf,
                       [verified(rf[k], rf[k + 1], m, vc, views[k][1], views[k + 1][1]) for k, m in enumerate(matches)])

@@ -397,12 +397,7 @@ def distortion_displacement(cam: CameraModel, step_px: int = 16) -> np.ndarray:
     """
     u, v = np.meshgrid(np.arange(0, cam.width, step_px, dtype=float), np.arange(0, cam.height, step_px, dtype=float))
     pts = np.stack([u.ravel(), v.ravel()], 1)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    if cam.distortion_model == "equidistant":
-        und = cv2.fisheye.undistortPoints(pts.reshape(-1, 1, 2), cam.K, cam.dist[:4], P=cam.K).reshape(-1, 2)
-    else:
-        und = cv2.undistortPoints(pts.reshape(-1, 1, 2), cam.K, cam.dist, P=cam.K, criteria=crit).reshape(-1, 2)
-    return und - pts
+    return cam.undistort_pixels(pts) - pts
 
 
 def max_distortion_difference_px(est: CameraModel, truth: CameraModel, step_px: int = 16,

@@ -71,7 +71,7 @@ class CameraModel:
         p = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
         if len(p) == 0 or not np.any(self.dist):
             return p.reshape(-1, 2).copy()
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
         if self.distortion_model == "equidistant":
             d = np.zeros(4)
             d[: min(4, len(self.dist))] = self.dist[:4]
