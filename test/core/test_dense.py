@@ -602,3 +602,30 @@ def test_each_part_is_swept_over_its_own_scene_points_depths():
         share[p is None] = [good[roi & ~band & (ref.label == k)].mean() for k in (1, 2)]
     print(share)
     assert share[False][0] > 0.95 and share[False][1] > 0.8 and np.allclose(share[False], share[True], atol=0.02)
+
+
+def test_weighted_detail_is_the_plain_one_with_full_weights_and_ignores_a_masked_out_edge():
+    """The texture gate of the contour band: with every weight 1 it equals the plain ramp-removed std; a skin
+    whose weighted pixels hold only a ramp has no detail even where the plain window spans a silhouette."""
+    import torch
+
+    from wing_inspection.core.dense import _weighted_detail, _window_detail
+
+    S, k = 40, 7
+    g = torch.rand(S, S, generator=torch.Generator().manual_seed(3)) * 80
+    var = torch.nn.functional.avg_pool2d(g[None, None] ** 2, k, 1, k // 2, count_include_pad=False)[0, 0] - \
+        torch.nn.functional.avg_pool2d(g[None, None], k, 1, k // 2, count_include_pad=False)[0, 0] ** 2
+    inner = (slice(k, S - k), slice(k, S - k))
+    np.testing.assert_allclose(_weighted_detail(g, torch.ones(S, S), k)[inner].numpy(),
+                               _window_detail(g, var, k)[inner].numpy(), rtol=1e-3, atol=1e-2)
+    # a ramp on the skin (columns < 20), a dark background beyond: the plain window sees the edge
+    yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float32), torch.arange(S, dtype=torch.float32), indexing="ij")
+    skin = (xx < 20).float()
+    img = torch.where(skin > 0, 100 + 2.0 * xx + 0.5 * yy, torch.full_like(xx, 10.0))
+    m = torch.nn.functional.avg_pool2d(img[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
+    v = torch.nn.functional.avg_pool2d(img[None, None] ** 2, k, 1, k // 2, count_include_pad=False)[0, 0] - m * m
+    edge = (slice(k, S - k), slice(17, 20))
+    assert float(_window_detail(img, v, k)[edge].min()) > 10
+    assert float(_weighted_detail(img, skin, k)[edge].max()) < 0.05
+    # a window weighing under a third of its pixels has no detail at all
+    assert float(_weighted_detail(img * 0 + g, skin, k)[k:S - k, 22].max()) == 0.0

@@ -86,6 +86,15 @@ class DenseConfig:
                 "fuselage under a horizontal tail, a fin or wing root) the window otherwise straddles two skins "
                 "at different depths (demo flights, truth poses: 13 and 13 false findings against 11 and 17, "
                 "p90 the same)"})
+    contour_band_px: int = field(default=0, metadata={
+        "help": "with masked windows, the windows also leave out the mask pixels this close to the background: the "
+                "optics blur the silhouette's edge into them, and on a curved skin each view's silhouette lies "
+                "elsewhere on the surface, so that edge matched gives depths behind the skin that neighbouring "
+                "views confirm. Demo flights, truth poses (session 21): the false findings inside the wings (-4.1 "
+                "and -3.6 mm, the views from behind read 7-30 mm behind the skin there) go, but the wing tips, "
+                "then all hole and hull fills, turn into +3.4 to +3.8 mm bumps, and the 3 mm dent at y -0.37 "
+                "reads 1.6 mm instead of 3.5: 12 false findings either way at a 1.6 mm tolerance, so 0 (off). A "
+                "band at the junctions of two parts as well made bumps of 5-9 mm on the tail"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
     min_detail_snr: float = field(default=2.5, metadata={
@@ -1317,6 +1326,10 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
     if window_mask is None and cfg.masked_windows and cfg.use_masks and ref.label is not None:
         window_mask = ref.label > 0
     mask_full = None
+    if window_mask is not None and cfg.contour_band_px > 0 and ref.label is not None:
+        b = cfg.contour_band_px
+        near_bg = cv2.dilate((ref.label == 0).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)) > 0
+        window_mask = window_mask & ~near_bg
     if window_mask is not None:
         mask_full = torch.from_numpy(window_mask[y0:y1, x0:x1].astype(np.float32)).to(device)[None, None]
     src_full = [gray(s) for s in sources]
@@ -1502,6 +1515,9 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             sigma = noise_sigma if noise_sigma is not None else _noise_sigma(
                 rg[0, 0], torch.from_numpy(roi[y0:y1, x0:x1]).to(device))
             keep &= _window_detail(rg[0, 0], vr[0, 0], k) >= cfg.min_detail_snr * sigma
+            if mask_full is not None and cfg.contour_band_px > 0:
+                # the windows weigh fewer pixels than the plain window: their own texture must pass too
+                keep &= _weighted_detail(rg[0, 0], mk[0, 0], k) >= cfg.min_detail_snr * sigma
         score = torch.where(keep, score, torch.full_like(score, -1.0))
     depth = torch.where(score >= cfg.min_ncc, 1.0 / inv, torch.full_like(inv, float("nan")))
     out_d = np.full((h, w), np.nan, np.float32)
@@ -1529,6 +1545,28 @@ def _window_detail(g, var, k: int):
     m = F.conv2d(gp, ker)[0]                                             # window means of g*x and g*y
     sxx = float(k * (x**2).sum()) / (k * k)                              # mean of x^2 over the window
     return (var - (m[0] ** 2 + m[1] ** 2) / sxx).clamp_min(0).sqrt()
+
+
+def _weighted_detail(g, wt, k: int):
+    """:func:`_window_detail` of the weighted windows (weights ``wt``, [h x w]): the weighted grey-level std
+    after the weighted least-squares ramp; 0 where the window weighs under a third of its pixels."""
+    import torch
+
+    g64, w64 = g.double(), wt.double()
+    H, W = g.shape
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=g.device) - H / 2,
+                            torch.arange(W, dtype=torch.float64, device=g.device) - W / 2, indexing="ij")
+    terms = torch.stack([w64, w64 * xx, w64 * yy, w64 * g64, w64 * xx * xx, w64 * xx * yy, w64 * yy * yy,
+                         w64 * g64 * xx, w64 * g64 * yy, w64 * g64 * g64])[None]
+    m = _box(terms, k)[0]
+    sw = m[0].clamp_min(1e-9)
+    ex, ey, eg = m[1] / sw, m[2] / sw, m[3] / sw
+    cxx, cxy, cyy = m[4] / sw - ex * ex, m[5] / sw - ex * ey, m[6] / sw - ey * ey
+    cgx, cgy, vg = m[7] / sw - eg * ex, m[8] / sw - eg * ey, m[9] / sw - eg * eg
+    det = (cxx * cyy - cxy * cxy).clamp_min(1e-9)
+    ramp = (cgx * (cyy * cgx - cxy * cgy) + cgy * (cxx * cgy - cxy * cgx)) / det
+    out = (vg - ramp).clamp_min(0).sqrt()
+    return torch.where(m[0] >= 1.0 / 3.0, out, torch.zeros_like(out)).to(g.dtype)
 
 
 def _noise_sigma(g, roi) -> float:
