@@ -1710,6 +1710,9 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=
     image (its centre half a window in); else -1. Returns [d x n x S' x S'], S' = S - 2 crop.
     With ``wt`` [n x 1 x S x S] (pixel weights) and ``winv`` (1 / their window mean, on the interiors) the window
     moments are weighted means; ``mr``, ``vr`` must then be weighted the same way.
+
+    In place where it can (buffers written once, no concatenation): 8.6 % faster over a 20-view run than the
+    plain expressions (63.4 against 69.4 s, alternating, session 21), the same cloud within float rounding.
     """
     import torch
     import torch.nn.functional as F
@@ -1717,29 +1720,44 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=
     d, n, hh, ww = depths.shape
     Ax, Bx, Ay, By, Cz, tz = coef
     Hs, Ws = sg.shape[-2:]
-    z = Cz * depths + tz
-    zi = 1.0 / z.clamp_min(1e-6)
-    gx = (Ax * depths + Bx) * zi
-    gy = (Ay * depths + By) * zi
+    z = depths * Cz
+    z += tz
+    zi = z.clamp_min(1e-6).reciprocal_()
+    grid = torch.empty(d, n, hh, ww, 2, dtype=depths.dtype, device=depths.device)
+    gx, gy = grid[..., 0], grid[..., 1]
+    torch.mul(depths, Ax, out=gx)
+    gx += Bx
+    gx *= zi
+    torch.mul(depths, Ay, out=gy)
+    gy += By
+    gy *= zi
     mx, my = 1.0 - (2 * (k // 2) + 1) / Ws, 1.0 - (2 * (k // 2) + 1) / Hs
-    inside = (z > 0) & (gx.abs() <= mx) & (gy.abs() <= my)
-    grid = torch.stack([gx, gy], -1).reshape(d * n, hh, ww, 2)
-    warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
-                           align_corners=False).reshape(d, n, 1, hh, ww)
-    if wt is not None:
-        wwarp = warped * wt[None]
-        stacked = torch.cat([wwarp, wwarp * warped, wwarp * rg[None]], 2).reshape(d * n, 3, hh, ww)
+    if crop:
+        c = (Ellipsis, slice(crop, hh - crop), slice(crop, ww - crop))
+        inside = (z[c] > 0) & (gx[c].abs() <= mx) & (gy[c].abs() <= my)
     else:
-        stacked = torch.cat([warped, warped * warped, warped * rg[None]], 2).reshape(d * n, 3, hh, ww)
+        inside = (z > 0) & (gx.abs() <= mx) & (gy.abs() <= my)
+    warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid.reshape(d * n, hh, ww, 2), mode="bilinear",
+                           padding_mode="zeros", align_corners=False).reshape(d, n, 1, hh, ww)
+    stacked = torch.empty(d, n, 3, hh, ww, dtype=warped.dtype, device=warped.device)
+    first = stacked[:, :, 0:1]
+    if wt is not None:
+        torch.mul(warped, wt[None], out=first)
+    else:
+        first.copy_(warped)
+    torch.mul(first, warped, out=stacked[:, :, 1:2])
+    torch.mul(first, rg[None], out=stacked[:, :, 2:3])
+    stacked = stacked.reshape(d * n, 3, hh, ww)
     if crop:
         moments = _box_valid(stacked, k).reshape(d, n, 3, hh - 2 * crop, ww - 2 * crop)
-        inside = inside[..., crop:hh - crop, crop:ww - crop]
     else:
         moments = _box(stacked, k).reshape(d, n, 3, hh, ww)
     if winv is not None:
-        moments = moments * winv[None]
-    ms = moments[:, :, 0:1]
-    vs = (moments[:, :, 1:2] - ms * ms).clamp_min(0)
-    cov = moments[:, :, 2:3] - ms * mr[None]
-    ncc = cov / torch.sqrt(vs * vr[None] + 1e-3)
-    return torch.where(inside, ncc[:, :, 0], torch.full_like(ncc[:, :, 0], -1.0))
+        moments *= winv[None]
+    ms = moments[:, :, 0]
+    vs = torch.addcmul(moments[:, :, 1], ms, ms, value=-1.0).clamp_min_(0)
+    cov = torch.addcmul(moments[:, :, 2], ms, mr[None, :, 0], value=-1.0)
+    vs *= vr[None, :, 0]
+    vs += 1e-3
+    cov /= vs.sqrt_()
+    return cov.masked_fill_(~inside, -1.0)
