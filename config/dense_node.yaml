@@ -56,6 +56,7 @@ dense_node:
     voxel_m: 0.0
     mask_erode_px: 2
     contour_band_px: 0
+    silhouette_confirm_px: 0
     min_views: 3
     outlier_neighbors: 6
     min_mask_pixels: 400

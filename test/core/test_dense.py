@@ -629,3 +629,30 @@ def test_weighted_detail_is_the_plain_one_with_full_weights_and_ignores_a_masked
     assert float(_weighted_detail(img, skin, k)[edge].max()) < 0.05
     # a window weighing under a third of its pixels has no detail at all
     assert float(_weighted_detail(img * 0 + g, skin, k)[k:S - k, 22].max()) == 0.0
+
+
+def test_silhouette_confirmation_needs_a_view_that_sees_the_point_inside_its_mask():
+    """With silhouette_confirm_px, a depth next to its view's silhouette is confirmed only by views that see the
+    point well inside their own mask; an interior depth is confirmed as before."""
+    from wing_inspection.core.dense import DepthMap
+
+    H, W, f = 60, 80, 100.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    views = []
+    for c in (-0.02, 0.0, 0.02):            # a plane at z = 1 whose mask ends 20 px from each side
+        T = np.eye(4)
+        T[0, 3] = -c
+        lab = np.zeros((H, W), np.uint8)
+        lab[10:50, 20:60] = 1
+        views.append(DenseView(f"v{len(views)}", np.zeros((H, W, 3), np.uint8), K, T, lab))
+    for cfg, edge_count in ((DenseConfig(check_views=2), 2), (DenseConfig(check_views=2, silhouette_confirm_px=5), 0)):
+        rec = DenseReconstructor(cfg)
+        for v in views:
+            rec.add_view(v)
+        for i, v in enumerate(views):
+            d = np.where(v.label > 0, 1.0, np.nan).astype(np.float32)
+            rec.depth_maps[i] = DepthMap(d, np.zeros((H, W, 3), np.float32), np.ones((H, W), np.float32),
+                                         [j for j in range(3) if j != i], 0.0, np.isfinite(d))
+        ys, xs = np.array([30, 30]), np.array([22, 40])      # 2 px inside the silhouette; the mask's middle
+        count, seen, _ = rec._confirm(1, ys, xs, np.ones(2), True)
+        assert count.tolist() == [edge_count, 2], (cfg.silhouette_confirm_px, count)

@@ -95,6 +95,14 @@ class DenseConfig:
                 "then all hole and hull fills, turn into +3.4 to +3.8 mm bumps, and the 3 mm dent at y -0.37 "
                 "reads 1.6 mm instead of 3.5: 12 false findings either way at a 1.6 mm tolerance, so 0 (off). A "
                 "band at the junctions of two parts as well made bumps of 5-9 mm on the tail"})
+    silhouette_confirm_px: int = field(default=0, metadata={
+        "help": "a depth within this many px of its view's silhouette counts only the confirmations of views that "
+                "see the point farther than this inside their own mask: on a curved skin the neighbours of a view "
+                "match their own silhouettes' blurred edges the same wrong way (see contour_band_px) and confirm "
+                "it. Demo flights, truth poses, 5 px (session 21): dense p90 0.167 / 0.166 % of span against 0.187 "
+                "/ 0.185, the wings' interior false findings go, 11 false findings at 1.6 mm against 12 undamaged; "
+                "but the 3 mm dent at y -0.37 reads 1.56 mm instead of 3.53 (that depth was partly the same "
+                "artefact), so 0 (off)"})
     min_ncc: float = field(default=0.5, metadata={"help": "lowest aggregated NCC kept"})
     min_texture: float = field(default=1.0, metadata={"help": "lowest grey-level std in the window (0..255) kept"})
     min_detail_snr: float = field(default=2.5, metadata={
@@ -640,6 +648,9 @@ class DenseReconstructor:
         filled_ok = torch.from_numpy(np.broadcast_to(np.asarray(filled_ok, bool), (len(d),)).copy())
         M_i, b_i = t32(v.K @ v.R), t32(v.K @ v.t)
         facing_test = cfg.occlusion_gap_rel > 0 and normals is not None
+        sil_i = None
+        if cfg.silhouette_confirm_px > 0 and v.label is not None:
+            sil_i = torch.from_numpy(self._inner(i)[ys, xs] <= cfg.silhouette_confirm_px)
         if facing_test:
             nrm = t32(normals)
             nX, X2 = (nrm * Xw).sum(1), (Xw * Xw).sum(1)
@@ -680,6 +691,8 @@ class DenseReconstructor:
             good = ok & (err < cfg.geo_px) & ((zr - d_t).abs() < cfg.geo_rel_depth * d_t)
             if dmj.measured is not None and not measured_only:
                 good &= filled_ok | torch.from_numpy(dmj.measured).reshape(-1)[pix]
+            if sil_i is not None and s.label is not None:
+                good &= ~sil_i | (torch.from_numpy(self._inner(j)).reshape(-1)[pix] > cfg.silhouette_confirm_px)
             count += good
             # views that have a depth there and are not occluded in front of the point (a depth beyond it is
             # a disagreement: view j sees through where the point would be)
