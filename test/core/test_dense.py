@@ -656,3 +656,21 @@ def test_silhouette_confirmation_needs_a_view_that_sees_the_point_inside_its_mas
         ys, xs = np.array([30, 30]), np.array([22, 40])      # 2 px inside the silhouette; the mask's middle
         count, seen, _ = rec._confirm(1, ys, xs, np.ones(2), True)
         assert count.tolist() == [edge_count, 2], (cfg.silhouette_confirm_px, count)
+
+
+def test_views_worked_on_in_parallel_give_what_one_thread_gives_and_torch_threads_come_back(flight):
+    import torch
+
+    cfg, truth, fl = flight
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl[:5]]
+    sparse, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+    one = dense_reconstruct(views, sparse, DenseConfig(threads=1))          # one view at a time, one thread
+    assert torch.get_num_threads() == 1
+    two = dense_reconstruct(views, sparse, DenseConfig(threads=2))          # two views at a time, one thread each
+    assert torch.get_num_threads() == 2                                     # put back after each parallel section
+    assert len(two.cloud) > 500 and len(two.cloud) == len(one.cloud)
+    for name, dm in one.depth_maps.items():                                 # after fills, hull and all
+        assert np.array_equal(dm.depth, two.depth_maps[name].depth, equal_nan=True)
+        assert np.array_equal(dm.measured, two.depth_maps[name].measured)
+    order = lambda c: np.lexsort(c.points.T)                                # noqa: E731
+    assert np.array_equal(one.cloud.points[order(one.cloud)], two.cloud.points[order(two.cloud)])

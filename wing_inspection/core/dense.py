@@ -38,6 +38,7 @@ this is our own MVS, written for a laptop CPU:
 from __future__ import annotations
 
 import functools
+import threading
 import math
 import time
 from dataclasses import dataclass, field
@@ -162,7 +163,10 @@ class DenseConfig:
     depth_margin: float = field(default=0.15, metadata={"help": "widen the sparse points' depth range by this share"})
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     threads: int = field(default=0, metadata={
-        "help": "torch CPU threads, and the threads that fill the views' holes (0: torch's default)"})
+        "help": "torch CPU threads (0: torch's default). On CPU the views are worked on that many at a time, "
+                "each on one torch thread (depth maps, fills, consistency): the small tile operations keep two "
+                "threads of one view busy only part of the time (20-view ~1 MP set: depth maps of 8 views 17.5 "
+                "against 21.0 s on 2 cores, session 22)"})
 
 
 @dataclass
@@ -512,31 +516,73 @@ class DenseReconstructor:
         # the supports first (torch, which uses every core itself), then the fills (numpy and OpenCV, which
         # release the GIL: a thread per core). A fill changes only the view's own holes, never a measured depth
         # another view's support reads, so the order the threads run in does not matter
-        supports = {i: self._fill_support(i) for i in fill}
-        self._each(lambda i: self._fill_holes(i, supports[i]), [i for i in fill if supports[i] is not None])
-        if self.cfg.hull_fill and self.cfg.use_masks:
-            for i in fill:
-                if supports[i] is not None:
-                    self._hull_fill(i, supports[i])
-        for i in todo:
-            pts = self._consistent_points(i)
+        if self.cfg.silhouette_confirm_px > 0 or (self.cfg.hull_fill and self.cfg.use_masks and fill):
+            for j, w in enumerate(self.views):      # the caches the threads read, made before them
+                if w.label is not None:
+                    self._inner(j)
+        supports = dict(zip(fill, self._each(self._fill_support, fill, torch_work=True)))
+        hull = self.cfg.hull_fill and self.cfg.use_masks
+        if hull and any(supports[i] is not None for i in fill):
+            sil = tuple(j for j, w in enumerate(self.views) if w.label is not None)
+            if self._sil_stack is None or self._sil_stack[0] != sil:
+                self._sil_stack = (sil, _silhouette_stack([self._inner(j) for j in sil], self.device))
+
+        def fill_view(i: int) -> None:
+            self._fill_holes(i, supports[i])
+            if hull:
+                self._hull_fill(i, supports[i])
+
+        self._each(fill_view, [i for i in fill if supports[i] is not None], torch_work=True)
+        clouds = self._each(self._consistent_points, list(todo), torch_work=True)
+        for i, pts in zip(todo, clouds):
             self.view_clouds[i] = pts
             out.append(pts)
             self.fused.add(i)
         return LabelledCloud.concatenate(out)
 
-    def _each(self, fn, items: list) -> list:
-        """``[fn(i) for i in items]`` on one thread per torch CPU thread (``threads``): for numpy and OpenCV
-        work, which runs on one core per call."""
+    def _each(self, fn, items: list, torch_work: bool = False) -> list:
+        """``[fn(i) for i in items]`` on one thread per torch CPU thread (``threads``).
+
+        For numpy and OpenCV work (which releases the GIL and runs on one core per call) as it is; with
+        ``torch_work`` (torch on CPU) each call runs on one torch thread, set for the time of the calls and put
+        back after (torch's thread count is the process's: other torch work running meanwhile gets one thread
+        too). On a GPU the calls run one after the other. ``fn`` must change only what belongs to its item."""
         import torch
 
-        n = min(torch.get_num_threads(), len(items))
-        if n <= 1:
+        n0 = torch.get_num_threads()
+        n = min(n0, len(items))
+        if n <= 1 or (torch_work and self.device != "cpu"):
             return [fn(i) for i in items]
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(max_workers=n) as pool:
-            return list(pool.map(fn, items))
+        if not torch_work:
+            with ThreadPoolExecutor(max_workers=n) as pool:
+                return list(pool.map(fn, items))
+        with _TORCH_THREADS:
+            torch.set_num_threads(1)
+            try:
+                with ThreadPoolExecutor(max_workers=n) as pool:
+                    return list(pool.map(fn, items))
+            finally:
+                torch.set_num_threads(n0)
+
+    def views_at_a_time(self) -> int:
+        """How many views :meth:`compute_depths` works on at once (torch's CPU threads; 1 on a GPU)."""
+        import torch
+
+        return max(1, torch.get_num_threads()) if self.device == "cpu" else 1
+
+    def compute_depths(self, indices: list[int], done=None) -> list[DepthMap | None]:
+        """:meth:`compute_depth` of each view in ``indices``, on CPU as many at a time as torch has threads
+        (each view's map depends only on the images, poses and scene points, so the order does not matter);
+        ``done(i)`` is called as each finishes."""
+        def one(i: int):
+            dm = self.compute_depth(i)
+            if done is not None:
+                done(i)
+            return dm
+
+        return self._each(one, list(indices), torch_work=True)
 
     def fused_points(self) -> LabelledCloud:
         """Every fused view's consistency-checked points (before voxel fusion)."""
@@ -901,11 +947,8 @@ class DenseReconstructor:
             from tqdm import tqdm
 
             bar = tqdm(total=len(self.views), desc="dense", unit="view")
-        for i in range(len(self.views)):
-            if i not in self.depth_maps:
-                self.compute_depth(i)
-            if bar:
-                bar.update(1)
+        self.compute_depths([i for i in range(len(self.views)) if i not in self.depth_maps],
+                            (lambda i: bar.update(1)) if bar else None)
         if bar:
             bar.close()
         for name, why in self.skipped.items():
@@ -934,6 +977,8 @@ def dense_reconstruct(views: list[DenseView], points: np.ndarray | None, cfg: De
 
 
 # --------------------------------------------------------------------------------- the torch kernels
+
+_TORCH_THREADS = threading.Lock()   # one parallel section at a time sets torch's (process-wide) thread count
 
 
 def fill_depth_holes(depth: np.ndarray, label: np.ndarray, radius_px: int, max_residual: float = 0.008,

@@ -244,13 +244,14 @@ class DenseNode(Node):
             added += 1
         todo = [i for i in range(len(self.rec.views)) if i not in self.rec.depth_maps]
         computed = 0
-        for i in todo:
+        batch = self.rec.views_at_a_time()
+        for b in range(0, len(todo), batch):
             if self._stop.is_set():
                 return
-            if self.rec.compute_depth(i) is not None:
-                computed += 1
-                if computed % 4 == 0:
-                    self._fuse_publish(final=False)
+            before = computed
+            computed += sum(dm is not None for dm in self.rec.compute_depths(todo[b:b + batch]))
+            if computed // 4 > before // 4:
+                self._fuse_publish(final=False)
         with self._lock:  # "all fused" only when no posed image is still waiting to become a keyframe
             pending = bool(self._ready_keys())
         settled = time.monotonic() - self._news > self.node_cfg.settle_s and not pending
