@@ -21,7 +21,7 @@ import torch
 
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
-    FeatureConfig, extract_features, lightglue_uses_bf16, match_features, verified, verify_matches)
+    FeatureConfig, Matches, extract_features, lightglue_uses_bf16, match_features, verified, verify_matches)
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, refine_stream
 from wing_inspection.sim.flight import SimConfig, render_flight
 
@@ -125,6 +125,12 @@ def main() -> None:
                                             for i, (r, _, _) in zip(ids, views)}, ids, rc)
                 rf = [refined[i] for i in ids]
                 share(name + " refined", orbit, views, rf, matches)
+                # a higher LightGlue confidence threshold is more precise but keeps fewer matches (0.25: 90.9 %
+                # of 60 %; the mapped poses 0.101 -> 0.156 % of span on flight seed 0, session 22)
+                for th in (0.25, 0.4):
+                    share(f"{name} refined, score > {th:g}", orbit, views, rf,
+                          [Matches(m.indices[m.scores > th], m.scores[m.scores > th],
+                                   None if m.distances is None else m.distances[m.scores > th]) for m in matches])
                 # ... and of those, the ones the pair's epipolar geometry explains within 1 px (verify_px, off by
                 # default: it costs the mapped poses accuracy, bench_poses.py --verify-px): with the cameras (the
                 # essential matrix on undistorted keypoints, as the sparse pipeline and feature_node do), and as a

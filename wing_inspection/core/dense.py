@@ -164,9 +164,9 @@ class DenseConfig:
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     threads: int = field(default=0, metadata={
         "help": "torch CPU threads (0: torch's default). On CPU the views are worked on that many at a time, "
-                "each on one torch thread (depth maps, fills, consistency): the small tile operations keep two "
-                "threads of one view busy only part of the time (20-view ~1 MP set: depth maps of 8 views 17.5 "
-                "against 21.0 s on 2 cores, session 22)"})
+                "each on one torch thread (depth maps, fills, consistency), the same results as one at a time: "
+                "20-view ~1 MP set on 2 cores 53.9 against 59.0 s alternating while the machine was slow, 34.1 "
+                "against 34.5 s while it was fast (session 22)"})
 
 
 @dataclass

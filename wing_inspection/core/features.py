@@ -52,7 +52,10 @@ class FeatureConfig:
     nn_threshold: float = field(default=0.5, metadata={"help": "v2: largest normalised NN distance (paper 0.5)"})
     ratio_test: float = field(default=0.0, metadata={"help": "mutual_nn: Lowe ratio (0 disables; 0.8 for SIFT)"})
     superpoint_weights: str = field(default="", metadata={"help": "SuperPoint weights file (official layout)"})
-    lightglue_threshold: float = field(default=0.1, metadata={"help": "LightGlue match confidence threshold"})
+    lightglue_threshold: float = field(default=0.1, metadata={
+        "help": "LightGlue match confidence threshold. Demo flight, adjacent views, refined: 0.1 keeps 14,773 "
+                "matches, 87.4 % within 3 px of the truth; 0.25 keeps 8,870, 90.9 %, but the mapped poses' centre "
+                "error goes from 0.101 to 0.156 % of span (flight seed 0; bench_features.py, session 22)"})
     aliked_sparse_maps: bool = field(default=True, metadata={
         "help": "ALIKED on CPU without its full-resolution 128-channel feature map (core/aliked_fast.py): the same "
                 "keypoints and descriptors up to rounding, ~1.6x faster per image"})
