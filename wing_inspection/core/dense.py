@@ -38,8 +38,8 @@ this is our own MVS, written for a laptop CPU:
 from __future__ import annotations
 
 import functools
-import threading
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -513,9 +513,9 @@ class DenseReconstructor:
                     self.refine_depth(i)
         fill = (sorted({*todo, *(j for i in todo for j in self.check_views(i) if j in self.depth_maps)})
                 if self.cfg.fill_from_confirmed else [])  # the views and every view that may confirm them
-        # the supports first (torch, which uses every core itself), then the fills (numpy and OpenCV, which
-        # release the GIL: a thread per core). A fill changes only the view's own holes, never a measured depth
-        # another view's support reads, so the order the threads run in does not matter
+        # the supports of every view first, then each view's fills (its holes, then the hull), then each view's
+        # consistent points: a view per thread (_each). A fill changes only the view's own holes, never a measured
+        # depth another view's support reads, so the order the threads run in does not matter
         if self.cfg.silhouette_confirm_px > 0 or (self.cfg.hull_fill and self.cfg.use_masks and fill):
             for j, w in enumerate(self.views):      # the caches the threads read, made before them
                 if w.label is not None:
@@ -943,12 +943,12 @@ class DenseReconstructor:
         """Depth for every view, then consistency and fusion of all of them."""
         t0 = time.perf_counter()
         bar = None
+        todo = [i for i in range(len(self.views)) if i not in self.depth_maps]
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(self.views), desc="dense", unit="view")
-        self.compute_depths([i for i in range(len(self.views)) if i not in self.depth_maps],
-                            (lambda i: bar.update(1)) if bar else None)
+            bar = tqdm(total=len(todo), desc="dense", unit="view")
+        self.compute_depths(todo, (lambda i: bar.update(1)) if bar else None)
         if bar:
             bar.close()
         for name, why in self.skipped.items():
