@@ -516,16 +516,14 @@ class DenseReconstructor:
         # the supports of every view first, then each view's fills (its holes, then the hull), then each view's
         # consistent points: a view per thread (_each). A fill changes only the view's own holes, never a measured
         # depth another view's support reads, so the order the threads run in does not matter
-        if self.cfg.silhouette_confirm_px > 0 or (self.cfg.hull_fill and self.cfg.use_masks and fill):
-            for j, w in enumerate(self.views):      # the caches the threads read, made before them
+        if self.cfg.silhouette_confirm_px > 0:
+            for j, w in enumerate(self.views):      # the cache the threads read, made before them
                 if w.label is not None:
                     self._inner(j)
         supports = dict(zip(fill, self._each(self._fill_support, fill, torch_work=True)))
         hull = self.cfg.hull_fill and self.cfg.use_masks
         if hull and any(supports[i] is not None for i in fill):
-            sil = tuple(j for j, w in enumerate(self.views) if w.label is not None)
-            if self._sil_stack is None or self._sil_stack[0] != sil:
-                self._sil_stack = (sil, _silhouette_stack([self._inner(j) for j in sil], self.device))
+            self._silhouettes()                     # the same: the hull fills' masks
 
         def fill_view(i: int) -> None:
             self._fill_holes(i, supports[i])
@@ -550,8 +548,8 @@ class DenseReconstructor:
         import torch
 
         n0 = torch.get_num_threads()
-        n = min(n0, len(items))
-        if n <= 1 or (torch_work and self.device != "cpu"):
+        n = min(self.views_at_a_time() if torch_work else n0, len(items))
+        if n <= 1:
             return [fn(i) for i in items]
         from concurrent.futures import ThreadPoolExecutor
 
@@ -796,6 +794,14 @@ class DenseReconstructor:
             self._inner_dist[j] = cv2.distanceTransform(m, cv2.DIST_L2, 5)[1:-1, 1:-1]
         return self._inner_dist[j]
 
+    def _silhouettes(self) -> tuple:
+        """The views with masks and :func:`_silhouette_stack` of their :meth:`_inner` maps, cached until a view
+        with a mask is added."""
+        sil = tuple(j for j, w in enumerate(self.views) if w.label is not None)
+        if self._sil_stack is None or self._sil_stack[0] != sil:
+            self._sil_stack = (sil, _silhouette_stack([self._inner(j) for j in sil], self.device))
+        return self._sil_stack
+
     def _hull_fill(self, i: int, support: np.ndarray) -> None:
         """Fill view ``i``'s remaining holes (after :meth:`_fill_holes`) from the visual hull of the masks.
 
@@ -842,12 +848,10 @@ class DenseReconstructor:
             comp += cc
             rim += np.where(known & (label == k), grown, 0)
             n_comp += n - 1
-        sil = tuple(j for j, w in enumerate(self.views) if w.label is not None)
-        if self._sil_stack is None or self._sil_stack[0] != sil:
-            self._sil_stack = (sil, _silhouette_stack([self._inner(j) for j in sil], self.device))
+        sil, stack = self._silhouettes()
 
         def hull_at(ys, xs, p):
-            return _hull_depth(v, ys + y0, xs + x0, [self.views[j] for j in sil], self._sil_stack[1],
+            return _hull_depth(v, ys + y0, xs + x0, [self.views[j] for j in sil], stack,
                                (1 - cfg.hull_search_rel) * p, (1 + cfg.hull_search_rel) * p, cfg.hull_max_outside,
                                self.device)
 
