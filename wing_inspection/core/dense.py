@@ -500,7 +500,7 @@ class DenseReconstructor:
 
     def fusable(self) -> list[int]:
         """Views with a depth map whose sources all have depth maps and that are not fused yet."""
-        return [i for i, dm in self.depth_maps.items() if i not in self.fused
+        return [i for i, dm in sorted(self.depth_maps.items()) if i not in self.fused
                 and all(j in self.depth_maps for j in dm.sources)]
 
     def fuse(self, indices: list[int] | None = None) -> LabelledCloud:
@@ -626,7 +626,7 @@ class DenseReconstructor:
             v = self.views[i]
             v.cam_from_world = new_T[i].copy() if i in new_T else moved(v.cam_from_world)
         recompute = []
-        for i, dm in self.depth_maps.items():
+        for i, dm in sorted(self.depth_maps.items()):  # filled by parallel workers: in no set order
             if dm.poses is None:
                 continue
             dm.poses = {j: moved(T) for j, T in dm.poses.items()}
@@ -962,8 +962,8 @@ class DenseReconstructor:
         cloud = self.finish(raw, voxel)
         per_view = {self.views[i].name: {"depth_px": int(np.isfinite(dm.depth).sum()), "sources":
                                          [self.views[j].name for j in dm.sources], "seconds": round(dm.seconds, 2)}
-                    for i, dm in self.depth_maps.items()}
-        return DenseResult(cloud, {self.views[i].name: dm for i, dm in self.depth_maps.items()}, dict(self.skipped),
+                    for i, dm in sorted(self.depth_maps.items())}
+        return DenseResult(cloud, {self.views[i].name: dm for i, dm in sorted(self.depth_maps.items())}, dict(self.skipped),
                            per_view, time.perf_counter() - t0, voxel)
 
 
