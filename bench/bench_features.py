@@ -2,8 +2,8 @@
 
 * speed on the 11 real photos of ../shared/data/sceaux_castle (2832x2128) at 1024 px long edge;
 * share of matches within 3 px of the truth on adjacent views of the simulated demo flight, on each of its three
-  orbits and over all, as matched, after the keypoint refinement (what feature_node publishes), and after a 1 px
-  two-view verification (``verify_px``, off by default);
+  orbits and over all, as matched, after the keypoint refinement, after the local consistency check
+  (``consistency_px``), and after a 1 px two-view verification (``verify_px``, off by default);
 * geometrically verified matches (MAGSAC++ essential matrix, 1.5 px) on every adjacent real pair.
 Usage: .venv/bin/python bench/bench_features.py [--speed-only]
 """
@@ -22,7 +22,7 @@ import torch
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
     FeatureConfig, Matches, extract_features, lightglue_uses_bf16, match_features, verified, verify_matches)
-from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, refine_stream
+from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, consistent, refine_stream
 from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
@@ -131,6 +131,11 @@ def main() -> None:
                     share(f"{name} refined, score > {th:g}", orbit, views, rf,
                           [Matches(m.indices[m.scores > th], m.scores[m.scores > th],
                                    None if m.distances is None else m.distances[m.scores > th]) for m in matches])
+                # the refined matches their 8 nearest neighbours' local affine map confirms (consistency_px)
+                for px in (4.0, 6.0):
+                    cc = dataclasses.replace(fc, consistency_px=px)
+                    share(f"{name} refined, consistent {px:g} px", orbit, views, rf,
+                          [consistent(rf[k], rf[k + 1], m, cc) for k, m in enumerate(matches)])
                 # ... and of those, the ones the pair's epipolar geometry explains within 1 px (verify_px, off by
                 # default: it costs the mapped poses accuracy, bench_poses.py --verify-px): with the cameras (the
                 # essential matrix on undistorted keypoints, as the sparse pipeline and feature_node do), and as a

@@ -11,6 +11,7 @@ Both run with the keypoint refinement (core/keypoint_refine.py) and without it, 
    ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
    accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
 Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX] [--flight-seed S]
+                                            [--consistency-px PX]
   --flight-seed  another flight over the same scene (the plan's jitter, the sensor noise): the centre error moves
                  from flight to flight (session 20: 0.101 % of span on seed 0, 0.130 % on seed 1), so judge a
                  change of the matches on two flights or more
@@ -28,7 +29,9 @@ import numpy as np
 from colmap_cli import colmap_sparse, colmap_sparse_calibrated
 
 from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
-from wing_inspection.core.features import FeatureConfig
+from wing_inspection.core import sparse_pipeline
+from wing_inspection.core.features import FeatureConfig, Matches
+from wing_inspection.core.keypoint_refine import consistent
 from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors, to_metric
 from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
 from wing_inspection.sim.flight import SimConfig, render_flight
@@ -48,13 +51,28 @@ def render_demo(seed: int = 0):
     return cfg, images, cams, truth
 
 
-def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, verify_px: float = 0.0) -> None:
+def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, verify_px: float = 0.0,
+              consistency_px: float | None = None, random_peer: bool = False) -> None:
+    """``consistency_px`` None: FeatureConfig's default. ``random_peer``: instead of the matches the local
+    consistency check drops, as many of each pair's matches chosen at random (what dropping that many costs)."""
     cfg, images, cams, truth = demo
+    fc = FeatureConfig(resize_long_edge=0, refine_keypoints=refine, max_keypoints=max_keypoints, verify_px=verify_px)
+    if consistency_px is not None:
+        fc = dataclasses.replace(fc, consistency_px=consistency_px)
+    if random_peer:
+        rng = np.random.default_rng(1)
+
+        def drop_at_random(f0, f1, m, c):
+            keep = np.sort(rng.choice(len(m), len(consistent(f0, f1, m, c)), replace=False))
+            return Matches(m.indices[keep], m.scores[keep], None if m.distances is None else m.distances[keep])
+
+        sparse_pipeline.consistent = drop_at_random
     t0 = time.perf_counter()
-    model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim",
-                       FeatureConfig(resize_long_edge=0, refine_keypoints=refine, max_keypoints=max_keypoints,
-                                     verify_px=verify_px),
-                       PoseConfig(), PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
+    try:
+        model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim", fc, PoseConfig(),
+                           PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
+    finally:
+        sparse_pipeline.consistent = consistent
     t = time.perf_counter() - t0
     span = cfg.aircraft.span_m
     e = evaluate_poses(model.cam_from_world, truth, span_m=span)
@@ -65,6 +83,9 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, v
         f"fast setting ({max_keypoints} keypoints)"
     if verify_px:
         label += f", matches verified within {verify_px:g} px"
+    if fc.consistency_px > 0:
+        label += (f", as many matches dropped at random as the {fc.consistency_px:g} px local consistency drops"
+                  if random_peer else f", matches locally consistent within {fc.consistency_px:g} px")
     print(f"simulated flight, {label}: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
     print(f"  centre error median {100 * e.center_median_frac:.3f} % of span (target 0.1 %), max {1000 * e.center_max_m:.1f} mm;"
           f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
@@ -163,6 +184,10 @@ def main() -> None:
                     help="also map the simulated flight from matches verified within this many px (FeatureConfig."
                          "verify_px), beside the default")
     ap.add_argument("--flight-seed", type=int, default=0, help="another flight over the same scene (default 0)")
+    ap.add_argument("--consistency-px", type=float, default=-1.0,
+                    help="also map the simulated flight with the local consistency check at this many px "
+                         "(FeatureConfig.consistency_px; 0: off) and, as its peer, with as many matches dropped at "
+                         "random in each pair")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         demo = render_demo(args.flight_seed)
@@ -170,6 +195,10 @@ def main() -> None:
             print(f"simulated flight seed {args.flight_seed}")
         if args.verify_px > 0:
             simulated(Path(tmp) / "verified", demo, True, verify_px=args.verify_px)
+        if args.consistency_px >= 0:
+            simulated(Path(tmp) / "consistent", demo, True, consistency_px=args.consistency_px)
+            if args.consistency_px > 0:
+                simulated(Path(tmp) / "random", demo, True, consistency_px=args.consistency_px, random_peer=True)
         if not args.fast_only:
             for refine in (True, False):   # the refinement's peer: the detector's keypoints as they are
                 simulated(Path(tmp) / f"r{int(refine)}", demo, refine)

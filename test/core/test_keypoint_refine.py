@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -210,3 +212,34 @@ def test_neighbours_on_one_line_take_the_missing_direction_from_the_pair():
     assert np.abs(A1 - A_true).max() < 0.05
     pred = anchors + t1   # the anchors' own positions in the new image
     assert np.median(np.linalg.norm(pred - (anchors @ A_true.T + [12.0, -7.0]), axis=1)) < 0.5
+
+
+def test_matches_their_neighbours_put_elsewhere_are_dropped(scene):
+    """Local affine consistency: on a plane seen 25 degrees apart, matches with one side detector-noisy (1.2 px per
+    axis, what the refinement leaves to the other side) stay, and near misses of 5-9 px (LightGlue's wrong matches
+    between adjacent views) go, whatever their direction, along the epipolar line too; at 0 px every match is
+    kept; the tolerance is in the network's pixels."""
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.keypoint_refine import consistent, locally_consistent
+
+    _, truth, noisy = scene
+    rng = np.random.default_rng(7)
+    n = len(truth[0])
+    wrong = rng.random(n) < 0.15
+    ang = rng.uniform(0, 2 * np.pi, n)
+    kp1 = noisy[2].copy()
+    kp1[wrong] = truth[2][wrong] + rng.uniform(5.0, 9.0, (wrong.sum(), 1)) * np.column_stack([np.cos(ang), np.sin(ang)])[wrong]
+    idx = np.column_stack([np.arange(n), np.arange(n)])
+    keep = locally_consistent(truth[1], kp1, idx, 4.0)
+    assert wrong.sum() > 40 and (~wrong).sum() > 250
+    assert np.mean(keep[~wrong]) > 0.97, np.mean(keep[~wrong])   # 0.981 measured
+    assert np.mean(~keep[wrong]) > 0.9, np.mean(~keep[wrong])
+    f0, f1 = _features(truth[1]), _features(kp1)
+    m = Matches(idx, np.ones(n, np.float32))
+    assert len(consistent(f0, f1, m, FeatureConfig(consistency_px=0.0))) == n
+    kept = consistent(f0, f1, m, FeatureConfig(consistency_px=4.0)).indices[:, 0]
+    assert np.array_equal(kept, np.flatnonzero(keep))
+    # the same pixels in images of twice the network's size (1280 px, network 640): 4 px there is 8 px here
+    big = [dataclasses.replace(f, image_size=(2 * W, 2 * H)) for f in (f0, f1)]
+    loose = consistent(*big, m, FeatureConfig(consistency_px=4.0, resize_long_edge=W)).indices[:, 0]
+    assert len(loose) > len(kept) and np.mean(np.isin(np.flatnonzero(wrong), loose)) > 0.5

@@ -73,6 +73,9 @@ class FeatureConfig:
                 "core/keypoint_refine.py): demo flight poses 0.16 -> 0.08 % of span"})
     refine_half_window: int = field(default=12, metadata={"help": "refinement window: (2 n + 1)^2 px"})
     refine_min_ncc: float = field(default=0.7, metadata={"help": "keep a refined position only at this NCC or more"})
+    consistency_px: float = field(default=0.0, metadata={
+        "help": "after the refinement, drop a pair's matches that the local affine map of their 8 nearest other "
+                "matches puts farther than this (px at the network's resolution) from their partner; 0: every match"})
     verify_px: float = field(default=0.0, metadata={
         "help": "after the refinement, keep a pair's matches within this distance (px at the network's resolution) "
                 "of their epipolar lines (MAGSAC++: the essential matrix on undistorted keypoints when the cameras "

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from wing_inspection.core.features import Features
+from wing_inspection.core.features import Features, Matches
 
 
 @dataclass(frozen=True)
@@ -156,7 +156,7 @@ def _global_affine(q_ref: np.ndarray, q_new: np.ndarray) -> np.ndarray:
 
 
 def _local_affines(p_ref: np.ndarray, q_ref: np.ndarray, q_new: np.ndarray, k: int, max_dist: float,
-                   prior: float = 0.0):
+                   prior: float = 0.0, leave_one_out: bool = False):
     """Affine ``A [N x 2 x 2]`` and offset ``t [N x 2]`` with ``q_new - p_ref ~ A (q_ref - p_ref) + t`` from the
     ``k`` matches nearest each anchor ``p_ref`` (so ``p_ref + t`` predicts the anchor in the new image);
     ``ok [N]`` where enough near neighbours fixed it. ``prior`` (px^2) pulls each linear part towards the
@@ -164,9 +164,13 @@ def _local_affines(p_ref: np.ndarray, q_ref: np.ndarray, q_new: np.ndarray, k: i
     affine undetermined across it (10 % of the demo's matches failed the determinant check for that)."""
     from scipy.spatial import cKDTree
 
-    k = min(k, len(q_ref))
-    dist, nn = cKDTree(q_ref).query(p_ref, k=k)
-    dist, nn = dist.reshape(len(p_ref), k), nn.reshape(len(p_ref), k)
+    k = min(k, len(q_ref) - int(leave_one_out))
+    if k < 1:
+        return np.zeros((len(p_ref), 2, 2)), np.zeros((len(p_ref), 2)), np.zeros(len(p_ref), bool)
+    dist, nn = cKDTree(q_ref).query(p_ref, k=k + int(leave_one_out))
+    dist, nn = dist.reshape(len(p_ref), -1), nn.reshape(len(p_ref), -1)
+    if leave_one_out:   # p_ref are q_ref themselves: each anchor's own match is not its neighbour
+        dist, nn = dist[:, 1:], nn[:, 1:]
     X = q_ref[nn] - p_ref[:, None]
     Y = q_new[nn] - p_ref[:, None]
     Xh = np.concatenate([X, np.ones(X.shape[:2] + (1,))], 2)
@@ -307,3 +311,39 @@ def refine_stream(features: Mapping[str, Features], matches: Mapping[tuple[str, 
         n_moved += st["moved"]
         n_all += len(out[i])
     return out, {"moved": n_moved, "keypoints": n_all}
+
+
+def locally_consistent(kp0: np.ndarray, kp1: np.ndarray, indices: np.ndarray, max_px: float,
+                       neighbours: int = 8, max_neighbour_px: float = 120.0) -> np.ndarray:
+    """Keep mask ``[M]`` of matches ``indices [M x 2]`` (into ``kp0``, ``kp1``) that the local affine map of their
+    ``neighbours`` nearest other matches of the pair (robust least squares, leave-one-out) carries to within
+    ``max_px`` of their partner. A match without enough near neighbours to judge it is kept.
+
+    A smooth surface seen from two nearby views maps locally affinely, so a correct match agrees with its
+    neighbours; LightGlue's wrong matches between adjacent views are near misses (3-10 px) on repeated skin and
+    floor texture, or slides along panel lines, and their neighbours put them elsewhere. Unlike an epipolar check
+    this also catches an error along the epipolar line. Matches across a depth edge (a wing against the floor)
+    have neighbours on both surfaces; the reweighted fit follows the majority, so some right ones are lost there."""
+    idx = np.asarray(indices, np.int64).reshape(-1, 2)
+    keep = np.ones(len(idx), bool)
+    if len(idx) < 7:
+        return keep
+    q0 = np.asarray(kp0, np.float64)[idx[:, 0]]
+    q1 = np.asarray(kp1, np.float64)[idx[:, 1]]
+    _, t, ok = _local_affines(q0, q0, q1, neighbours, max_neighbour_px, 100.0, leave_one_out=True)
+    gap = np.linalg.norm(q0 + t - q1, axis=1)
+    keep[ok] = gap[ok] <= max_px
+    return keep
+
+
+def consistent(f0: Features, f1: Features, matches: Matches, cfg) -> Matches:
+    """The ``matches`` of ``f0`` and ``f1`` that :func:`locally_consistent` keeps at ``cfg.consistency_px``
+    (``FeatureConfig``; px at the network's resolution, scaled to the images'); all of them at 0."""
+    if cfg.consistency_px <= 0 or len(matches) == 0:
+        return matches
+    long_edge = max(*f0.image_size, *f1.image_size)
+    scale = long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
+    keep = locally_consistent(f0.keypoints, f1.keypoints, matches.indices, cfg.consistency_px * scale,
+                              max_neighbour_px=120.0 * scale)
+    return Matches(matches.indices[keep], matches.scores[keep],
+                   None if matches.distances is None else matches.distances[keep])

@@ -16,7 +16,7 @@ from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.features import (
     FeatureConfig, Features, exhaustive_pairs, global_descriptors, make_extractor, match_features, retrieval_pairs,
     sequential_pairs, verified)
-from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, refine_stream
+from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, consistent, refine_stream
 from wing_inspection.core.poses import PoseConfig, PoseError, SparseModel, plot_poses, reconstruct, to_metric
 
 log = logging.getLogger(__name__)
@@ -73,6 +73,10 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
         order = list(dict.fromkeys([i for seq in sequences.values() for i in seq if i in images] + list(images)))
         features, st = refine_stream(features, matches, prepared, order, rcfg)
         log.info("keypoint refinement: %d of %d keypoints moved onto their matches", st["moved"], st["keypoints"])
+    if feature_cfg.consistency_px > 0:
+        n0 = sum(len(m) for m in matches.values())
+        matches = {p: consistent(features[p[0]], features[p[1]], m, feature_cfg) for p, m in matches.items()}
+        log.info("local consistency: %d of %d matches kept", sum(len(m) for m in matches.values()), n0)
     if feature_cfg.verify_px > 0:
         n0 = sum(len(m) for m in matches.values())
         matches = {p: verified(features[p[0]], features[p[1]], m, feature_cfg, cameras.get(p[0]), cameras.get(p[1]))

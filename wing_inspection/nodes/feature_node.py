@@ -21,7 +21,7 @@ from rclpy.node import Node
 
 from wing_inspection.core.features import (
     FeatureConfig, FeatureError, Features, make_extractor, match_features, verified)
-from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, refine_keypoints
+from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, consistent, refine_keypoints
 from wing_inspection.io.convert import (
     MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy)
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
@@ -190,7 +190,8 @@ class FeatureNode(Node):
                     for o, m in matches]
             feats, _ = refine_keypoints(feats, prepared, refs, self.refine)
         camera = self._camera(ns) if self.cfg.verify_px > 0 else None
-        matches = [(o, verified(o.features, feats, m, self.cfg, o.camera, camera)) for o, m in matches]
+        matches = [(o, verified(o.features, feats, consistent(o.features, feats, m, self.cfg), self.cfg, o.camera,
+                                camera)) for o, m in matches]
         self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
         for other, m in matches:
             self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other.image_id, image_id1=image_id,
