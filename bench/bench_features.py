@@ -116,7 +116,7 @@ def main() -> None:
             matches = [match_features(a, b, fc) for a, b in zip(feats, feats[1:])]
             share(name, orbit, views, feats, matches)
             if name.startswith("aliked+lightglue"):
-                # what feature_node publishes: the matched keypoints refined along the stream (core/keypoint_refine)
+                # the matched keypoints refined along the stream (core/keypoint_refine), before the consistency check
                 rc = RefineConfig.from_features(fc)
                 ids = [str(k) for k in range(len(views))]
                 refined, _ = refine_stream(dict(zip(ids, feats)),
@@ -131,7 +131,8 @@ def main() -> None:
                     share(f"{name} refined, score > {th:g}", orbit, views, rf,
                           [Matches(m.indices[m.scores > th], m.scores[m.scores > th],
                                    None if m.distances is None else m.distances[m.scores > th]) for m in matches])
-                # the refined matches their 8 nearest neighbours' local affine map confirms (consistency_px)
+                # what feature_node publishes: the refined matches their 8 nearest neighbours' local affine map
+                # confirms (consistency_px, default 4 px)
                 for px in (4.0, 6.0):
                     cc = dataclasses.replace(fc, consistency_px=px)
                     share(f"{name} refined, consistent {px:g} px", orbit, views, rf,
@@ -153,8 +154,9 @@ def main() -> None:
     for name in ("aliked+lightglue", "sift+mutual_nn"):
         fc = CONFIGS[name]
         feats = [extract_features(im, fc) for im in images]
-        counts = [int(verify_matches(a.keypoints, b.keypoints, match_features(a, b, fc), 1.5, K, K).sum())
-                  for a, b in zip(feats, feats[1:])]
+        # what feature_node publishes (unrefined here): the locally consistent matches (consistency_px)
+        counts = [int(verify_matches(a.keypoints, b.keypoints, consistent(a, b, match_features(a, b, fc), fc), 1.5, K,
+                                     K).sum()) for a, b in zip(feats, feats[1:])]
         print(f"  {name:<18} min {min(counts):4d}  median {int(np.median(counts)):4d}  (target >= 300 on every pair)")
 
 

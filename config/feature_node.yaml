@@ -27,5 +27,5 @@ feature_node:
     refine_keypoints: true
     refine_half_window: 12
     refine_min_ncc: 0.7
-    consistency_px: 0.0
+    consistency_px: 4.0
     verify_px: 0.0

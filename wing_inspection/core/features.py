@@ -73,9 +73,13 @@ class FeatureConfig:
                 "core/keypoint_refine.py): demo flight poses 0.16 -> 0.08 % of span"})
     refine_half_window: int = field(default=12, metadata={"help": "refinement window: (2 n + 1)^2 px"})
     refine_min_ncc: float = field(default=0.7, metadata={"help": "keep a refined position only at this NCC or more"})
-    consistency_px: float = field(default=0.0, metadata={
+    consistency_px: float = field(default=4.0, metadata={
         "help": "after the refinement, drop a pair's matches that the local affine map of their 8 nearest other "
-                "matches puts farther than this (px at the network's resolution) from their partner; 0: every match"})
+                "matches puts farther than this (px at the network's resolution) from their partner; 0: every match. "
+                "Demo flight, adjacent views: 4 px takes the refined matches within 3 px of the truth from 87.4 to "
+                "92.5 % (9.4 % of the matches dropped, 4.1 % of the right ones); the mapped poses' centre error "
+                "0.101 -> 0.115 % of span (seed 0), 0.130 -> 0.143 % (seed 1), inside what dropping 1 % of the "
+                "matches at random does (0.102 and 0.126 % on seed 0; bench_poses.py --consistency-px, session 23)"})
     verify_px: float = field(default=0.0, metadata={
         "help": "after the refinement, keep a pair's matches within this distance (px at the network's resolution) "
                 "of their epipolar lines (MAGSAC++: the essential matrix on undistorted keypoints when the cameras "
