@@ -78,8 +78,9 @@ class FeatureConfig:
                 "matches puts farther than this (px at the network's resolution) from their partner; 0: every match. "
                 "Demo flight, adjacent views: 4 px takes the refined matches within 3 px of the truth from 87.4 to "
                 "92.5 % (9.4 % of the matches dropped, 4.1 % of the right ones); the mapped poses' centre error "
-                "0.101 -> 0.115 % of span (seed 0), 0.130 -> 0.143 % (seed 1), inside what dropping 1 % of the "
-                "matches at random does (0.102 and 0.126 % on seed 0; bench_poses.py --consistency-px, session 23)"})
+                "0.101 -> 0.115 % of span (seed 0), 0.130 -> 0.143 % (seed 1), against 0.102 / 0.126 (seed 0) and "
+                "0.114 / 0.127 (seed 1) with 1 % of the matches dropped at random: one mapping run cannot resolve "
+                "it (bench_poses.py --consistency-px, session 23)"})
     verify_px: float = field(default=0.0, metadata={
         "help": "after the refinement, keep a pair's matches within this distance (px at the network's resolution) "
                 "of their epipolar lines (MAGSAC++: the essential matrix on undistorted keypoints when the cameras "
