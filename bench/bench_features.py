@@ -21,7 +21,7 @@ import torch
 
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import (
-    FeatureConfig, Matches, extract_features, lightglue_uses_bf16, match_features, verified, verify_matches)
+    FeatureConfig, extract_features, lightglue_uses_bf16, match_features, verified, verify_matches)
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, consistent, refine_stream
 from wing_inspection.sim.flight import SimConfig, render_flight
 
@@ -129,8 +129,7 @@ def main() -> None:
                 # of 60 %; the mapped poses 0.101 -> 0.156 % of span on flight seed 0, session 22)
                 for th in (0.25, 0.4):
                     share(f"{name} refined, score > {th:g}", orbit, views, rf,
-                          [Matches(m.indices[m.scores > th], m.scores[m.scores > th],
-                                   None if m.distances is None else m.distances[m.scores > th]) for m in matches])
+                          [m.subset(m.scores > th) for m in matches])
                 # what feature_node publishes: the refined matches their 8 nearest neighbours' local affine map
                 # confirms (consistency_px, default 4 px)
                 for px in (4.0, 6.0):

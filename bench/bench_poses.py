@@ -30,7 +30,7 @@ from colmap_cli import colmap_sparse, colmap_sparse_calibrated
 
 from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
 from wing_inspection.core import sparse_pipeline
-from wing_inspection.core.features import FeatureConfig, Matches
+from wing_inspection.core.features import FeatureConfig
 from wing_inspection.core.keypoint_refine import consistent
 from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors, to_metric
 from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
@@ -63,8 +63,7 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, v
         rng = np.random.default_rng(1)
 
         def drop_at_random(f0, f1, m, c):
-            keep = np.sort(rng.choice(len(m), len(consistent(f0, f1, m, c)), replace=False))
-            return Matches(m.indices[keep], m.scores[keep], None if m.distances is None else m.distances[keep])
+            return m.subset(np.sort(rng.choice(len(m), len(consistent(f0, f1, m, c)), replace=False)))
 
         sparse_pipeline.consistent = drop_at_random
     t0 = time.perf_counter()

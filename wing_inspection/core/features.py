@@ -135,6 +135,17 @@ class Matches:
     def __len__(self) -> int:
         return len(self.indices)
 
+    def subset(self, keep: np.ndarray) -> "Matches":
+        """The matches selected by ``keep`` (a boolean mask or indices), with their scores and distances."""
+        return Matches(self.indices[keep], self.scores[keep], None if self.distances is None else self.distances[keep])
+
+
+def network_scale(f0: Features, f1: Features, cfg: FeatureConfig) -> float:
+    """Image pixels per pixel the network saw for the pair ``f0``, ``f1`` (>= 1): pixel tolerances given at the
+    network's resolution are multiplied by it."""
+    long_edge = max(*f0.image_size, *f1.image_size)
+    return long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
+
 
 def _gray(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -533,8 +544,7 @@ def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig, c
     outer third (demo flight)."""
     if cfg.verify_px <= 0:
         return matches
-    long_edge = max(*f0.image_size, *f1.image_size)
-    scale = long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
+    scale = network_scale(f0, f1, cfg)
     k0, k1, K0, K1 = f0.keypoints, f1.keypoints, None, None
     # a camera of another image size (a camera_info for a different resolution) would undistort wrongly: not used
     fits = (lambda cam, f: cam is not None and (cam.width, cam.height) == tuple(f.image_size))
@@ -544,9 +554,7 @@ def verified(f0: Features, f1: Features, matches: Matches, cfg: FeatureConfig, c
         k0[i0] = cam0.undistort_pixels(f0.keypoints[i0])
         k1[i1] = cam1.undistort_pixels(f1.keypoints[i1])
         K0, K1 = cam0.K, cam1.K
-    keep = verify_matches(k0, k1, matches, cfg.verify_px * scale, K0, K1)
-    return Matches(matches.indices[keep], matches.scores[keep],
-                   None if matches.distances is None else matches.distances[keep])
+    return matches.subset(verify_matches(k0, k1, matches, cfg.verify_px * scale, K0, K1))
 
 
 def verify_matches(k0: np.ndarray, k1: np.ndarray, matches: Matches, threshold_px: float = 1.5,

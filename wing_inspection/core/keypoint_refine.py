@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from wing_inspection.core.features import Features, Matches
+from wing_inspection.core.features import Features, Matches, network_scale
 
 
 @dataclass(frozen=True)
@@ -314,7 +314,7 @@ def refine_stream(features: Mapping[str, Features], matches: Mapping[tuple[str, 
 
 
 def locally_consistent(kp0: np.ndarray, kp1: np.ndarray, indices: np.ndarray, max_px: float,
-                       neighbours: int = 8, max_neighbour_px: float = 120.0) -> np.ndarray:
+                       neighbours: int = 8, max_neighbour_px: float = RefineConfig.max_neighbour_px) -> np.ndarray:
     """Keep mask ``[M]`` of matches ``indices [M x 2]`` (into ``kp0``, ``kp1``) that the local affine map of their
     ``neighbours`` nearest other matches of the pair (robust least squares, leave-one-out) carries to within
     ``max_px`` of their partner. A match without enough near neighbours to judge it is kept.
@@ -330,7 +330,7 @@ def locally_consistent(kp0: np.ndarray, kp1: np.ndarray, indices: np.ndarray, ma
         return keep
     q0 = np.asarray(kp0, np.float64)[idx[:, 0]]
     q1 = np.asarray(kp1, np.float64)[idx[:, 1]]
-    _, t, ok = _local_affines(q0, q0, q1, neighbours, max_neighbour_px, 100.0, leave_one_out=True)
+    _, t, ok = _local_affines(q0, q0, q1, neighbours, max_neighbour_px, RefineConfig.affine_prior, leave_one_out=True)
     gap = np.linalg.norm(q0 + t - q1, axis=1)
     keep[ok] = gap[ok] <= max_px
     return keep
@@ -341,9 +341,6 @@ def consistent(f0: Features, f1: Features, matches: Matches, cfg) -> Matches:
     (``FeatureConfig``; px at the network's resolution, scaled to the images'); all of them at 0."""
     if cfg.consistency_px <= 0 or len(matches) == 0:
         return matches
-    long_edge = max(*f0.image_size, *f1.image_size)
-    scale = long_edge / cfg.resize_long_edge if cfg.resize_long_edge and long_edge > cfg.resize_long_edge else 1.0
-    keep = locally_consistent(f0.keypoints, f1.keypoints, matches.indices, cfg.consistency_px * scale,
-                              max_neighbour_px=120.0 * scale)
-    return Matches(matches.indices[keep], matches.scores[keep],
-                   None if matches.distances is None else matches.distances[keep])
+    scale = network_scale(f0, f1, cfg)
+    return matches.subset(locally_consistent(f0.keypoints, f1.keypoints, matches.indices, cfg.consistency_px * scale,
+                                             max_neighbour_px=RefineConfig.max_neighbour_px * scale))

@@ -5,7 +5,8 @@ Each new image is matched with the previous ``window`` images and with the ``ret
 similar older images in a bounded cache (loops of the orbit); every pair goes out as one Matches.
 Before the features go out, their matched keypoints are refined against the nearest earlier image that
 matched them (``refine_keypoints``, see core/keypoint_refine.py), so features precede their matches.
-With ``verify_px`` each pair's matches are checked against its epipolar geometry; the stream's ``camera_info``
+Each pair's matches that their neighbours' local affine map puts more than ``consistency_px`` from their
+partner are dropped (``keypoint_refine.consistent``). With ``verify_px`` each pair's matches are checked against its epipolar geometry; the stream's ``camera_info``
 (latest per namespace) undistorts the keypoints for that check, and without one it runs on the raw pixels.
 """
 
