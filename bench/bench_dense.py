@@ -5,7 +5,9 @@
    wingspan; targets 0.1 % / 0.3 %), completeness of the surface seen by >= 3 views (facing them) within 0.3 %
    of the span (target 85 %), share of points off the aircraft (> 1 % of the span from it; target <= 2 %) with masks and
    the same without masks, part labels against the nearest truth face (target 95 %).
-2. Speed: 20 views at 1152x864 (~1 MP) in <= 60 s on 2 cores; peak resident memory of the process.
+2. Speed: 20 views at 1152x864 (~1 MP) in <= 60 s on 2 cores; peak resident memory of the process; beside it, in
+   the same run, OpenCV's StereoSGBM on each drone's adjacent pairs of the same views (two-view disparities, no
+   masks, no fusion: a speed peer, not an equal result) and the ratio.
 Usage: .venv/bin/python bench/bench_dense.py [--views N] [--skip-unmasked] [--speed-only]
 """
 
@@ -125,6 +127,37 @@ def speed() -> None:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"speed: {len(v1)} views 1152x864 in {t1:.1f} s (target <= 60 s), {len(r1.cloud)} points; "
           f"peak resident memory {peak:.0f} MiB")
+    t_sgbm, n_sgbm, n_px = sgbm_peer(v1)
+    print(f"peer: OpenCV StereoSGBM (the common CPU stereo; COLMAP's PatchMatch needs CUDA) on the {n_sgbm} pairs of "
+          f"adjacent views of a drone, rectified, whole images, no fusion: {t_sgbm:.1f} s, {n_px / 1e6:.1f} M "
+          f"disparities; this stage / peer {t1 / t_sgbm:.2f}")
+
+
+def sgbm_peer(views) -> tuple[float, int, int]:
+    """Seconds of OpenCV's semi-global matching over each drone's adjacent pairs (rectification, SGBM over the
+    disparities the scene needs, reprojection to depth), the pair count and the valid disparities."""
+    import cv2
+
+    by_drone: dict[str, list] = {}
+    for v in views:                          # names are drone/index
+        by_drone.setdefault(v.name.split("/")[0], []).append(v)
+    pairs = [p for vs in by_drone.values() for p in zip(sorted(vs, key=lambda v: v.name), sorted(vs, key=lambda v: v.name)[1:])]
+    t0 = time.perf_counter()
+    valid = 0
+    for a, b in pairs:
+        h, w = a.shape
+        T = b.cam_from_world @ np.linalg.inv(a.cam_from_world)
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(a.K, np.zeros(5), b.K, np.zeros(5), (w, h), T[:3, :3], T[:3, 3].reshape(3, 1),
+                                                   alpha=0)
+        maps = [cv2.initUndistortRectifyMap(v.K, np.zeros(5), Rr, Pr, (w, h), cv2.CV_32FC1) for v, Rr, Pr in
+                ((a, R1, P1), (b, R2, P2))]
+        g = [cv2.remap(cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY), *m, cv2.INTER_LINEAR) for v, m in zip((a, b), maps)]
+        sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=256, blockSize=5, P1=8 * 25, P2=32 * 25,
+                                     uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_SGBM)
+        disp = sgbm.compute(g[0], g[1]).astype(np.float32) / 16.0
+        xyz = cv2.reprojectImageTo3D(disp, Q)
+        valid += int(np.count_nonzero((disp > 0) & np.isfinite(xyz[..., 2])))
+    return time.perf_counter() - t0, len(pairs), valid
 
 
 if __name__ == "__main__":
