@@ -148,8 +148,16 @@ class DenseConfig:
         "help": "views whose depth maps are asked to confirm a depth: the sources, then the next best overlapping"})
     check_max_angle_deg: float = field(default=70.0, metadata={
         "help": "largest angle between a view and the views that may confirm its depths"})
-    geo_px: float = field(default=2.0, metadata={"help": "reprojection tolerance of the consistency check (px)"})
-    geo_rel_depth: float = field(default=0.003, metadata={"help": "relative depth tolerance of the check"})
+    geo_px: float = field(default=2.0, metadata={
+        "help": "reprojection tolerance of the consistency check (px). 1 px with geo_rel_depth 0.0015 (demo "
+                "flight, truth poses, session 24): dense median / p90 0.034 / 0.121 % of span against 0.056 / "
+                "0.186, completeness 88.8 against 91.1 %, but the 20-view ~1 MP set keeps 122,351 points of 355,278"})
+    geo_rel_depth: float = field(default=0.003, metadata={
+        "help": "relative depth tolerance of the check (0.003: 4 mm at 1.3 m). 0.0015 (demo flight, truth poses, "
+                "session 24): dense median / p90 0.037 / 0.127 % of span against 0.056 / 0.186, dents sized 0.36 / "
+                "-0.24 mm off against 0.81 / -0.73, 227,470 of the 20-view set's 355,278 points; the noise left is "
+                "lower, so the adaptive finding tolerance falls to 1.24-1.32 mm and 20 false findings come out "
+                "undamaged against 13 (at a fixed 1.6 mm 13 against 13, at 2.0 mm 3 against 8)"})
     occlusion_gap_rel: float = field(default=0.05, metadata={
         "help": "a check view whose surface lies in front of a depth by less than this share of the depth, and "
                 "faces it, disagrees (a highlight's virtual image lies a few mm behind a shiny convex skin); 0: off"})
