@@ -11,7 +11,11 @@ Both run with the keypoint refinement (core/keypoint_refine.py) and without it, 
    ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
    accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
 Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX] [--flight-seed S]
-                                            [--consistency-px PX]
+                                            [--consistency-px PX] [--mapper-seeds N]
+  --mapper-seeds the simulated flight's features and matches once, mapped N times with the mapper's and RANSAC's
+                 seeds 0..N-1 (PoseConfig.seed), each seed's errors and their median and range; only this.
+                 One mapping run cannot judge a change of the matches: dropping 1 % of them at random moved the
+                 centre error by up to 0.025 % of span (session 23); a change is real when it leaves this range
   --flight-seed  another flight over the same scene (the plan's jitter, the sensor noise): the centre error moves
                  from flight to flight (session 20: 0.101 % of span on seed 0, 0.130 % on seed 1), so judge a
                  change of the matches on two flights or more
@@ -32,8 +36,8 @@ from wing_inspection.core.evaluation import camera_center, evaluate_poses, robus
 from wing_inspection.core import sparse_pipeline
 from wing_inspection.core.features import FeatureConfig
 from wing_inspection.core.keypoint_refine import consistent
-from wing_inspection.core.poses import PoseConfig, scale_from_pose_priors, to_metric
-from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
+from wing_inspection.core.poses import PoseConfig, reconstruct, scale_from_pose_priors, to_metric
+from wing_inspection.core.sparse_pipeline import PairConfig, matched_features, run_sparse
 from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
@@ -95,6 +99,31 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, v
     metric, (s_len, _, _) = to_metric(model, known_length=(a, b, length, 0.0))
     print(f"  metric scale from a known length ({length:.3f} m between the cameras of {a} and {b}): "
           f"error against truth {100 * (s_len / e.scale - 1):+.2f} % (target 0.5 %)")
+
+
+def seed_sweep(tmp: Path, demo, n: int, fc: FeatureConfig) -> None:
+    """The flight's matches once (as :func:`simulated` makes them), mapped with the seeds 0..n-1."""
+    cfg, images, cams, truth = demo
+    span = cfg.aircraft.span_m
+    t0 = time.perf_counter()
+    features, matches, pc = matched_features(images, cams, {"flight": list(images)}, fc, PoseConfig(),
+                                             PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
+    print(f"simulated flight, features and matches once ({sum(len(m) for m in matches.values())} matches, "
+          f"consistency {fc.consistency_px:g} px, verification {fc.verify_px:g} px): {time.perf_counter() - t0:.0f} s")
+    rows = []
+    for seed in range(n):
+        t0 = time.perf_counter()
+        model = reconstruct(features, matches, cams, tmp / f"seed{seed}", dataclasses.replace(pc, seed=seed),
+                            images=images)
+        e = evaluate_poses(model.cam_from_world, truth, span_m=span)
+        rows.append((100 * e.center_median_frac, e.rotation_median_deg, e.registered))
+        print(f"  mapper seed {seed}: {e.registered}/{e.total} registered in {time.perf_counter() - t0:.0f} s; centre "
+              f"error median {rows[-1][0]:.3f} % of span, max {1000 * e.center_max_m:.1f} mm; rotation median "
+              f"{e.rotation_median_deg:.3f} deg; reprojection {model.mean_reproj_error_px:.2f} px")
+    c, r = np.array([x[0] for x in rows]), np.array([x[1] for x in rows])
+    print(f"  {n} seeds: centre error median {np.median(c):.3f} % of span (range {c.min():.3f}-{c.max():.3f}, target "
+          f"0.1 %); rotation median {np.median(r):.3f} deg (range {r.min():.3f}-{r.max():.3f}); registered "
+          f"{min(x[2] for x in rows)}-{max(x[2] for x in rows)}")
 
 
 def known_baseline(model, truth) -> tuple[str, str]:
@@ -187,11 +216,19 @@ def main() -> None:
                     help="also map the simulated flight with the local consistency check at this many px "
                          "(FeatureConfig.consistency_px; 0: off) and, as its peer, with as many matches dropped at "
                          "random in each pair")
+    ap.add_argument("--mapper-seeds", type=int, default=0,
+                    help="only map the simulated flight's matches with this many mapper seeds (with --verify-px "
+                         "and --consistency-px as given, else the defaults) and print the spread")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         demo = render_demo(args.flight_seed)
         if args.flight_seed:
             print(f"simulated flight seed {args.flight_seed}")
+        if args.mapper_seeds > 0:
+            fc = FeatureConfig(resize_long_edge=0, verify_px=args.verify_px)
+            if args.consistency_px >= 0:
+                fc = dataclasses.replace(fc, consistency_px=args.consistency_px)
+            return seed_sweep(Path(tmp), demo, args.mapper_seeds, fc)
         if args.verify_px > 0:
             simulated(Path(tmp) / "verified", demo, True, verify_px=args.verify_px)
         if args.consistency_px >= 0:

@@ -61,6 +61,24 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
     is written in metres, the scale's uncertainty in ``poses.json``; without, the model is up to scale."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    features, matches, pose_cfg = matched_features(images, cameras, sequences, feature_cfg, pose_cfg, pair_cfg, masks,
+                                                   progress)
+    model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
+    try:
+        model, frame = to_metric(model, pose_priors, known_length)
+    except PoseError as e:  # keep the work: the model up to scale, then the reason
+        write_model(model, out)
+        raise PoseError(f"{e}; the model was written up to scale to {out}") from e
+    write_model(model, out, frame)
+    return model
+
+
+def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraModel],
+                     sequences: Mapping[str, list[str]], feature_cfg: FeatureConfig = FeatureConfig(),
+                     pose_cfg: PoseConfig = PoseConfig(), pair_cfg: PairConfig = PairConfig(),
+                     masks: Mapping[str, np.ndarray] | None = None, progress: bool = True):
+    """What :func:`run_sparse` maps: ``(features, matches, pose_cfg)``, the keypoints refined and the matches
+    checked as ``feature_cfg`` says, ``pose_cfg``'s pixel threshold scaled to the resolution the network saw."""
     extractor = make_extractor(feature_cfg)
     features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
                 for i in _progress(list(images), "features", progress)}
@@ -86,14 +104,7 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
     long_edge = max(max(im.shape[:2]) for im in images.values())
     if feature_cfg.resize_long_edge and long_edge > feature_cfg.resize_long_edge:
         pose_cfg = dataclasses.replace(pose_cfg, max_error_px=pose_cfg.max_error_px * long_edge / feature_cfg.resize_long_edge)
-    model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
-    try:
-        model, frame = to_metric(model, pose_priors, known_length)
-    except PoseError as e:  # keep the work: the model up to scale, then the reason
-        write_model(model, out)
-        raise PoseError(f"{e}; the model was written up to scale to {out}") from e
-    write_model(model, out, frame)
-    return model
+    return features, matches, pose_cfg
 
 
 def write_model(model: SparseModel, out: Path, frame: tuple | None = None) -> None:
