@@ -134,26 +134,30 @@ def speed() -> None:
 
 
 def sgbm_peer(views) -> tuple[float, int, int]:
-    """Seconds of OpenCV's semi-global matching over each drone's adjacent pairs (rectification, SGBM over the
-    disparities the scene needs, reprojection to depth), the pair count and the valid disparities."""
+    """Seconds of OpenCV's semi-global matching over each drone's adjacent pairs (rectification, SGBM over 256
+    disparities: adjacent views at ~1 MP are ~170 px apart on the aircraft, reprojection to depth), the pair count
+    and the valid disparities."""
     import cv2
 
     by_drone: dict[str, list] = {}
     for v in views:                          # names are drone/index
         by_drone.setdefault(v.name.split("/")[0], []).append(v)
-    pairs = [p for vs in by_drone.values() for p in zip(sorted(vs, key=lambda v: v.name), sorted(vs, key=lambda v: v.name)[1:])]
+    pairs = []
+    for vs in by_drone.values():
+        vs = sorted(vs, key=lambda v: v.name)
+        pairs += list(zip(vs, vs[1:]))
     t0 = time.perf_counter()
     valid = 0
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=256, blockSize=5, P1=8 * 25, P2=32 * 25,
+                                 uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_SGBM)
     for a, b in pairs:
         h, w = a.shape
         T = b.cam_from_world @ np.linalg.inv(a.cam_from_world)
-        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(a.K, np.zeros(5), b.K, np.zeros(5), (w, h), T[:3, :3], T[:3, 3].reshape(3, 1),
-                                                   alpha=0)
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(a.K, np.zeros(5), b.K, np.zeros(5), (w, h), T[:3, :3],
+                                                    T[:3, 3].reshape(3, 1), alpha=0)
         maps = [cv2.initUndistortRectifyMap(v.K, np.zeros(5), Rr, Pr, (w, h), cv2.CV_32FC1) for v, Rr, Pr in
                 ((a, R1, P1), (b, R2, P2))]
         g = [cv2.remap(cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY), *m, cv2.INTER_LINEAR) for v, m in zip((a, b), maps)]
-        sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=256, blockSize=5, P1=8 * 25, P2=32 * 25,
-                                     uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_SGBM)
         disp = sgbm.compute(g[0], g[1]).astype(np.float32) / 16.0
         xyz = cv2.reprojectImageTo3D(disp, Q)
         valid += int(np.count_nonzero((disp > 0) & np.isfinite(xyz[..., 2])))

@@ -44,7 +44,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 
 
 FAST_KEYPOINTS = 1024
-FAST_PAIRS = PairConfig(mode="sequential", window=2, retrieval_k=2)
+DEMO_PAIRS = PairConfig(mode="sequential", window=2, retrieval_k=2)   # the demo's plan on its time-ordered stream
+FAST_PAIRS = DEMO_PAIRS
 
 
 def render_demo(seed: int = 0):
@@ -72,8 +73,8 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, v
         sparse_pipeline.consistent = drop_at_random
     t0 = time.perf_counter()
     try:
-        model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim", fc, PoseConfig(),
-                           PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
+        model = run_sparse(images, cams, {"flight": list(images)}, tmp / "sim", fc, PoseConfig(), DEMO_PAIRS,
+                           progress=False)
     finally:
         sparse_pipeline.consistent = consistent
     t = time.perf_counter() - t0
@@ -107,7 +108,7 @@ def seed_sweep(tmp: Path, demo, n: int, fc: FeatureConfig) -> None:
     span = cfg.aircraft.span_m
     t0 = time.perf_counter()
     features, matches, pc = matched_features(images, cams, {"flight": list(images)}, fc, PoseConfig(),
-                                             PairConfig(mode="sequential", window=2, retrieval_k=2), progress=False)
+                                             DEMO_PAIRS, progress=False)
     print(f"simulated flight, features and matches once ({sum(len(m) for m in matches.values())} matches, "
           f"consistency {fc.consistency_px:g} px, verification {fc.verify_px:g} px): {time.perf_counter() - t0:.0f} s")
     rows = []
