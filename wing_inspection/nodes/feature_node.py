@@ -6,8 +6,9 @@ similar older images in a bounded cache (loops of the orbit); every pair goes ou
 Before the features go out, their matched keypoints are refined against the nearest earlier image that
 matched them (``refine_keypoints``, see core/keypoint_refine.py), so features precede their matches.
 Each pair's matches that their neighbours' local affine map puts more than ``consistency_px`` from their
-partner are dropped (``keypoint_refine.consistent``). With ``verify_px`` each pair's matches are checked against its epipolar geometry; the stream's ``camera_info``
-(latest per namespace) undistorts the keypoints for that check, and without one it runs on the raw pixels.
+partner are dropped (``keypoint_refine.consistent``). With ``verify_px`` each pair's matches are checked against
+its epipolar geometry; the stream's ``camera_info`` (latest per namespace) undistorts the keypoints for that
+check, and without one it runs on the raw pixels.
 """
 
 from __future__ import annotations
