@@ -8,6 +8,9 @@ Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=val
   --pose-noise camera-centre noise as a share of the span (what pose error alone does to the findings)
   --undamaged  the same flight over the aircraft without damage: every finding is false (issue 9 wants none)
   --save       a .pkl of the dense cloud, the mesh, the deviation and the findings, to study them without re-running
+  --oracle     drop the views' measured depths by the truth before fusion, to split the findings by cause:
+               'error:MM' drops those more than MM mm off the truth surface (what remains comes from the hole and hull
+               fills, the mesh and the alignment), 'incidence:DEG' those whose ray meets the truth surface beyond DEG
   --flight-seed another flight over the same aircraft and scene (the plan's jitter, the sensor noise): the false
                findings change by several from flight to flight (undamaged: 11 on seed 0 in session 15,
                17 on seed 1 and 12 on seed 2 in session 16), so judge a change on two flights or more
@@ -25,7 +28,7 @@ import time
 import numpy as np
 
 from wing_inspection.core.deviation import DeviationConfig, compare_to_reference
-from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
+from wing_inspection.core.dense import DenseConfig, DenseReconstructor, DenseResult, dense_reconstruct, prepare_view
 from wing_inspection.core.evaluation import distance_to_mesh, evaluate_findings, sample_surface
 from wing_inspection.core.surface import MeshConfig, poisson_mesh
 from wing_inspection.sim.aircraft import apply_geometric_damage
@@ -50,6 +53,7 @@ def main() -> None:
     ap.add_argument("--undamaged", action="store_true")
     ap.add_argument("--flight-seed", type=int, default=0)
     ap.add_argument("--save", default="")
+    ap.add_argument("--oracle", default="", help="error:MM or incidence:DEG (see above)")
     args = ap.parse_args()
     if args.matte:
         import wing_inspection.sim.render as render
@@ -71,7 +75,8 @@ def main() -> None:
     sparse, _ = sample_surface(truth, 3000, np.random.default_rng(0))
     dc = _dense_config(args.set)
     t0 = time.perf_counter()
-    dense = dense_reconstruct(views, sparse, dc)
+    dense = dense_reconstruct(views, sparse, dc) if not args.oracle else _oracle_dense(views, sparse, dc, truth,
+                                                                                        args.oracle)
     d = distance_to_mesh(dense.cloud.points, truth)
     print(f"dense ({len(views)} views, truth poses{' + noise' if args.pose_noise else ''}): "
           f"{time.perf_counter() - t0:.0f} s, {len(dense.cloud)} points, median {100 * np.median(d) / span:.3f} % "
@@ -97,6 +102,45 @@ def main() -> None:
             pickle.dump({"cloud": dense.cloud, "mesh": mesh, "deviation": dev, "truth": truth, "reference": reference,
                          "damages": [dmg.to_json() for dmg in damages], "false": fm.false}, fh)
         print(f"saved {args.save}")
+
+
+def _oracle_dense(views, sparse, dc: DenseConfig, truth, oracle: str):
+    """:func:`dense_reconstruct` with the measured depths the truth condemns (``--oracle``) dropped before fusion."""
+    from wing_inspection.core.deviation import signed_distance
+
+    kind, _, value = oracle.partition(":")
+    if kind not in ("error", "incidence") or not value:
+        raise SystemExit(f"--oracle {oracle!r}: give error:MM or incidence:DEG")
+    limit = float(value)
+    rec = DenseReconstructor(dc)
+    for v in views:
+        rec.add_view(v)
+    rec.set_points(sparse)
+    rec.compute_depths(list(range(len(views))))
+    fn = truth.face_normals()
+    dropped = total = 0
+    for i, dm in rec.depth_maps.items():
+        v = views[i]
+        ys, xs = np.nonzero(np.isfinite(dm.depth) & dm.measured)
+        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
+        X = (rays * dm.depth[ys, xs, None] - v.t) @ v.R
+        d, f = signed_distance(X, truth)
+        if kind == "error":
+            bad = np.abs(d) > limit / 1000.0
+        else:
+            r = X - v.center
+            inc = np.degrees(np.arccos(np.clip(-np.sum(r * fn[f], 1) / np.linalg.norm(r, axis=1), -1, 1)))
+            bad = inc > limit
+        dm.depth[ys[bad], xs[bad]] = np.nan
+        dm.measured[ys[bad], xs[bad]] = False
+        dm.confidence[ys[bad], xs[bad]] = 0
+        dropped, total = dropped + int(bad.sum()), total + len(bad)
+    print(f"oracle {oracle}: dropped {dropped} of {total} measured depths ({100 * dropped / max(total, 1):.1f} %)")
+    t0 = time.perf_counter()
+    raw = rec.fuse(sorted(rec.depth_maps))
+    voxel = dc.voxel_m or rec.auto_voxel()
+    return DenseResult(rec.finish(raw, voxel), {views[i].name: dm for i, dm in sorted(rec.depth_maps.items())},
+                       dict(rec.skipped), {}, time.perf_counter() - t0, voxel)
 
 
 def error_breakdown(dense, views, truth) -> None:
