@@ -33,6 +33,8 @@ dense_node:
     min_ncc: 0.5
     min_texture: 1.0
     min_detail_snr: 2.5
+    detail_order: 1
+    epipolar_snr: 0.0
     fill_radius_px: 32
     fill_order: 2
     fill_max_residual: 0.008
@@ -40,6 +42,7 @@ dense_node:
     fill_from_confirmed: true
     fill_support_views: 2
     fill_support_ratio: 0.4
+    fill_support_edge_px: 0.0
     fill_confirm_fills: true
     hull_fill: true
     hull_max_outside: 2

@@ -604,6 +604,35 @@ def test_each_part_is_swept_over_its_own_scene_points_depths():
     assert share[False][0] > 0.95 and share[False][1] > 0.8 and np.allclose(share[False], share[True], atol=0.02)
 
 
+def test_quadratic_detail_removes_curved_shading_and_keeps_texture():
+    """The detail left after the best quadratic is the least-squares residual's std; curved shading (a tail cone,
+    a highlight's crest) keeps detail after a linear ramp but none after the quadratic, while texture keeps it."""
+    import torch
+
+    from wing_inspection.core.dense import _box, _window_detail
+
+    S, k = 40, 7
+    yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64), indexing="ij")
+    tex = torch.rand(S, S, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * 40
+
+    def detail(img, order):
+        m = _box(img[None, None], k)[0, 0]
+        return _window_detail(img, _box((img * img)[None, None], k)[0, 0] - m * m, k, order)
+
+    shading = 150 + 0.8 * (xx - 20) ** 2 - 0.6 * (xx - 20) * (yy - 20) + 0.4 * (yy - 20) ** 2 + 1.5 * xx
+    inner = (slice(k, S - k), slice(k, S - k))
+    assert float(detail(shading, 1)[inner].min()) > 3            # a linear ramp leaves the curvature
+    assert float(detail(shading, 2)[inner].max()) < 0.2            # float32 window sums: ~0.07 left
+    # the residual of a least-squares quadratic over one window, by numpy
+    r = np.arange(-3, 4, dtype=float)
+    X, Y = np.meshgrid(r, r)
+    B = np.stack([np.ones(49), X.ravel(), Y.ravel(), X.ravel() ** 2, (X * Y).ravel(), Y.ravel() ** 2], 1)
+    w = (tex + shading)[17:24, 9:16].numpy().ravel()
+    resid = w - B @ np.linalg.lstsq(B, w, rcond=None)[0]
+    assert abs(float(detail(tex + shading, 2)[20, 12]) - resid.std()) < 0.05
+    assert float(detail(tex + shading, 2)[inner].min()) > 5      # texture stays
+
+
 def test_weighted_detail_is_the_plain_one_with_full_weights_and_ignores_a_masked_out_edge():
     """The texture gate of the contour band: with every weight 1 it equals the plain ramp-removed std; a skin
     whose weighted pixels hold only a ramp has no detail even where the plain window spans a silhouette."""
@@ -656,6 +685,81 @@ def test_silhouette_confirmation_needs_a_view_that_sees_the_point_inside_its_mas
         ys, xs = np.array([30, 30]), np.array([22, 40])      # 2 px inside the silhouette; the mask's middle
         count, seen, _ = rec._confirm(1, ys, xs, np.ones(2), True)
         assert count.tolist() == [edge_count, 2], (cfg.silhouette_confirm_px, count)
+
+
+def test_a_source_whose_epipolar_lines_run_along_the_texture_scores_nothing():
+    """A plane whose paint varies across rows only (seams, stripes): sources beside the reference see it shift
+    along the rows, where nothing changes, so every depth matches; with epipolar_snr they score nothing there,
+    while sources above and below still pin the depth down."""
+    from wing_inspection.core.dense import _plane_sweep
+
+    H, W, f = 64, 80, 100.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    ys = np.arange(-200, 200, dtype=float) / f
+    tex = np.convolve(rng.uniform(40, 220, len(ys)), np.ones(3) / 3, mode="same")
+
+    def view(name, cx, cy):
+        T = np.eye(4)
+        T[:3, 3] = [-cx, -cy, 0.0]
+        g = np.interp((np.arange(H) - H / 2) / f + cy, ys, tex)       # the plane z = 1 seen from (cx, cy, 0)
+        img = np.repeat(np.repeat(g[:, None], W, 1)[..., None], 3, 2)
+        return DenseView(name, np.clip(img + rng.normal(0, 1.0, img.shape), 0, 255).astype(np.uint8), K, T)
+
+    ref = view("ref", 0.0, 0.0)
+    roi = np.zeros((H, W), bool)
+    roi[12:-12, 12:-12] = True
+    got = {}
+    for side, shifts in (("beside", ((0.05, 0.0), (-0.05, 0.0))), ("above", ((0.0, 0.05), (0.0, -0.05)))):
+        sources = [view(f"s{k}", *c) for k, c in enumerate(shifts)]
+        for snr in (0.0, 1.5):
+            cfg = DenseConfig(levels=1, depth_samples=64, min_detail_snr=0.0, epipolar_snr=snr)
+            d, _ = _plane_sweep(ref, sources, roi, (0.8, 1.25), cfg, "cpu")
+            got[side, snr] = (float(np.isfinite(d[roi]).mean()), float((np.abs(d[roi] - 1.0) < 0.005).mean()))
+    print(got)
+    assert got["beside", 0.0][0] > 0.9 and got["beside", 0.0][1] < 0.5    # depths everywhere, most of them wrong
+    assert got["beside", 1.5][0] < 0.02                                      # no depth where nothing pins it
+    assert got["above", 1.5][1] > 0.9 and got["above", 0.0][1] > 0.9        # the well-posed case keeps its depths
+
+
+def test_depths_next_to_the_silhouette_support_no_fill():
+    """Views around a curved skin match their blurred silhouettes the same wrong way and confirm each other: here
+    every view's 6 px band along its silhouette reads 3 % behind a plane. With fill_support_edge_px 7 the hole in
+    the middle is filled from the interior depths only and lands on the plane; without, the band bends the fit."""
+    from wing_inspection.core.dense import DepthMap
+
+    H, W, f = 60, 80, 100.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    views = []
+    for c in (-0.02, 0.0, 0.02):
+        T = np.eye(4)
+        T[0, 3] = -c
+        lab = np.zeros((H, W), np.uint8)
+        lab[10:50, 20:60] = 1
+        views.append(DenseView(f"v{len(views)}", np.zeros((H, W, 3), np.uint8), K, T, lab))
+    band = np.zeros((H, W), bool)
+    band[10:50, 20:60] = True
+    band[16:44, 26:54] = False
+    hole = np.zeros((H, W), bool)
+    hole[22:38, 32:48] = True
+    err = {}
+    for edge in (0.0, 7.0):           # the band's pixels lie 1-6 px from the outside
+        rec = DenseReconstructor(DenseConfig(check_views=2, fill_support_edge_px=edge, fill_radius_px=16))
+        for v in views:
+            rec.add_view(v)
+        for i, v in enumerate(views):
+            d = np.where(v.label > 0, np.where(band, 1.03, 1.0), np.nan).astype(np.float32)
+            d[hole] = np.nan
+            rec.depth_maps[i] = DepthMap(d, np.zeros((H, W, 3), np.float32), np.ones((H, W), np.float32),
+                                         [j for j in range(3) if j != i], 0.0, np.isfinite(d))
+        support = rec._fill_support(1)
+        assert np.isfinite(support[band]).any() == (edge == 0)      # the band is confirmed, so it supports without
+        assert np.isfinite(support[~band & ~hole & (views[1].label > 0)]).mean() > 0.6   # the interior does
+        rec._fill_holes(1, support)
+        filled = rec.depth_maps[1].depth[hole]
+        err[edge] = (float(np.isfinite(filled).mean()), float(np.nanmax(np.abs(filled - 1.0))))
+    assert err[7.0][0] == 1.0 and err[7.0][1] < 1e-4, err
+    assert err[0.0][1] > 2e-3, err             # the band bends the fits (some fail their residual test)
 
 
 def test_views_worked_on_in_parallel_give_what_one_thread_gives_and_torch_threads_come_back(flight):

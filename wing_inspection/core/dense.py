@@ -110,6 +110,17 @@ class DenseConfig:
         "help": "lowest grey-level std of the window once its best linear ramp is removed, in units of the image "
                 "noise (Immerkaer estimate inside the mask): zero-mean NCC cannot tell shifts of a ramp apart "
                 "(smooth shading, highlights), so such windows match at any depth; 0: off"})
+    detail_order: int = field(default=1, metadata={
+        "help": "min_detail_snr's fit removed from each window: 1 its linear ramp, 2 its quadratic surface (the "
+                "curved shading of a small-radius skin, a highlight's crest). Demo flight, undamaged, truth poses, "
+                "2 (session 25): 16 false findings against 13, the tail cone's the same (-6.4 mm), so 1"})
+    epipolar_snr: float = field(default=0.0, metadata={
+        "help": "a source scores a pixel only where the reference window varies along that source's epipolar line: "
+                "the window's std of the grey-level derivative along the line (its mean, a ramp, taken out) must "
+                "reach this many times the image noise. A seam or a silhouette parallel to the line matches at "
+                "any shift along it (the aperture problem). Demo flight, "
+                "undamaged, truth poses, 1.5 (session 25): 17 false findings against 13, the tail cone's the same, "
+                "its views still 7-9 mm behind at 3: that bias is not the aperture problem, so 0 (off)"})
     fill_radius_px: int = field(default=32, metadata={
         "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
                 "filled depths must pass the same multi-view consistency check"})
@@ -128,6 +139,15 @@ class DenseConfig:
     fill_support_ratio: float = field(default=0.4, metadata={
         "help": "... and that share of the check views holding an unoccluded measured depth there (a highlight's "
                 "virtual image, confirmed by the few views that see the highlight, must not carry fills)"})
+    fill_support_edge_px: float = field(default=0.0, metadata={
+        "help": "with fill_from_confirmed: a measured depth this close (px) to its view's silhouette (or the image "
+                "border) supports no fill: the optics blur the background into the edge, and views around a curved "
+                "skin match their blurred edges the same wrong way and confirm each other (the wing tips' supports "
+                "read 3-15 mm behind the skin, the interior ones within 1-3 mm). Demo flights, truth poses, 6 px (session "
+                "25): dense 0.053 / 0.175 % of span against 0.056 / 0.186, but the tips' fills turn from -3.5 mm "
+                "dents into +2.8 to +3.4 mm bumps, 18 false findings undamaged at the adaptive 1.40 mm (13 at a "
+                "fixed 1.6 mm, as without) and the 3 mm dent at y -0.37 is missed (its depth was partly the same "
+                "artefact), so 0 (off)"})
     fill_confirm_fills: bool = field(default=True, metadata={
         "help": "let other views' filled depths confirm a filled depth (else only measured depths do)"})
     hull_fill: bool = field(default=True, metadata={
@@ -777,6 +797,8 @@ class DenseReconstructor:
             count, seen, _ = self._confirm(i, ys, xs, own[ys, xs], True, measured_only=True,
                                            normals=dm.normal[ys, xs])
             k = (count >= self.cfg.fill_support_views) & (count >= self.cfg.fill_support_ratio * seen)
+            if self.cfg.fill_support_edge_px > 0 and self.cfg.use_masks and self.views[i].label is not None:
+                k &= self._inner(i)[ys, xs] >= self.cfg.fill_support_edge_px
             support[ys[k], xs[k]] = own[ys[k], xs[k]]
         return support
 
@@ -1409,6 +1431,13 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         t = s.t - R @ ref.t
         rel.append((torch.tensor(R, dtype=torch.float32, device=device), torch.tensor(t, dtype=torch.float32,
                                                                                         device=device)))
+    epi = []   # per source: the epipole in the reference image (homogeneous, full size), for epipolar_snr
+    sig_full = None
+    if cfg.epipolar_snr > 0:
+        for s in sources:
+            epi.append(ref.K @ (ref.R @ s.center + ref.t))
+        sig_full = noise_sigma if noise_sigma is not None else _noise_sigma(
+            ref_full[0, 0], torch.from_numpy(roi[y0:y1, x0:x1]).to(device))
     near, far = depth_range
     inv_hi, inv_lo = 1.0 / near, 1.0 / far
     n_planes = cfg.depth_samples if step is None else max(2, math.ceil((inv_hi - inv_lo) / step - 1e-9) + 1)
@@ -1474,6 +1503,10 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
                 spread = torch.from_numpy((iy * ww + ix).ravel()).to(device)
         coefs = [_warp_coefficients(tiles.maps(rr), t.cpu().numpy(), s.K, f, *sg.shape[-2:])
                  for rr, (_, t), s, sg in zip(rot_rays, rel, sources, srcs, strict=True)]
+        gates = [None] * len(sources)
+        if epi:
+            gates = [tiles.interior(tiles.maps(g[None])) for g in
+                     _epipolar_texture(rg[0, 0], grid_u, grid_v, epi, k, cfg.epipolar_snr * sig_full * f)]
         if candidates is not None:
             pass  # hypotheses are the candidates (below)
         elif level == 0:
@@ -1512,8 +1545,8 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             chunk = max(1, int(4e6 // max(tiles.pixels, 1)))
             for c0 in range(0, D, chunk):
                 dep = 1.0 / tiles.hyps(hyps_inv[c0:c0 + chunk])                    # d x n x S x S
-                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k, tiles.crop, wt_t, winv_t)
-                           for sg, cf in zip(srcs, coefs, strict=True)]
+                per_src = [_ncc_for_hypotheses(rg_t, mr_t, vr_t, sg, cf, dep, k, tiles.crop, wt_t, winv_t, gt)
+                           for sg, cf, gt in zip(srcs, coefs, gates, strict=True)]
                 # S sources x d x n x S' x S'
                 agg = _mean_of_best(per_src, n_best) if len(per_src) > n_best else torch.stack(per_src, 0).mean(0)
                 tiles.scatter(out[c0:c0 + chunk], agg)
@@ -1584,7 +1617,7 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
         if cfg.min_detail_snr > 0 and level == L - 1:
             sigma = noise_sigma if noise_sigma is not None else _noise_sigma(
                 rg[0, 0], torch.from_numpy(roi[y0:y1, x0:x1]).to(device))
-            keep &= _window_detail(rg[0, 0], vr[0, 0], k) >= cfg.min_detail_snr * sigma
+            keep &= _window_detail(rg[0, 0], vr[0, 0], k, cfg.detail_order) >= cfg.min_detail_snr * sigma
             if mask_full is not None and cfg.contour_band_px > 0:
                 # the windows weigh fewer pixels than the plain window: their own texture must pass too
                 keep &= _weighted_detail(rg[0, 0], mk[0, 0], k) >= cfg.min_detail_snr * sigma
@@ -1597,24 +1630,34 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
     return out_d, out_s
 
 
-def _window_detail(g, var, k: int):
-    """Grey-level std of each k x k window after removing the window's least-squares linear ramp.
+def _window_detail(g, var, k: int, order: int = 1):
+    """Grey-level std of each k x k window after removing the window's least-squares linear ramp (``order`` 2:
+    its best quadratic surface).
 
     A shifted linear ramp is the same ramp plus a constant, which zero-mean NCC ignores: windows whose
     only structure is a gradient (shading across a curved skin, a specular highlight's flank) score high
-    at every depth. What is left after the ramp is the texture that pins the match down.
+    at every depth. What is left after the ramp is the texture that pins the match down. Shading across a
+    small-radius skin (a tail cone) or a highlight's crest is curved as well: the quadratic takes that out too.
     """
     import torch
     import torch.nn.functional as F
 
     r = k // 2
-    x = torch.arange(-r, r + 1, dtype=g.dtype, device=g.device)
-    kx = x[None, :].expand(k, k) / (k * k)
-    ker = torch.stack([kx, kx.T])[:, None]                               # 2 x 1 x k x k
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    X, Y = np.meshgrid(x, x)
+    terms = [X, Y] if order < 2 else [X, Y, X * X, X * Y, Y * Y]
+    # an orthonormal basis (mean inner product over the window) of the terms, orthogonal to the constant: the
+    # energy of a window's projection on it is what the fit removes from its variance
+    basis = []
+    for t in terms:
+        b = t - t.mean()
+        for q in basis:
+            b = b - (b * q).mean() * q
+        basis.append(b / np.sqrt((b * b).mean()))
+    ker = torch.tensor(np.stack(basis) / (k * k), dtype=g.dtype, device=g.device)[:, None]   # T x 1 x k x k
     gp = F.pad(g[None, None], (r, r, r, r), mode="replicate")
-    m = F.conv2d(gp, ker)[0]                                             # window means of g*x and g*y
-    sxx = float(k * (x**2).sum()) / (k * k)                              # mean of x^2 over the window
-    return (var - (m[0] ** 2 + m[1] ** 2) / sxx).clamp_min(0).sqrt()
+    m = F.conv2d(gp, ker)[0]                                             # window means of g * each basis term
+    return (var - (m * m).sum(0)).clamp_min(0).sqrt()
 
 
 def _weighted_detail(g, wt, k: int):
@@ -1770,7 +1813,30 @@ def _warp_coefficients(Rrays, t, Ks: np.ndarray, f: float, Hs: int, Ws: int):
     return Ax, Bx, Ay, By, r2, t2
 
 
-def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=None, winv=None):
+def _epipolar_texture(g, gu, gv, epipoles: list[np.ndarray], k: int, threshold: float) -> list:
+    """Per source, where the k x k window of ``g`` [h x w] varies along the source's epipolar line: the window's
+    std of the derivative along the line (the window's mean derivative, a linear ramp, taken out) reaches
+    ``threshold`` (grey levels per pixel of ``g``). ``gu``, ``gv`` [h x w]: each pixel's full-size coordinates;
+    ``epipoles``: the source centres projected into the reference (homogeneous, full size; the lines through a
+    pixel and its epipole are the epipolar lines, also for an epipole at infinity)."""
+    import torch
+    import torch.nn.functional as F
+
+    gp = F.pad(g[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    dx = 0.5 * (gp[1:-1, 2:] - gp[1:-1, :-2])
+    dy = 0.5 * (gp[2:, 1:-1] - gp[:-2, 1:-1])
+    m = _box(torch.stack([dx, dy, dx * dx, dx * dy, dy * dy])[None], k)[0]
+    cxx, cxy, cyy = m[2] - m[0] * m[0], m[3] - m[0] * m[1], m[4] - m[1] * m[1]
+    out = []
+    for e in epipoles:
+        ex, ey = float(e[0]) - gu * float(e[2]), float(e[1]) - gv * float(e[2])
+        n2 = (ex * ex + ey * ey).clamp_min(1e-12)
+        var = (ex * ex * cxx + 2 * ex * ey * cxy + ey * ey * cyy) / n2
+        out.append(var.clamp_min(0) >= threshold * threshold)
+    return out
+
+
+def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=None, winv=None, gate=None):
     """NCC between reference windows and the source warped by per-pixel depth hypotheses.
 
     ``depths`` [d x n x S x S] (d hypotheses on n tiles); ``rg`` [n x 1 x S x S] the reference grey level,
@@ -1779,7 +1845,8 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=
     the tile, so the window sums need no edge handling. A window counts only when it lies inside the source
     image (its centre half a window in); else -1. Returns [d x n x S' x S'], S' = S - 2 crop.
     With ``wt`` [n x 1 x S x S] (pixel weights) and ``winv`` (1 / their window mean, on the interiors) the window
-    moments are weighted means; ``mr``, ``vr`` must then be weighted the same way.
+    moments are weighted means; ``mr``, ``vr`` must then be weighted the same way. ``gate`` [n x 1 x S' x S']
+    (bool): the pixels this source may score (else -1 at every hypothesis).
 
     In place where it can (buffers written once, no concatenation): 8.6 % faster over a 20-view run than the
     plain expressions (63.4 against 69.4 s, alternating, session 21), the same cloud within float rounding.
@@ -1807,6 +1874,8 @@ def _ncc_for_hypotheses(rg, mr, vr, sg, coef, depths, k: int, crop: int = 0, wt=
         inside = (z[c] > 0) & (gx[c].abs() <= mx) & (gy[c].abs() <= my)
     else:
         inside = (z > 0) & (gx.abs() <= mx) & (gy.abs() <= my)
+    if gate is not None:
+        inside &= gate[:, 0][None]
     warped = F.grid_sample(sg.expand(d * n, -1, -1, -1), grid.reshape(d * n, hh, ww, 2), mode="bilinear",
                            padding_mode="zeros", align_corners=False).reshape(d, n, 1, hh, ww)
     stacked = torch.empty(d, n, 3, hh, ww, dtype=warped.dtype, device=warped.device)
