@@ -34,6 +34,7 @@ dense_node:
     min_texture: 1.0
     min_detail_snr: 2.5
     detail_order: 1
+    centre_window: 0
     epipolar_snr: 0.0
     fill_radius_px: 32
     fill_order: 2

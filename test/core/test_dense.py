@@ -722,6 +722,45 @@ def test_a_source_whose_epipolar_lines_run_along_the_texture_scores_nothing():
     assert got["above", 1.5][1] > 0.9 and got["above", 0.0][1] > 0.9        # the well-posed case keeps its depths
 
 
+def test_centre_window_keeps_only_the_pixels_on_a_lone_seam_of_a_slanted_skin():
+    """A slanted plain skin with one seam: every window that reaches the seam matches on it, so the plain pixels
+    beside it take the seam's depth, off by their distance to it times the slope; with centre_window 3 only the
+    pixels on the seam keep a depth, and those are right."""
+    from wing_inspection.core.dense import _plane_sweep
+
+    H, W, f = 48, 96, 100.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    rng = np.random.default_rng(4)
+    xn = (np.arange(W) - W / 2) / f
+
+    def view(name, cx):
+        t = (1 + cx) / (1 - xn)                           # the plane z = 1 + x along each pixel column's ray
+        X = cx + t * xn
+        g = 200 - 120 * np.exp(-(X / 0.006) ** 2)          # a dark seam along y at x = 0
+        img = np.repeat(np.repeat(g[None], H, 0)[..., None], 3, 2) + rng.normal(0, 1.0, (H, W, 3))
+        T = np.eye(4)
+        T[0, 3] = -cx
+        return DenseView(name, np.clip(img, 0, 255).astype(np.uint8), K, T), np.tile(t, (H, 1))
+
+    ref, truth = view("ref", 0.0)
+    sources = [view(f"s{k}", c)[0] for k, c in enumerate((0.06, -0.06))]
+    roi = np.zeros((H, W), bool)
+    roi[8:-8, 8:-8] = True
+    got = {}
+    for cw in (0, 3):
+        cfg = DenseConfig(levels=1, depth_samples=96, centre_window=cw)
+        d, _ = _plane_sweep(ref, sources, roi, (0.6, 1.6), cfg, "cpu")
+        kept = roi & np.isfinite(d)
+        off = np.abs(np.nonzero(kept)[1] - W / 2)     # each kept pixel's distance to the seam (px)
+        err = np.abs(d - truth)[kept] / truth[kept]
+        got[cw] = (float(off.max()), float(np.median(err[off >= 2])) if (off >= 2).any() else 0.0,
+                   float(np.median(err[off < 2])))
+    print(got)
+    assert got[0][0] >= 4 and got[0][1] > 0.02      # pixels 2-4 px beside the seam kept, off by over 2 %
+    assert got[3][0] <= 2.5                         # only the seam's own pixels keep a depth
+    assert got[3][2] < 0.015 and got[0][2] < 0.015  # and on the seam the depth is close
+
+
 def test_depths_next_to_the_silhouette_support_no_fill():
     """Views around a curved skin match their blurred silhouettes the same wrong way and confirm each other: here
     every view's 6 px band along its silhouette reads 3 % behind a plane. With fill_support_edge_px 7 the hole in

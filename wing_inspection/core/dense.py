@@ -114,6 +114,16 @@ class DenseConfig:
         "help": "min_detail_snr's fit removed from each window: 1 its linear ramp, 2 its quadratic surface (the "
                 "curved shading of a small-radius skin, a highlight's crest). Demo flight, undamaged, truth poses, "
                 "2 (session 25): 16 false findings against 13, the tail cone's the same (-6.4 mm), so 1"})
+    centre_window: int = field(default=0, metadata={
+        "help": "a pixel keeps its depth only if the window this size around it (odd, px) passes min_detail_snr "
+                "as well: a window matches on its strongest feature, so the plain pixels a few px from a seam or a "
+                "silhouette take the feature's depth, wrong by their distance to it times the skin's slope (at "
+                "grazing incidence several mm a pixel: their error maps show red and blue bands either side of "
+                "every seam). Demo flight, undamaged, truth poses, 3 (session 25): dense 0.044 / 0.163 % of span "
+                "against 0.056 / 0.186, the strongest accuracy lever measured, but the hull fills that take over "
+                "read +2.3 to +3.3 mm out (the hull over a wing's upper skin is bounded only by its edges' "
+                "silhouettes), so 19 false findings at a fixed 1.6 mm against 13 (25 at the adaptive 1.20 mm; "
+                "without hull fills 23, the dense cloud 0.055 / 0.181): 0 (off) until the hull fills are tighter"})
     epipolar_snr: float = field(default=0.0, metadata={
         "help": "a source scores a pixel only where the reference window varies along that source's epipolar line: "
                 "the window's std of the grey-level derivative along the line (its mean, a ramp, taken out) must "
@@ -1618,6 +1628,11 @@ def _plane_sweep(ref: DenseView, sources: list[DenseView], roi: np.ndarray, dept
             sigma = noise_sigma if noise_sigma is not None else _noise_sigma(
                 rg[0, 0], torch.from_numpy(roi[y0:y1, x0:x1]).to(device))
             keep &= _window_detail(rg[0, 0], vr[0, 0], k, cfg.detail_order) >= cfg.min_detail_snr * sigma
+            if cfg.centre_window > 0:
+                kc = cfg.centre_window
+                mc = _box(rg, kc)
+                vc = (_box(rg * rg, kc) - mc * mc).clamp_min(0)
+                keep &= _window_detail(rg[0, 0], vc[0, 0], kc) >= cfg.min_detail_snr * sigma
             if mask_full is not None and cfg.contour_band_px > 0:
                 # the windows weigh fewer pixels than the plain window: their own texture must pass too
                 keep &= _weighted_detail(rg[0, 0], mk[0, 0], k) >= cfg.min_detail_snr * sigma
