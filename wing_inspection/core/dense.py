@@ -128,9 +128,9 @@ class DenseConfig:
         "help": "a source scores a pixel only where the reference window varies along that source's epipolar line: "
                 "the window's std of the grey-level derivative along the line (its mean, a ramp, taken out) must "
                 "reach this many times the image noise. A seam or a silhouette parallel to the line matches at "
-                "any shift along it (the aperture problem). Demo flight, "
-                "undamaged, truth poses, 1.5 (session 25): 17 false findings against 13, the tail cone's the same, "
-                "its views still 7-9 mm behind at 3: that bias is not the aperture problem, so 0 (off)"})
+                "any shift along it (the aperture problem). Demo flight, undamaged, truth poses, 1.5 (session 25): "
+                "17 false findings against 13, the tail cone's the same, its views still 7-9 mm behind at 3: that "
+                "bias is not the aperture problem, so 0 (off)"})
     fill_radius_px: int = field(default=32, metadata={
         "help": "fill depth holes of low texture up to this far from measured pixels, inside one part (0: off); "
                 "filled depths must pass the same multi-view consistency check"})
@@ -153,11 +153,11 @@ class DenseConfig:
         "help": "with fill_from_confirmed: a measured depth this close (px) to its view's silhouette (or the image "
                 "border) supports no fill: the optics blur the background into the edge, and views around a curved "
                 "skin match their blurred edges the same wrong way and confirm each other (the wing tips' supports "
-                "read 3-15 mm behind the skin, the interior ones within 1-3 mm). Demo flights, truth poses, 6 px (session "
-                "25): dense 0.053 / 0.175 % of span against 0.056 / 0.186, but the tips' fills turn from -3.5 mm "
-                "dents into +2.8 to +3.4 mm bumps, 18 false findings undamaged at the adaptive 1.40 mm (13 at a "
-                "fixed 1.6 mm, as without) and the 3 mm dent at y -0.37 is missed (its depth was partly the same "
-                "artefact), so 0 (off)"})
+                "read 3-15 mm behind the skin, the interior ones within 1-3 mm). Demo flights, truth poses, 6 px "
+                "(session 25): dense 0.053 / 0.175 % of span against 0.056 / 0.186, but the tips' fills turn from "
+                "-3.5 mm dents into +2.8 to +3.4 mm bumps, 18 false findings undamaged at the adaptive 1.40 mm (13 "
+                "at a fixed 1.6 mm, as without) and the 3 mm dent at y -0.37 is missed (its depth was partly the "
+                "same artefact), so 0 (off)"})
     fill_confirm_fills: bool = field(default=True, metadata={
         "help": "let other views' filled depths confirm a filled depth (else only measured depths do)"})
     hull_fill: bool = field(default=True, metadata={
