@@ -106,8 +106,6 @@ def main() -> None:
 
 def _oracle_dense(views, sparse, dc: DenseConfig, truth, oracle: str):
     """:func:`dense_reconstruct` with the measured depths the truth condemns (``--oracle``) dropped before fusion."""
-    from wing_inspection.core.deviation import signed_distance
-
     kind, _, value = oracle.partition(":")
     if kind not in ("error", "incidence") or not value:
         raise SystemExit(f"--oracle {oracle!r}: give error:MM or incidence:DEG")
@@ -117,20 +115,10 @@ def _oracle_dense(views, sparse, dc: DenseConfig, truth, oracle: str):
         rec.add_view(v)
     rec.set_points(sparse)
     rec.compute_depths(list(range(len(views))))
-    fn = truth.face_normals()
     dropped = total = 0
     for i, dm in rec.depth_maps.items():
-        v = views[i]
-        ys, xs = np.nonzero(np.isfinite(dm.depth) & dm.measured)
-        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
-        X = (rays * dm.depth[ys, xs, None] - v.t) @ v.R
-        d, f = signed_distance(X, truth)
-        if kind == "error":
-            bad = np.abs(d) > limit / 1000.0
-        else:
-            r = X - v.center
-            inc = np.degrees(np.arccos(np.clip(-np.sum(r * fn[f], 1) / np.linalg.norm(r, axis=1), -1, 1)))
-            bad = inc > limit
+        ys, xs, d, inc = _measured_against_truth(views[i], dm, truth)
+        bad = np.abs(d) > limit / 1000.0 if kind == "error" else inc > limit
         dm.depth[ys[bad], xs[bad]] = np.nan
         dm.measured[ys[bad], xs[bad]] = False
         dm.confidence[ys[bad], xs[bad]] = 0
@@ -141,6 +129,21 @@ def _oracle_dense(views, sparse, dc: DenseConfig, truth, oracle: str):
     voxel = dc.voxel_m or rec.auto_voxel()
     return DenseResult(rec.finish(raw, voxel), {views[i].name: dm for i, dm in sorted(rec.depth_maps.items())},
                        dict(rec.skipped), {}, time.perf_counter() - t0, voxel)
+
+
+def _measured_against_truth(v, dm, truth):
+    """View ``v``'s measured depths in ``dm``: their pixels ``ys, xs``, the signed distance (m) of their points to the
+    truth surface and the incidence (deg) of the view's ray on the truth face nearest each."""
+    from wing_inspection.core.deviation import signed_distance
+
+    ys, xs = np.nonzero(np.isfinite(dm.depth) & (dm.measured if dm.measured is not None else True))
+    rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
+    X = (rays * dm.depth[ys, xs, None] - v.t) @ v.R
+    d, f = signed_distance(X, truth)
+    r = X - v.center
+    n = truth.face_normals()[f]
+    inc = np.degrees(np.arccos(np.clip(-np.sum(r * n, 1) / np.linalg.norm(r, axis=1), -1, 1)))
+    return ys, xs, d, inc
 
 
 def error_breakdown(dense, views, truth) -> None:
@@ -163,18 +166,11 @@ def error_breakdown(dense, views, truth) -> None:
                       f"{np.percentile(x, 10):+6.2f} {np.percentile(x, 90):+6.2f}")
     bins = (0, 50, 60, 65, 70, 75, 80, 90)
     acc = [[] for _ in bins[:-1]]
-    fn = truth.face_normals()
     for v in views[::3]:
         dm = dense.depth_maps.get(v.name)
         if dm is None:
             continue
-        ok = np.isfinite(dm.depth) & (dm.measured if dm.measured is not None else True)
-        ys, xs = np.nonzero(ok)
-        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
-        X = (rays * dm.depth[ys, xs, None] - v.t) @ v.R
-        d, f = signed_distance(X, truth)
-        r = X - v.center
-        inc = np.degrees(np.arccos(np.clip(-np.sum(r * fn[f], 1) / np.linalg.norm(r, axis=1), -1, 1)))
+        _, _, d, inc = _measured_against_truth(v, dm, truth)
         near = np.abs(d) < 0.02   # wrong matches aside
         for k, (lo, hi) in enumerate(zip(bins[:-1], bins[1:])):
             acc[k].append(1000 * d[near & (inc >= lo) & (inc < hi)])
