@@ -49,6 +49,8 @@ dense_node:
     hull_max_outside: 2
     hull_search_rel: 0.06
     hull_rim_rel: 0.003
+    hull_min_tangent: 0
+    hull_tangent_px: 2.5
     min_consistent: 3
     min_consistent_ratio: 0.6
     cross_view: false

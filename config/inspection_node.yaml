@@ -27,6 +27,7 @@ inspection_node:
     min_support: 8
     measured_confidence: 0.3
     min_measured: 3
+    measured_only: false
     icp_max_mm: 15.0
     min_overlap: 0.5
     alignment: auto

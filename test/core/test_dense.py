@@ -571,6 +571,55 @@ def test_hull_fills_an_untextured_underside_but_not_a_flat_skin_it_cannot_bound(
             assert inside.sum() > 1000 and np.isfinite(got).mean() == 0
 
 
+def test_tangent_views_tell_a_hull_on_a_convex_skin_from_a_roof_over_a_flat_one():
+    """The hull under a sphere lies where many views' contours cross it (20-26 of the 72 ring views within 2.5 px);
+    the hull over a plate seen only from above is a roof 3-6 cm above its top, cut by a few views' cones (3-10).
+    With hull_min_tangent the sphere's belly still takes the hull's depths."""
+    import cv2
+
+    from wing_inspection.core.dense import DepthMap, _hull_depth, _normals_from_depth, _silhouette_stack, \
+        _tangent_views
+
+    counts = {}
+    for name, shape, i, sel in (("sphere", _sphere(0.1), 3, lambda X: X[:, 2] < -0.05),
+                                ("plate", _plate(0.15, 0.02), 24 + 5,
+                                 lambda X: (np.abs(X[:, :2]).max(1) < 0.06) & (X[:, 2] > 0.009))):
+        views, depths = _ring_views(shape)
+        ref, truth = views[i], depths[i]
+        ys, xs = np.nonzero(np.isfinite(truth))
+        X = (np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(ref.K).T) * truth[ys, xs, None] @ ref.R \
+            - ref.R.T @ ref.t
+        ys, xs, z = ys[sel(X)], xs[sel(X)], truth[ys[sel(X)], xs[sel(X)]]
+        stack = _silhouette_stack([cv2.distanceTransform(np.pad(v.label > 0, 1).astype(np.uint8), cv2.DIST_L2, 5)
+                                   [1:-1, 1:-1] for v in views], "cpu")
+        h = _hull_depth(ref, ys, xs, views, stack, 0.9 * z, 1.1 * z, 2, "cpu")
+        ok = np.isfinite(h)
+        assert ok.mean() > 0.95
+        off = np.median(h[ok] - z[ok])
+        counts[name] = _tangent_views(ref, ys[ok], xs[ok], h[ok], views, stack, 2.5, "cpu")
+        print(name, 1000 * off, np.percentile(counts[name], [5, 50, 95]))
+        assert (abs(off) < 0.002) if name == "sphere" else (off < -0.02)       # the roof stands 2 cm off or more
+    assert np.percentile(counts["sphere"], 5) >= 15 and np.percentile(counts["plate"], 95) <= 12
+    # the belly of the sphere keeps its hull fill with the gate on
+    views, depths = _ring_views(_sphere(0.1))
+    rec = DenseReconstructor(DenseConfig(hull_min_tangent=12))
+    for v in views:
+        rec.add_view(v)
+    i = 5
+    v, truth = views[i], depths[i].astype(np.float32)
+    ys, xs = np.nonzero(np.isfinite(truth))
+    X = (np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(v.K).T) * truth[ys, xs, None] @ v.R - v.R.T @ v.t
+    hole = np.zeros(truth.shape, bool)
+    hole[ys[X[:, 2] < -0.05], xs[X[:, 2] < -0.05]] = True
+    measured = np.isfinite(truth) & ~hole
+    depth = np.where(measured, truth, np.nan).astype(np.float32)
+    rec.depth_maps[i] = DepthMap(depth, _normals_from_depth(depth, v), measured.astype(np.float32), [], 0.0,
+                                 measured.copy())
+    rec._hull_fill(i, depth.copy())
+    inside = hole & rec._roi(v)
+    assert np.isfinite(rec.depth_maps[i].depth[inside]).mean() > 0.85
+
+
 def test_each_part_is_swept_over_its_own_scene_points_depths():
     """The two skins (far part 1 at 1.0 m, near part 2 at 0.85 m): each part's sweep range holds its own scene
     points' depths (+ the margin) inside the view's range; a part with fewer than 10 points keeps the view's. Swept

@@ -109,6 +109,38 @@ def test_interpolated_points_lower_a_findings_confidence(aircraft):
     assert found[0.125][0]["measured_share"] < 0.3 and found[0.125][0]["confidence"] < 0.3
 
 
+def test_measured_only_assesses_only_what_stereo_measured(aircraft):
+    """With measured_only a dent the fills carry (their confidence under measured_confidence) is no finding and its
+    vertices are not assessed, while a measured one is found at the same depth as without."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 150_000, 0.0003, 6)
+    wing = np.nonzero(cloud.parts == 2)[0]
+    centre = cloud.points[wing[np.argmin(np.abs(cloud.points[wing, 1] + 0.25 * PARAMS.span_m))]]
+    r = np.linalg.norm(cloud.points - centre, axis=1) / 0.035
+    patch = r < 1
+    cloud.points[patch] -= (0.004 * (1 - r[patch] ** 2) ** 2)[:, None] * cloud.normals[patch]
+    got = {}
+    for conf in (0.9, 0.125):
+        cloud.confidence[patch] = conf
+        mesh, _ = poisson_mesh(cloud)
+        got[conf] = [compare_to_reference(mesh, ref, DeviationConfig(measured_only=m), cloud) for m in (False, True)]
+    both, only = got[0.9]
+    assert len(both.findings) == len(only.findings) == 1
+    assert abs(both.findings[0]["depth_mm"] - only.findings[0]["depth_mm"]) < 0.2
+    assert both.stats["measured_vertices"] == only.stats["measured_vertices"]
+    both, only = got[0.125]
+    assert len(both.findings) == 1 and only.findings == []
+    # the dent's ~3,800 mm2 (r 35 mm) is left unassessed, the rest of the aircraft is not
+    lost = both.stats["measured_vertices"] - only.stats["measured_vertices"]
+    assert 0 < lost < 0.05 * both.stats["measured_vertices"]
+    hit = np.linalg.norm(only.mesh.vertices - centre, axis=1) < 0.02
+    assert np.isnan(only.deviation_m[hit]).mean() > 0.9
+    with pytest.raises(DeviationError, match="no measured point"):
+        c = LabelledCloud(cloud.points, cloud.colors, cloud.normals, cloud.parts, cloud.views,
+                          np.full(len(cloud), 0.125, np.float32))
+        compare_to_reference(mesh, ref, DeviationConfig(measured_only=True), c)
+
+
 def test_bad_input_becomes_a_report_error(aircraft, tmp_path):
     ref, _, damaged = aircraft
     with pytest.raises(SurfaceError, match="at least"):

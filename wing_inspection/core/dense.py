@@ -169,6 +169,13 @@ class DenseConfig:
         "help": "the hull is searched within this share of the depth around the nearest confirmed depth"})
     hull_rim_rel: float = field(default=0.003, metadata={
         "help": "largest median gap between the hull and a hole's confirmed rim depths (share of the depth)"})
+    hull_min_tangent: int = field(default=0, metadata={
+        "help": "a hull fill keeps a pixel only where at least this many views have its point within "
+                "hull_tangent_px of their silhouette: the hull lies on a convex skin where many views' contours "
+                "cross it, and stands off it (a roof over a wing's upper skin, cut by a few views' cones) where "
+                "few do. 0: off"})
+    hull_tangent_px: float = field(default=2.5, metadata={
+        "help": "hull_min_tangent: how close to a view's silhouette (inside its mask, px) counts as tangent"})
     min_consistent: int = field(default=3, metadata={"help": "other views' depth maps that must agree with a depth"})
     min_consistent_ratio: float = field(default=0.6, metadata={
         "help": "share of the check views that hold an unoccluded depth there which must agree with a depth"})
@@ -933,6 +940,13 @@ class DenseReconstructor:
         if len(ys):
             hull[ys, xs] = hull_at(ys, xs, hull[ys, xs])
             add &= np.isfinite(hull)
+        if cfg.hull_min_tangent > 0:
+            ys, xs = np.nonzero(add)
+            tan = _tangent_views(v, ys + y0, xs + x0, hull[ys, xs], [self.views[j] for j in sil], stack,
+                                 cfg.hull_tangent_px, self.device)
+            add[ys[tan < cfg.hull_min_tangent], xs[tan < cfg.hull_min_tangent]] = False
+            if not add.any():
+                return
         full = np.zeros(v.shape, bool)
         full[crop] = add
         dm.depth = dm.depth.copy()
@@ -1236,6 +1250,33 @@ def _hull_depth(v: DenseView, ys: np.ndarray, xs: np.ndarray, views: list[DenseV
             m = inside(mid[:, None])[:, 0]
             b, a = torch.where(m, mid, b), torch.where(m, a, mid)
         out[sl] = torch.where(ok, b, torch.full_like(b, float("nan"))).cpu().numpy()
+    return out
+
+
+def _tangent_views(v: DenseView, ys: np.ndarray, xs: np.ndarray, depth: np.ndarray, views: list[DenseView], stack,
+                   px: float, device: str) -> np.ndarray:
+    """How many of the ``views`` (their masks in ``stack``, :func:`_silhouette_stack`) hold the point at ``depth``
+    on view ``v``'s ray through pixel (``ys``, ``xs``) inside their mask within ``px`` of its edge."""
+    import torch
+
+    out = np.zeros(len(ys), np.int32)
+    if not len(ys) or not views:
+        return out
+    dist, (H, W), size = stack
+    base = torch.arange(len(views), device=device) * (H * W)
+    P = torch.tensor(np.stack([w.K @ np.asarray(w.cam_from_world, float)[:3, :] for w in views]),
+                     dtype=torch.float32, device=device)                                        # M x 3 x 4
+    rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T @ v.R   # z = 1 in v
+    X = v.center + rays * np.asarray(depth, float)[:, None]
+    chunk = 8192
+    for c0 in range(0, len(ys), chunk):
+        Xc = torch.tensor(X[c0:c0 + chunk], dtype=torch.float32, device=device)
+        h = torch.einsum("mij,nj->nmi", P[:, :, :3], Xc) + P[:, :, 3]                           # n x M x 3
+        uv = h[..., :2] / h[..., 2:].clamp_min(1e-9)
+        inimg = (h[..., 2] > 0) & (uv >= -0.5).all(-1) & (uv < size - 0.5).all(-1)
+        q = uv.round().long()
+        d = dist[base + q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)].float()
+        out[c0:c0 + chunk] = (inimg & (d > 0) & (d <= px)).sum(1).cpu().numpy()
     return out
 
 

@@ -61,6 +61,10 @@ class DeviationConfig:
                 "the mesh, but a vertex's deviation comes from the measured points when it has min_measured of "
                 "them, and a finding's confidence scales with the share of it so measured"})
     min_measured: int = field(default=3, metadata={"help": "measured dense points a vertex needs (see above)"})
+    measured_only: bool = field(default=False, metadata={
+        "help": "a vertex's deviation comes from the measured dense points alone: the fills shape the mesh but "
+                "are not measurements, so a vertex with fewer than min_support measured points within "
+                "support_radius_mm is not assessed (see the stats' measured_vertices)"})
     icp_max_mm: float = field(default=15.0, metadata={"help": "ICP correspondence distance (reference units: mm)"})
     min_overlap: float = field(default=0.5, metadata={"help": "least share of vertices within icp_max_mm after ICP"})
     alignment: str = field(default="auto", metadata={"help": "auto (parts, else FPFH), parts, fpfh, given, none"})
@@ -323,6 +327,10 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     areas = vertex_areas(aligned)
     support = views = None
     measured = np.ones(len(V), bool)   # vertices whose deviation stereo measured (not only hole fills)
+    if cloud is not None and len(cloud) and cfg.measured_only and cloud.confidence is not None:
+        cloud = cloud.select(cloud.confidence >= cfg.measured_confidence)
+        if not len(cloud):
+            raise DeviationError("the dense cloud holds no measured point (only fills): nothing to assess")
     if cloud is not None and len(cloud):
         # robust: the median signed distance of the measured points around each vertex, so Poisson's
         # interpolation over holes and single outliers never make a finding
