@@ -58,6 +58,7 @@ dense_node:
     check_max_angle_deg: 70.0
     geo_px: 2.0
     geo_rel_depth: 0.003
+    geo_depth_gsd: 1.25
     occlusion_gap_rel: 0.05
     voxel_m: 0.0
     mask_erode_px: 2

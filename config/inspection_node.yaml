@@ -24,10 +24,10 @@ inspection_node:
     min_compactness: 0.0
     smooth_iterations: 2
     support_radius_mm: 5.0
-    min_support: 8
+    min_support: 4
     measured_confidence: 0.3
     min_measured: 3
-    measured_only: false
+    measured_only: true
     icp_max_mm: 15.0
     min_overlap: 0.5
     alignment: auto

@@ -87,8 +87,8 @@ def test_undamaged_aircraft_gives_no_finding(aircraft):
 
 def test_interpolated_points_lower_a_findings_confidence(aircraft):
     """A smooth 4 mm dent in the dense cloud is a confident finding when its points were measured; when they are
-    hole fills (confidence under measured_confidence) it is still reported, at the depth the fills give, but its
-    confidence says that stereo did not measure it."""
+    hole fills (confidence under measured_confidence) it is still reported without measured_only, at the depth
+    the fills give, but its confidence says that stereo did not measure it."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 5)
     wing = np.nonzero(cloud.parts == 2)[0]
@@ -100,7 +100,7 @@ def test_interpolated_points_lower_a_findings_confidence(aircraft):
     for conf in (0.9, 0.125):
         cloud.confidence[patch] = conf
         mesh, _ = poisson_mesh(cloud)
-        found[conf] = compare_to_reference(mesh, ref, DeviationConfig(), cloud).findings
+        found[conf] = compare_to_reference(mesh, ref, DeviationConfig(measured_only=False), cloud).findings
         assert len(found[conf]) == 1 and found[conf][0]["kind"] == "dent" and found[conf][0]["part"] == "right_wing"
         assert -5.0 < found[conf][0]["depth_mm"] < -2.5   # smoothed by the 5 mm support and Poisson
         assert np.linalg.norm(found[conf][0]["center_m"] - centre) < 0.01

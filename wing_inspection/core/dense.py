@@ -28,7 +28,7 @@ this is our own MVS, written for a laptop CPU:
    obliquely is bounded by the silhouettes to about a millimetre; a skin the masks do not bound is left empty.
 5. **Geometric consistency** (:meth:`DenseReconstructor.fuse`): a depth survives if at least
    ``min_consistent`` of the ``check_views`` (any overlapping view up to ``check_max_angle_deg``) reproject
-   onto it within ``geo_px`` (their depth sampled bilinearly) and ``geo_rel_depth``, and those are at least
+   onto it within ``geo_px`` (their depth sampled bilinearly) and ``geo_depth_gsd``, and those are at least
    ``min_consistent_ratio`` of the views that hold an unoccluded depth there; its point is the mean of the
    agreeing back-projections.
 6. **Fusion**: one point per ``voxel_m`` voxel (auto: the ground sample distance), with mean colour and
@@ -190,11 +190,14 @@ class DenseConfig:
                 "flight, truth poses, session 24): dense median / p90 0.034 / 0.121 % of span against 0.056 / "
                 "0.186, completeness 88.8 against 91.1 %, but the 20-view ~1 MP set keeps 122,351 points of 355,278"})
     geo_rel_depth: float = field(default=0.003, metadata={
-        "help": "relative depth tolerance of the check (0.003: 4 mm at 1.3 m). 0.0015 (demo flight, truth poses, "
-                "session 24): dense median / p90 0.037 / 0.127 % of span against 0.056 / 0.186, dents sized 0.36 / "
-                "-0.24 mm off against 0.81 / -0.73, 227,470 of the 20-view set's 355,278 points; the noise left is "
-                "lower, so the adaptive finding tolerance falls to 1.24-1.32 mm and 20 false findings come out "
-                "undamaged against 13 (at a fixed 1.6 mm 13 against 13, at 2.0 mm 3 against 8)"})
+        "help": "relative depth tolerance of the check (0.003: 4 mm at 1.3 m) where geo_depth_gsd is 0"})
+    geo_depth_gsd: float = field(default=1.25, metadata={
+        "help": "depth tolerance of the check in the view's ground sample distances (depth / focal length in px), "
+                "so that it follows the depth resolution: 1.25 is 0.0015 of the depth at the demo's 826 px focal "
+                "length and 0.003 at 480 px wide views. Demo flight, truth poses (session 26), against geo_rel_depth "
+                "0.003: dense median / p90 0.037 / 0.127 % of span against 0.056 / 0.186, the dents sized 0.36 / "
+                "-0.24 mm off against 0.81 / -0.73, 454,503 points against 645,266; with DeviationConfig's "
+                "measured_only 9 false findings undamaged and 9 damaged against 13 and 12. 0: geo_rel_depth"})
     occlusion_gap_rel: float = field(default=0.05, metadata={
         "help": "a check view whose surface lies in front of a depth by less than this share of the depth, and "
                 "faces it, disagrees (a highlight's virtual image lies a few mm behind a shiny convex skin); 0: off"})
@@ -706,6 +709,12 @@ class DenseReconstructor:
                     refuse.append(i)
         return {"scale": s, "refuse": sorted(set(refuse)), "recompute": recompute}
 
+    def depth_tolerance(self, i: int) -> float:
+        """The consistency check's relative depth tolerance for view ``i``'s depths (``geo_depth_gsd``)."""
+        if self.cfg.geo_depth_gsd > 0:
+            return self.cfg.geo_depth_gsd / float(self.views[i].K[0, 0])
+        return self.cfg.geo_rel_depth
+
     def _measured_depth(self, j: int) -> np.ndarray:
         dm = self.depth_maps[j]
         return dm.depth if dm.measured is None else np.where(dm.measured, dm.depth, np.nan)
@@ -728,6 +737,7 @@ class DenseReconstructor:
             return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
         v, cfg = self.views[i], self.cfg
+        rel = self.depth_tolerance(i)
         x, y, d_t = t32(xs), t32(ys), t32(d)
         rays = torch.stack([x, y, torch.ones_like(x)], 1) @ t32(np.linalg.inv(v.K).T)
         Xw = (rays * d_t[:, None] - t32(v.t)) @ t32(v.R)
@@ -777,7 +787,7 @@ class DenseReconstructor:
             uvr = Xj @ M_i.T + b_i
             zr = uvr[:, 2]
             err = torch.hypot(uvr[:, 0] / zr - x, uvr[:, 1] / zr - y)
-            good = ok & (err < cfg.geo_px) & ((zr - d_t).abs() < cfg.geo_rel_depth * d_t)
+            good = ok & (err < cfg.geo_px) & ((zr - d_t).abs() < rel * d_t)
             if dmj.measured is not None and not measured_only:
                 good &= filled_ok | torch.from_numpy(dmj.measured).reshape(-1)[pix]
             if sil_i is not None and s.label is not None:
@@ -785,7 +795,7 @@ class DenseReconstructor:
             count += good
             # views that have a depth there and are not occluded in front of the point (a depth beyond it is
             # a disagreement: view j sees through where the point would be)
-            near = dsrc > z * (1 - 3 * cfg.geo_rel_depth)
+            near = dsrc > z * (1 - 3 * rel)
             if facing_test:
                 # ... and a surface just in front of the point, facing view j as the point does, is the same skin
                 # seen where the point is not: the point lies behind the skin (a mirror image), not behind a wing.

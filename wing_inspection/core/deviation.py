@@ -54,14 +54,14 @@ class DeviationConfig:
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
-    min_support: int = field(default=8, metadata={
+    min_support: int = field(default=4, metadata={
         "help": "vertices with fewer dense points around them get no deviation (holes, trimmed borders)"})
     measured_confidence: float = field(default=0.3, metadata={
         "help": "dense points of lower confidence are interpolated (hole fills of textureless skin): they shape "
                 "the mesh, but a vertex's deviation comes from the measured points when it has min_measured of "
                 "them, and a finding's confidence scales with the share of it so measured"})
     min_measured: int = field(default=3, metadata={"help": "measured dense points a vertex needs (see above)"})
-    measured_only: bool = field(default=False, metadata={
+    measured_only: bool = field(default=True, metadata={
         "help": "a vertex's deviation comes from the measured dense points alone: the fills shape the mesh but "
                 "are not measurements, so a vertex with fewer than min_support measured points within "
                 "support_radius_mm is not assessed (see the stats' measured_vertices)"})
