@@ -50,7 +50,7 @@ def _views(args) -> tuple[list, object]:
 def main() -> None:
     import open3d as o3d
 
-    from diag_truth_pose_findings import _dense_config  # beside this script
+    from diag_truth_pose_findings import _config_with  # beside this script
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("point")
@@ -76,7 +76,7 @@ def main() -> None:
         hit = scene.cast_rays(o3d.core.Tensor(np.hstack([o, rays @ v.R]).astype(np.float32)))
         return hit["t_hit"].numpy().astype(float)      # the rays have z = 1: t is the depth
 
-    rec = DenseReconstructor(_dense_config(args.set))
+    rec = DenseReconstructor(_config_with(args.set))
     for v in views:
         rec.add_view(v)
     rec.set_points(sample_surface(truth, 3000, np.random.default_rng(0))[0])

@@ -1,9 +1,10 @@
 """Diagnosis: modules 5-6 on the demo flight with truth poses and truth masks, so only dense and deviation errors
 remain. Prints the dense accuracy, the deviation statistics and the findings graded against the damage list.
 
-Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=value ...] [--matte] [--pose-noise F]
-                                                           [--undamaged] [--flight-seed S]
+Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=value ...] [--dev field=value ...]
+                                                           [--matte] [--pose-noise F] [--undamaged] [--flight-seed S]
   --set        a DenseConfig field, e.g. --set fill_radius_px=0 --set min_detail_snr=0
+  --dev        a DeviationConfig field, e.g. --dev measured_only=false --dev tolerance_mm=1.6
   --matte      render the skin without its specular term (is a finding a highlight's virtual image?)
   --pose-noise camera-centre noise as a share of the span (what pose error alone does to the findings)
   --undamaged  the same flight over the aircraft without damage: every finding is false (issue 9 wants none)
@@ -35,8 +36,8 @@ from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
 
 
-def _dense_config(items: list[str]) -> DenseConfig:
-    base = DenseConfig()
+def _config_with(items: list[str], base=DenseConfig()):
+    """``base`` (a config dataclass) with the ``field=value`` items set."""
     kw = {}
     for item in items:
         key, _, value = item.partition("=")
@@ -48,6 +49,7 @@ def _dense_config(items: list[str]) -> DenseConfig:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--set", action="append", default=[], help="DenseConfig field=value")
+    ap.add_argument("--dev", action="append", default=[], help="DeviationConfig field=value")
     ap.add_argument("--matte", action="store_true")
     ap.add_argument("--pose-noise", type=float, default=0.0)
     ap.add_argument("--undamaged", action="store_true")
@@ -73,7 +75,7 @@ def main() -> None:
             T[:3, 3] = -T[:3, :3] @ c
         views.append(prepare_view(f.image_id, r.rgb, cam, T, r.part))
     sparse, _ = sample_surface(truth, 3000, np.random.default_rng(0))
-    dc = _dense_config(args.set)
+    dc = _config_with(args.set)
     t0 = time.perf_counter()
     dense = dense_reconstruct(views, sparse, dc) if not args.oracle else _oracle_dense(views, sparse, dc, truth,
                                                                                         args.oracle)
@@ -83,7 +85,7 @@ def main() -> None:
           f"p90 {100 * np.percentile(d, 90) / span:.3f} % of span")
     error_breakdown(dense, views, truth)
     mesh, _ = poisson_mesh(dense.cloud, MeshConfig())
-    dev = compare_to_reference(mesh, reference, DeviationConfig(), dense.cloud)
+    dev = compare_to_reference(mesh, reference, _config_with(args.dev, DeviationConfig()), dense.cloud)
     st = dev.stats
     print(f"deviation: median {st['median_abs_mm']:.2f} p90 {st['p90_abs_mm']:.2f} p99 {st['p99_abs_mm']:.2f} mm, "
           f"noise sigma {st['noise_sigma_mm']:.2f} mm, effective tolerance {st['effective_tolerance_mm']:.2f} mm")
