@@ -173,7 +173,10 @@ class DenseConfig:
         "help": "a hull fill keeps a pixel only where at least this many views have its point within "
                 "hull_tangent_px of their silhouette: the hull lies on a convex skin where many views' contours "
                 "cross it, and stands off it (a roof over a wing's upper skin, cut by a few views' cones) where "
-                "few do. 0: off"})
+                "few do (ring views round a sphere: 20-26 of 72 within 2.5 px; over a plate: 3-10). Demo flight, "
+                "undamaged, truth poses, 10 (session 26): with centre_window 3 the hull fills' bumps shrink, 22 "
+                "false findings against 25 (16 against 19 at a fixed 1.6 mm); at the defaults 13 against 13 and "
+                "dense p90 0.191 against 0.186 % of span, so 0 (off)"})
     hull_tangent_px: float = field(default=2.5, metadata={
         "help": "hull_min_tangent: how close to a view's silhouette (inside its mask, px) counts as tangent"})
     min_consistent: int = field(default=3, metadata={"help": "other views' depth maps that must agree with a depth"})
@@ -194,10 +197,11 @@ class DenseConfig:
     geo_depth_gsd: float = field(default=1.25, metadata={
         "help": "depth tolerance of the check in the view's ground sample distances (depth / focal length in px), "
                 "so that it follows the depth resolution: 1.25 is 0.0015 of the depth at the demo's 826 px focal "
-                "length and 0.003 at 480 px wide views. Demo flight, truth poses (session 26), against geo_rel_depth "
-                "0.003: dense median / p90 0.037 / 0.127 % of span against 0.056 / 0.186, the dents sized 0.36 / "
-                "-0.24 mm off against 0.81 / -0.73, 454,503 points against 645,266; with DeviationConfig's "
-                "measured_only 9 false findings undamaged and 9 damaged against 13 and 12. 0: geo_rel_depth"})
+                "length and 0.003 at 480 px wide views (0: geo_rel_depth). Demo flight, truth poses (session 26), "
+                "against geo_rel_depth 0.003: dense median / p90 0.036 / 0.126 % of span against 0.056 / 0.186, "
+                "447,296 points against 645,266; with DeviationConfig's measured_only 11 and 7 false findings on "
+                "two undamaged flights against 13 and 12, 9 damaged against 12, the dents sized 0.37 / 0.74 mm "
+                "off against 0.81 / 0.73"})
     occlusion_gap_rel: float = field(default=0.05, metadata={
         "help": "a check view whose surface lies in front of a depth by less than this share of the depth, and "
                 "faces it, disagrees (a highlight's virtual image lies a few mm behind a shiny convex skin); 0: off"})

@@ -11,8 +11,10 @@
 3. **Findings**: vertices beyond ``tolerance_mm`` form connected regions over the mesh; regions of at
    least ``min_area_mm2`` become findings with part, centre (aircraft frame), extent, area, signed max
    depth and a confidence from point density, view count and the share of the region that stereo measured
-   (the rest of a textureless skin is hole fills, which interpolate). Regions much longer than wide
-   (``min_compactness``) are listed apart as ``elongated``: that is how stereo errors lie on an aircraft. With
+   (the rest of a textureless skin is hole fills, which interpolate; with ``measured_only``, the default, a
+   vertex's deviation comes from the measured points alone and a vertex without enough is not assessed).
+   Regions much longer than wide (``min_compactness``) are listed apart as ``elongated``: that is how stereo
+   errors lie on an aircraft. With
    a reference that has colours (an earlier inspection), colour residuals flag texture-only damage
    (``kind: paint``) the same way.
 """
@@ -64,7 +66,11 @@ class DeviationConfig:
     measured_only: bool = field(default=True, metadata={
         "help": "a vertex's deviation comes from the measured dense points alone: the fills shape the mesh but "
                 "are not measurements, so a vertex with fewer than min_support measured points within "
-                "support_radius_mm is not assessed (see the stats' measured_vertices)"})
+                "support_radius_mm is not assessed (see the stats' measured_vertices). Demo flights, truth poses, "
+                "with DenseConfig.geo_depth_gsd 1.25 (session 26): 11 and 7 false findings on two undamaged flights "
+                "against 21 and 17 with the fills, 9 against 15 damaged, both dents found either way (sized 0.37 / "
+                "0.74 mm off, with the fills 0.66 / 0.52): the fills sag at the wing tips and carry the measured "
+                "depths' biases into the holes"})
     icp_max_mm: float = field(default=15.0, metadata={"help": "ICP correspondence distance (reference units: mm)"})
     min_overlap: float = field(default=0.5, metadata={"help": "least share of vertices within icp_max_mm after ICP"})
     alignment: str = field(default="auto", metadata={"help": "auto (parts, else FPFH), parts, fpfh, given, none"})
