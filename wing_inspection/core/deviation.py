@@ -14,9 +14,8 @@
    (the rest of a textureless skin is hole fills, which interpolate; with ``measured_only``, the default, a
    vertex's deviation comes from the measured points alone and a vertex without enough is not assessed).
    Regions much longer than wide (``min_compactness``) are listed apart as ``elongated``: that is how stereo
-   errors lie on an aircraft. With
-   a reference that has colours (an earlier inspection), colour residuals flag texture-only damage
-   (``kind: paint``) the same way.
+   errors lie on an aircraft. With a reference that has colours (an earlier inspection), colour residuals
+   flag texture-only damage (``kind: paint``) the same way.
 """
 
 from __future__ import annotations
