@@ -736,6 +736,35 @@ def test_silhouette_confirmation_needs_a_view_that_sees_the_point_inside_its_mas
         assert count.tolist() == [edge_count, 2], (cfg.silhouette_confirm_px, count)
 
 
+def test_the_consistency_checks_depth_tolerance_follows_the_ground_sample_distance():
+    """With geo_depth_gsd the check takes a depth within that many pixel footprints (depth / focal length) of the
+    other views': at a 100 px and a 400 px focal length alike, 1.0 footprint off is confirmed and 1.6 is not; the
+    relative tolerance of geo_rel_depth (0.003 at 0) does not follow the resolution."""
+    from wing_inspection.core.dense import DepthMap
+
+    H, W = 60, 80
+    for f in (100.0, 400.0):
+        K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+        views = []
+        for c in (-0.02, 0.0, 0.02):                              # a plane at z = 1 seen by three views
+            T = np.eye(4)
+            T[0, 3] = -c
+            views.append(DenseView(f"v{len(views)}", np.zeros((H, W, 3), np.uint8), K, T, np.ones((H, W), np.uint8)))
+        for gsd in (1.25, 0.0):
+            rec = DenseReconstructor(DenseConfig(check_views=2, geo_depth_gsd=gsd))
+            for v in views:
+                rec.add_view(v)
+            for i in range(3):
+                d = np.ones((H, W), np.float32)
+                rec.depth_maps[i] = DepthMap(d, np.zeros((H, W, 3), np.float32), np.ones((H, W), np.float32),
+                                             [j for j in range(3) if j != i], 0.0, np.ones((H, W), bool))
+            assert rec.depth_tolerance(1) == pytest.approx(1.25 / f if gsd else 0.003)
+            ys, xs = np.array([30, 30]), np.array([40, 40])
+            count, _, _ = rec._confirm(1, ys, xs, np.array([1 + 1.0 / f, 1 + 1.6 / f]), True)
+            want = [2, 0] if gsd or f == 400 else [0, 0]           # 0.003: 1.2 footprints at 400 px, 0.3 at 100
+            assert count.tolist() == want, (f, gsd, count)
+
+
 def test_a_source_whose_epipolar_lines_run_along_the_texture_scores_nothing():
     """A plane whose paint varies across rows only (seams, stripes): sources beside the reference see it shift
     along the rows, where nothing changes, so every depth matches; with epipolar_snr they score nothing there,
