@@ -21,7 +21,7 @@ inspection_node:
     noise_factor: 3.0
     min_area_mm2: 150.0
     min_vertices: 12
-    min_compactness: 0.0
+    min_compactness: 0.35
     smooth_iterations: 2
     support_radius_mm: 5.0
     min_support: 4

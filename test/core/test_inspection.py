@@ -186,8 +186,8 @@ def test_report_json_schema_and_self_contained_html(aircraft, tmp_path):
 def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
     """Stereo errors on an aircraft lie along lines (the fuselage spine, silhouettes, highlight stripes): with
     ``min_compactness`` 0.6, a 4 mm deep groove 16 mm wide and 160 mm long on top of the fuselage is listed as an
-    elongated deviation, not a finding, while a round 4 mm dent on the wing is a finding; with the default (0)
-    both are findings."""
+    elongated deviation, not a finding, while a round 4 mm dent on the wing is a finding; with 0 both are
+    findings; the default (0.35) keeps the dent a finding."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 7)
     p, n = cloud.points, cloud.normals
@@ -210,5 +210,8 @@ def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
     assert len(res.elongated) == 1 and res.elongated[0]["part"] == "fuselage" and res.elongated[0]["kind"] == "dent"
     assert res.elongated[0]["compactness"] < 0.5 and res.elongated[0]["extent_mm"] > 100
     assert res.stats["elongated_regions"] == 1
-    every = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
+    every = compare_to_reference(mesh, ref, DeviationConfig(min_compactness=0.0), cloud)
     assert sorted(f["part"] for f in every.findings) == ["fuselage", "right_wing"] and not every.elongated
+    default = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
+    print(default.findings, default.elongated)
+    assert [f["part"] for f in default.findings if f["kind"] == "dent" and f["compactness"] > 0.8] == ["right_wing"]

@@ -44,14 +44,16 @@ class DeviationConfig:
         "help": "... and beyond this many robust standard deviations (1.4826 MAD) of the measured deviation"})
     min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
     min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
-    min_compactness: float = field(default=0.0, metadata={
+    min_compactness: float = field(default=0.35, metadata={
         "help": "least compactness of a geometric finding (1: round, ~width / length): the larger of its in-plane "
                 "second-moment ratio and 0.9 area / (pi r90^2), r90 the geodesic radius holding 90 % of its area; "
-                "stereo errors on an aircraft lie along lines (silhouettes, the fuselage spine, "
-                "highlight stripes on the cylinders, wing tips) while dents and bumps are compact; longer regions "
-                "are reported as 'elongated' deviations beside the findings. 0 (default): every region is a "
-                "finding; 0.6 removes most false findings with truth poses, but with estimated poses at 640 px a "
-                "12 mm bump read 0.60-0.65 and false regions up to 0.83, so it is not on by default"})
+                "stereo errors on an aircraft lie along lines (silhouettes, the tail's leading edges, the fin "
+                "root, the fuselage beside the tail) while dents and bumps are compact; longer regions are "
+                "reported as 'elongated' deviations beside the findings (0: every region is a finding). With "
+                "measured_only (session 26), the demo flights' false findings read 0.10-0.34 with truth poses "
+                "(flight seed 0; seed 1 has two at 0.40 and 0.55, the damaged flight one at 0.86) and 0.10-0.26 "
+                "with estimated poses, the dents 0.46 / 0.63 and 0.64; a 12 mm bump read 0.60-0.65 with estimated "
+                "poses at 640 px (session 15)"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
