@@ -215,3 +215,40 @@ def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
     default = compare_to_reference(mesh, ref, DeviationConfig(), cloud)
     print(default.findings, default.elongated)
     assert [f["part"] for f in default.findings if f["kind"] == "dent" and f["compactness"] > 0.8] == ["right_wing"]
+
+
+def test_the_baseline_judges_a_dent_against_the_surrounding_skin(aircraft):
+    """A reconstruction whose wings are bent against the reference (tips 6 mm up: a wing's flex, or pose drift)
+    with a 3 mm dent (radius 25 mm) on the right wing at 60 % of the half span: against the reference as aligned
+    the dent carries the bend under it (mis-sized by over 15 %) and the bend itself departs beyond the tolerance;
+    with ``baseline_radius_mm`` 80 the dent, measured against the skin around it as a dent gauge does, is sized
+    within 20 % and nothing else departs inboard of 80 % of the half span. Outboard of that the median's ball is
+    one-sided and lags the bend (the tips keep findings: a known limit of the option, off by default)."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 200_000, 0.0003, 11)
+    p, n = cloud.points, cloud.normals
+    half = 0.5 * PARAMS.span_m
+    wings = np.isin(cloud.parts, (1, 2))
+    p[wings, 2] += 0.006 * (np.abs(p[wings, 1]) / half) ** 2
+    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
+    centre = p[top[np.argmin(np.abs(p[top, 1] + 0.3 * PARAMS.span_m) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
+    r = np.linalg.norm(p - centre, axis=1) / 0.025
+    dent = (r < 1) & (cloud.parts == 2) & (n[:, 2] > 0.5)
+    p[dent] -= (0.003 * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
+    mesh, _ = poisson_mesh(cloud)
+    plain = compare_to_reference(mesh, ref, DeviationConfig(baseline_radius_mm=0), cloud)
+    local = compare_to_reference(mesh, ref, DeviationConfig(baseline_radius_mm=80), cloud)
+    print(plain.findings, local.findings, local.elongated)
+
+    def near(res):
+        return [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - centre) < 0.01]
+
+    def inboard(res):
+        return [f for f in res.findings + res.elongated if abs(f["center_m"][1]) < 0.8 * half]
+
+    assert len(inboard(plain)) > len(near(plain)), "the bend alone departs beyond the tolerance"
+    assert not near(plain) or abs(near(plain)[0]["depth_mm"] + 3.0) > 0.45, "on the bent wing the dent is mis-sized"
+    assert len(near(local)) == 1 and near(local)[0]["kind"] == "dent" and near(local)[0]["part"] == "right_wing"
+    assert abs(near(local)[0]["depth_mm"] + 3.0) < 0.6, near(local)
+    assert inboard(local) == near(local)
+    assert local.stats["baseline_p90_abs_mm"] > 1.0 and "baseline_radius_mm" not in plain.stats   # reported

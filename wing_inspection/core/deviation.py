@@ -55,6 +55,19 @@ class DeviationConfig:
                 "with estimated poses, the dents 0.46 / 0.63 and 0.64; a 12 mm bump read 0.60-0.65 with estimated "
                 "poses at 640 px (session 15)"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
+    baseline_radius_mm: float = field(default=0.0, metadata={
+        "help": "findings are judged against the surrounding skin, as a dent gauge measures a dent: each vertex's "
+                "deviation less the median deviation of the same part's assessed vertices facing the same way "
+                "within this radius (the baseline). It takes out what varies slowly over the aircraft, a "
+                "reconstruction's residual bending (pose drift) or a wing's flex against the reference's shape, "
+                "and leaves what is smaller than the radius; keep it several times the largest dent radius of "
+                "interest (0: off, deviation against the reference as aligned). 80 mm on the demo flights "
+                "(session 27): with estimated poses the deviation noise is mostly such slow bending (sigma 0.84 "
+                "mm, 0.35 after a 20 mm median is taken out), so the adaptive tolerance falls from 2.52 / 2.20 mm to "
+                "1.55 / 1.55 (damaged / undamaged) and the 3 mm dent is found (at 2.07 mm) where it was missed, "
+                "but the fin gains a false finding on each (0 / 0 before); with truth poses 1, 1, 0 false findings "
+                "on three flights against 1, 0, 2, the dents sized 0.23 / 0.65 mm off against 0.37 / 0.74. Off "
+                "until the fin's come out too; the median lags a bend where its ball is one-sided (wing tips)"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -259,6 +272,52 @@ def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[n
     return [idx[lab == k] for k in range(n)]
 
 
+def _tangent_frames(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.where(np.abs(N[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = np.cross(N, a)
+    e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-12)
+    return e1, np.cross(N, e1)
+
+
+def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_vertices: int = 30) -> np.ndarray:
+    """The slowly varying part of the deviation field ``dev`` (NaN: unassessed) at every vertex: on anchors a
+    third of ``radius`` apart, the median of the assessed deviations of the same part within ``radius`` whose
+    normals face within 60 degrees of the anchor's (a wing's other skin, the fin beside the fuselage stay apart);
+    at each vertex the inverse-distance mean of the nearest such anchors (NaN where none reaches)."""
+    from scipy.spatial import cKDTree
+
+    V = mesh.vertices
+    N = mesh.vertex_normals()
+    part = mesh.vertex_part
+    ok = np.isfinite(dev)
+    out = np.full(len(V), np.nan)
+    if ok.sum() < min_vertices:
+        return out
+    idx_ok = np.nonzero(ok)[0]
+    keys = np.c_[np.floor(V[ok] / (radius / 3.0)).astype(np.int64), part[ok], np.round(N[ok] * 1.5).astype(np.int64)]
+    _, first = np.unique(keys, axis=0, return_index=True)
+    anchors = idx_ok[first]
+    aval = np.full(len(anchors), np.nan)
+    for k, (a, nb) in enumerate(zip(anchors, cKDTree(V[ok]).query_ball_point(V[anchors], radius))):
+        j = idx_ok[np.asarray(nb, int)]
+        j = j[(part[j] == part[a]) & (N[j] @ N[a] > 0.5)]
+        if len(j) >= min_vertices:
+            aval[k] = np.median(dev[j])
+    good = np.isfinite(aval)
+    anchors, aval = anchors[good], aval[good]
+    if not len(anchors):
+        return out
+    dist, nn = cKDTree(V[anchors]).query(V, k=min(8, len(anchors)), distance_upper_bound=1.5 * radius)
+    if dist.ndim == 1:
+        dist, nn = dist[:, None], nn[:, None]
+    nn = np.minimum(nn, len(anchors) - 1)
+    same = np.isfinite(dist) & (part[anchors][nn] == part[:, None]) & (np.einsum("nkj,nj->nk", N[anchors][nn], N) > 0.5)
+    w = np.where(same, 1.0 / np.maximum(dist, 1e-3 * radius), 0.0)
+    wsum = w.sum(1)
+    out[wsum > 0] = (w * aval[nn]).sum(1)[wsum > 0] / wsum[wsum > 0]
+    return out
+
+
 def _compactness(mesh: LabelledMesh, region: np.ndarray, areas: np.ndarray, center: np.ndarray,
                  adjacency=None) -> float:
     """How round a region is *on the surface*: ``0.9 A / (pi r90^2)``, with ``r90`` the geodesic radius (along
@@ -371,6 +430,12 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
             num = adj @ np.where(fin, dev, 0) + np.where(fin, dev, 0)
             cnt = adj @ fin.astype(float) + fin
             dev = np.where(fin, num / np.maximum(cnt, 1), np.nan)
+    baseline_abs = None
+    if cfg.baseline_radius_mm > 0:
+        base = local_baseline(aligned, dev, cfg.baseline_radius_mm / 1000.0)
+        have = np.isfinite(base)
+        baseline_abs = np.abs(base[have & np.isfinite(dev)]) * 1000
+        dev = np.where(have, dev - np.where(have, base, 0.0), dev)
     fin = dev[np.isfinite(dev)]
     sigma = 1.4826 * float(np.median(np.abs(fin - np.median(fin)))) if len(fin) else 0.0
     tol = max(cfg.tolerance_mm / 1000.0, cfg.noise_factor * sigma)
@@ -401,5 +466,9 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
              "p99_abs_mm": float(np.percentile(absd, 99)), "beyond_tolerance": float(np.mean(absd > cfg.tolerance_mm)),
              "tolerance_mm": cfg.tolerance_mm, "noise_sigma_mm": sigma * 1000, "effective_tolerance_mm": tol * 1000,
              "elongated_regions": len(elongated), "min_compactness": cfg.min_compactness}
+    if baseline_abs is not None and len(baseline_abs):
+        stats.update({"baseline_radius_mm": cfg.baseline_radius_mm,
+                      "baseline_median_abs_mm": float(np.median(baseline_abs)),
+                      "baseline_p90_abs_mm": float(np.percentile(baseline_abs, 90))})
     elongated.sort(key=lambda f: -abs(f["depth_mm"]))
     return DeviationResult(aligned, dev, findings, al, stats, elongated)
