@@ -23,7 +23,8 @@ inspection_node:
     min_vertices: 12
     min_compactness: 0.35
     smooth_iterations: 2
-    baseline_radius_mm: 0.0
+    edge_margin_mm: 10.0
+    baseline_radius_mm: 80.0
     support_radius_mm: 5.0
     min_support: 4
     measured_confidence: 0.3

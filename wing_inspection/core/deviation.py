@@ -55,7 +55,17 @@ class DeviationConfig:
                 "with estimated poses, the dents 0.46 / 0.63 and 0.64; a 12 mm bump read 0.60-0.65 with estimated "
                 "poses at 640 px (session 15)"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
-    baseline_radius_mm: float = field(default=0.0, metadata={
+    edge_margin_mm: float = field(default=10.0, metadata={
+        "help": "vertices this close to an edge of the reference (a wing tip, a leading or trailing edge, the "
+                "fin's top: its normals turn by over 60 degrees within 10 mm) or to a junction of two parts are not "
+                "assessed: every view sees such places near its silhouette or past the other part, and stereo "
+                "there is least reliable; the share left out is in the stats (0: off). Demo flights (session 27), "
+                "10 mm (16-17 % of the vertices) with baseline_radius_mm 80: no false finding on any of five "
+                "flights (estimated poses damaged / undamaged, truth poses one damaged and two undamaged) against "
+                "1 / 1 / 1 / 1 / 0 with the baseline alone and 0 / 0 / 1 / 0 / 2 with neither; the 3 mm dent found "
+                "with estimated poses (2.16 mm deep; missed with neither), the dents with truth poses 0.25 / 0.69 "
+                "mm off. A dent on an edge or a junction is not assessed"})
+    baseline_radius_mm: float = field(default=80.0, metadata={
         "help": "findings are judged against the surrounding skin, as a dent gauge measures a dent: each vertex's "
                 "deviation less the median deviation of the same part's assessed vertices facing the same way "
                 "within this radius (the baseline). It takes out what varies slowly over the aircraft, a "
@@ -65,9 +75,10 @@ class DeviationConfig:
                 "(session 27): with estimated poses the deviation noise is mostly such slow bending (sigma 0.84 "
                 "mm, 0.35 after a 20 mm median is taken out), so the adaptive tolerance falls from 2.52 / 2.20 mm to "
                 "1.55 / 1.55 (damaged / undamaged) and the 3 mm dent is found (at 2.07 mm) where it was missed, "
-                "but the fin gains a false finding on each (0 / 0 before); with truth poses 1, 1, 0 false findings "
-                "on three flights against 1, 0, 2, the dents sized 0.23 / 0.65 mm off against 0.37 / 0.74. Off "
-                "until the fin's come out too; the median lags a bend where its ball is one-sided (wing tips)"})
+                "but alone the fin gains a false finding on each (0 / 0 before); with truth poses 1, 1, 0 false "
+                "findings on three flights against 1, 0, 2, the dents sized 0.23 / 0.65 mm off against 0.37 / 0.74. "
+                "With edge_margin_mm those go (see there). 120 or 150 mm lose the 3 mm dent again with estimated "
+                "poses. The median lags a bend where its ball is one-sided (the wing tips, in the edge margin)"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -279,6 +290,38 @@ def _tangent_frames(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(N, e1)
 
 
+def edge_zone(reference: LabelledMesh, points: np.ndarray, margin: float, radius: float = 0.01,
+              turn_deg: float = 60.0) -> np.ndarray:
+    """Which ``points`` lie within ``margin`` of an edge of ``reference`` (a vertex whose neighbours within about
+    ``radius`` along the mesh, as many edge rings as its median edge length takes, hold normals turned by over
+    ``turn_deg`` from its own: along the surface, so a thin wing's other skin does not count) or of a junction (a
+    vertex with another part's vertex within ``radius``)."""
+    from scipy.sparse import identity
+    from scipy.spatial import cKDTree
+
+    V, N, part = reference.vertices, reference.vertex_normals(), reference.vertex_part
+    f = reference.faces
+    edge_len = float(np.median(np.linalg.norm(V[f[:, 0]] - V[f[:, 1]], axis=1)))
+    rings = int(np.clip(round(radius / max(edge_len, 1e-12)), 1, 6))
+    A = (_vertex_adjacency(reference) + identity(len(V), format="csr")).tocsr()
+    R = A
+    for _ in range(rings - 1):
+        R = (R @ A).tocsr()
+    R = R.tocoo()
+    low = np.ones(len(V))
+    np.minimum.at(low, R.row, np.sum(N[R.row] * N[R.col], axis=1))
+    edge = low < np.cos(np.radians(turn_deg))
+    for p in np.unique(part):   # junctions: another part within radius
+        mine = part == p
+        if (~mine).any():
+            d, _ = cKDTree(V[~mine]).query(V[mine], k=1, distance_upper_bound=radius)
+            edge[np.nonzero(mine)[0][np.isfinite(d)]] = True
+    if not edge.any():
+        return np.zeros(len(points), bool)
+    d, _ = cKDTree(V[edge]).query(points, k=1, distance_upper_bound=margin)
+    return np.isfinite(d)
+
+
 def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_vertices: int = 30) -> np.ndarray:
     """The slowly varying part of the deviation field ``dev`` (NaN: unassessed) at every vertex: on anchors a
     third of ``radius`` apart, the median of the assessed deviations of the same part within ``radius`` whose
@@ -430,6 +473,11 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
             num = adj @ np.where(fin, dev, 0) + np.where(fin, dev, 0)
             cnt = adj @ fin.astype(float) + fin
             dev = np.where(fin, num / np.maximum(cnt, 1), np.nan)
+    edge_share = 0.0
+    if cfg.edge_margin_mm > 0:
+        near_edge = edge_zone(reference, V, cfg.edge_margin_mm / 1000.0)
+        edge_share = float(np.mean(near_edge))
+        dev = np.where(near_edge, np.nan, dev)
     baseline_abs = None
     if cfg.baseline_radius_mm > 0:
         base = local_baseline(aligned, dev, cfg.baseline_radius_mm / 1000.0)
@@ -465,7 +513,8 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     stats = {"vertices": int(len(V)), "measured_vertices": int(len(absd)), "median_abs_mm": float(np.median(absd)), "p90_abs_mm": float(np.percentile(absd, 90)),
              "p99_abs_mm": float(np.percentile(absd, 99)), "beyond_tolerance": float(np.mean(absd > cfg.tolerance_mm)),
              "tolerance_mm": cfg.tolerance_mm, "noise_sigma_mm": sigma * 1000, "effective_tolerance_mm": tol * 1000,
-             "elongated_regions": len(elongated), "min_compactness": cfg.min_compactness}
+             "elongated_regions": len(elongated), "min_compactness": cfg.min_compactness,
+             "edge_margin_mm": cfg.edge_margin_mm, "edge_zone_share": edge_share}
     if baseline_abs is not None and len(baseline_abs):
         stats.update({"baseline_radius_mm": cfg.baseline_radius_mm,
                       "baseline_median_abs_mm": float(np.median(baseline_abs)),
