@@ -14,7 +14,10 @@
    (the rest of a textureless skin is hole fills, which interpolate; with ``measured_only``, the default, a
    vertex's deviation comes from the measured points alone and a vertex without enough is not assessed).
    Regions much longer than wide (``min_compactness``) are listed apart as ``elongated``: that is how stereo
-   errors lie on an aircraft. With a reference that has colours (an earlier inspection), colour residuals
+   errors lie on an aircraft. Vertices near the reference's edges and part junctions (``edge_margin_mm``) are
+   not assessed, and a finding is judged against the surrounding skin (``baseline_radius_mm``: the deviation
+   less its local median), as a dent gauge measures a dent, so a slow bend of the reconstruction (pose drift)
+   or of the aircraft (a wing's flex) is no finding and does not size one. With a reference that has colours (an earlier inspection), colour residuals
    flag texture-only damage (``kind: paint``) the same way.
 """
 
@@ -63,8 +66,10 @@ class DeviationConfig:
                 "10 mm (16-17 % of the vertices) with baseline_radius_mm 80: no false finding on any of five "
                 "flights (estimated poses damaged / undamaged, truth poses one damaged and two undamaged) against "
                 "1 / 1 / 1 / 1 / 0 with the baseline alone and 0 / 0 / 1 / 0 / 2 with neither; the 3 mm dent found "
-                "with estimated poses (2.16 mm deep; missed with neither), the dents with truth poses 0.25 / 0.69 "
-                "mm off. A dent on an edge or a junction is not assessed"})
+                "with estimated poses (1.84 mm deep; missed with neither), the dents with truth poses 0.25 / 0.69 "
+                "mm off. Chosen on those five; a sixth flight held out (truth poses, flight seed 2, undamaged): 0 "
+                "false findings against 2 with neither and 1 with the baseline alone. Alone, the margin leaves "
+                "0 / 0 / 1 / 1 / 1. A dent on an edge or a junction is not assessed"})
     baseline_radius_mm: float = field(default=80.0, metadata={
         "help": "findings are judged against the surrounding skin, as a dent gauge measures a dent: each vertex's "
                 "deviation less the median deviation of the same part's assessed vertices facing the same way "

@@ -107,6 +107,13 @@ def inspect_cloud(cloud: LabelledCloud, out_dir: str | Path, report: Report, ref
     report.findings = dev.findings
     report.add_section("alignment", dev.alignment.to_dict())
     report.add_section("deviation", dev.stats)
+    if dev.stats.get("edge_zone_share"):
+        report.add_section("not assessed", {
+            "note": f"{100 * dev.stats['edge_zone_share']:.0f} % of the mesh vertices lie within "
+                    f"{dev.stats['edge_margin_mm']:g} mm of an edge of the reference (wing tips, leading and "
+                    "trailing edges, the fin's top) or of a junction of two parts (edge_margin_mm): stereo sees "
+                    "them at its silhouettes and is not trusted there, so they get no deviation; inspect them by "
+                    "eye", "share": dev.stats["edge_zone_share"]})
     if dev.elongated:
         # kept in the report for the inspector, not counted as damage: most are stereo errors along lines
         report.add_section("elongated deviations", {
