@@ -17,8 +17,8 @@
    errors lie on an aircraft. Vertices near the reference's edges and part junctions (``edge_margin_mm``) are
    not assessed, and a finding is judged against the surrounding skin (``baseline_radius_mm``: the deviation
    less its local median), as a dent gauge measures a dent, so a slow bend of the reconstruction (pose drift)
-   or of the aircraft (a wing's flex) is no finding and does not size one. With a reference that has colours (an earlier inspection), colour residuals
-   flag texture-only damage (``kind: paint``) the same way.
+   or of the aircraft (a wing's flex) is no finding and does not size one. With a reference that has colours
+   (an earlier inspection), colour residuals flag texture-only damage (``kind: paint``) the same way.
 """
 
 from __future__ import annotations
@@ -288,13 +288,6 @@ def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[n
     return [idx[lab == k] for k in range(n)]
 
 
-def _tangent_frames(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    a = np.where(np.abs(N[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    e1 = np.cross(N, a)
-    e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-12)
-    return e1, np.cross(N, e1)
-
-
 def edge_zone(reference: LabelledMesh, points: np.ndarray, margin: float, radius: float = 0.01,
               turn_deg: float = 60.0) -> np.ndarray:
     """Which ``points`` lie within ``margin`` of an edge of ``reference`` (a vertex whose neighbours within about
@@ -342,7 +335,8 @@ def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_verti
     if ok.sum() < min_vertices:
         return out
     idx_ok = np.nonzero(ok)[0]
-    keys = np.c_[np.floor(V[ok] / (radius / 3.0)).astype(np.int64), part[ok], np.round(N[ok] * 1.5).astype(np.int64)]
+    keys = np.c_[np.floor(V[ok] / (radius / 3.0)).astype(np.int64), part[ok],
+                 np.round(N[ok] * 1.5).astype(np.int64)]   # anchors: one per cell, part and facing
     _, first = np.unique(keys, axis=0, return_index=True)
     anchors = idx_ok[first]
     aval = np.full(len(anchors), np.nan)
@@ -359,7 +353,8 @@ def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_verti
     if dist.ndim == 1:
         dist, nn = dist[:, None], nn[:, None]
     nn = np.minimum(nn, len(anchors) - 1)
-    same = np.isfinite(dist) & (part[anchors][nn] == part[:, None]) & (np.einsum("nkj,nj->nk", N[anchors][nn], N) > 0.5)
+    same = (np.isfinite(dist) & (part[anchors][nn] == part[:, None])
+            & (np.einsum("nkj,nj->nk", N[anchors][nn], N) > 0.5))
     w = np.where(same, 1.0 / np.maximum(dist, 1e-3 * radius), 0.0)
     wsum = w.sum(1)
     out[wsum > 0] = (w * aval[nn]).sum(1)[wsum > 0] / wsum[wsum > 0]
