@@ -44,6 +44,9 @@ class PipelineConfig:
                 "at 2048, ~0.8 s at 1024), pose accuracy too (demo flight: 0.134 % of span at 2048, 0.209 % at 1024)"})
     refine_keypoints: bool = field(default=True, metadata={
         "help": "refine matched keypoints against earlier views (core/keypoint_refine.py; demo poses 0.16 -> 0.08 %)"})
+    feature_study_images: int = field(default=4, metadata={
+        "help": "images (spread over the flight, taken as adjacent pairs) of the report's feature study, the "
+                "paper's Table 1 and Fig. 13 with the pipeline's extractor (0: skip)"})
     use_masks: bool = field(default=True, metadata={
         "help": "segment the parts and densify inside them; off: no segmentation, dense on whole images "
                 "(scenes that are not aircraft, Fig. 17a)"})
@@ -111,6 +114,39 @@ def calibrate_from_bag(bag: Path, topics: dict[str, str], out: Path, board: tupl
     return cams
 
 
+def _feature_study(report, images: dict, stamps: dict, feature_cfg, n: int, out: Path) -> None:
+    """Module 2's figures in the report: the paper's Table 1 (keypoints against the confidence threshold v1) and
+    Fig. 13 (cumulative share of mutual nearest-neighbour matches under the distance v2) on ``n`` consecutive
+    images of one drone from the middle of its flight (adjacent images form the pairs, as in the paper), and
+    Fig. 11c (the first pair's matches traced)."""
+    from wing_inspection.core.feature_study import study_features, write_study
+
+    t0 = time.perf_counter()
+    drones: dict[str, list[str]] = {}
+    for i in sorted(images, key=lambda i: (stamps[i], i)):
+        drones.setdefault(i.split("/")[0], []).append(i)
+    seq = max(drones.values(), key=len)
+    start = max(0, (len(seq) - n) // 2)
+    names = seq[start:start + n]
+    try:
+        study = study_features([(i, images[i]) for i in names], feature_cfg)
+    except WingInspectionError as err:
+        report.add_error("features", str(err))
+        return
+    paths = write_study(study, [(i, images[i]) for i in names], out)
+    report.add_section("features", {
+        "extractor": study["extractor"], "images": names, "pairs": study["pairs"],
+        "table1": [{k: r[k] for k in ("v1", "keypoints_mean", "matches", "share_nnd_below_0.5")}
+                   for r in study["table1"]],
+        "fig13_share_below_v2": {str(c["v2"]): round(c["share"], 4) for c in study["fig13"]},
+        "seconds": round(time.perf_counter() - t0, 1)})
+    report.add_figure("features", "keypoints against v1 (Table 1) and the cumulative NN-distance distribution "
+                                  "(Fig. 13)", paths["plot"])
+    if paths["trace"].exists():
+        report.add_figure("features", f"{names[0]}: mutual-NN matches to {names[1]}, blue close, red far "
+                                      "(Fig. 11c)", paths["trace"])
+
+
 def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = PipelineConfig(),
                  board: tuple[int, int, float] | None = None, truth_dir: Path | None = None) -> dict[str, Any]:
     """All stages on ``bag`` into ``out`` (see the module doc); returns the report paths and results."""
@@ -166,14 +202,16 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
 
     print("[pipeline] modules 2+3: features, matches, poses")
     t0 = time.perf_counter()
+    feature_cfg = FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints,
+                                refine_keypoints=cfg.refine_keypoints)
+    if cfg.feature_study_images > 1:
+        _feature_study(report, images, flight["stamps"], feature_cfg, cfg.feature_study_images, out / "features")
     per_image_cam = {i: cams[i.split("/")[0]] for i in images}
     # one time-ordered stream: drones flying together interleave, so neighbours in time are cross-drone pairs;
     # window 2 + 2 retrieved: as accurate as window 4 on the demo flight (0.140 against 0.134 % of span) in 57 % of
     # the LightGlue pairs
     stream = {"flight": sorted(images, key=lambda i: (flight["stamps"][i], i))}
-    model = run_sparse(images, per_image_cam, stream, out / "sparse",
-                       FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints,
-                                     refine_keypoints=cfg.refine_keypoints),
+    model = run_sparse(images, per_image_cam, stream, out / "sparse", feature_cfg,
                        pair_cfg=PairConfig(mode="sequential", window=2, retrieval_k=2))
     timings["poses"] = time.perf_counter() - t0
     memory["poses"] = meter.take()
