@@ -252,3 +252,33 @@ def test_the_baseline_judges_a_dent_against_the_surrounding_skin(aircraft):
     assert abs(near(local)[0]["depth_mm"] + 3.0) < 0.6, near(local)
     assert inboard(local) == near(local)
     assert local.stats["baseline_p90_abs_mm"] > 1.0 and "baseline_radius_mm" not in plain.stats   # reported
+
+
+
+def test_a_wide_dent_is_sized_against_the_skin_beside_it(aircraft):
+    """A dent wide for the baseline (radius 70 mm, 6 mm deep, on a wing chord of ~140 mm, baseline radius 80 mm)
+    fills most of its own baseline's ball, so one plain median sinks into it and the dent reads shallow (5.07 mm
+    when written) and off-centre; with ``baseline_passes`` 3 (default 1: see its help) each pass leaves the
+    candidate damage out of the next median, and the dent is found once, centred within 1 % of the span and
+    sized within 10 % (5.70 mm)."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 200_000, 0.0003, 13)
+    p, n = cloud.points, cloud.normals
+    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
+    centre = p[top[np.argmin(np.abs(p[top, 1] + 0.15 * PARAMS.span_m) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
+    r = np.linalg.norm(p - centre, axis=1) / 0.07
+    dent = (cloud.parts == 2) & (n[:, 2] > 0.5) & (r < 1)
+    p[dent] -= (0.006 * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
+    mesh, _ = poisson_mesh(cloud)
+
+    def near(cfg):
+        res = compare_to_reference(mesh, ref, cfg, cloud)
+        print(cfg.baseline_passes, res.findings, res.elongated)
+        return [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - centre) < 0.07]
+
+    found = near(DeviationConfig(baseline_passes=3))
+    assert len(found) == 1 and found[0]["kind"] == "dent" and found[0]["part"] == "right_wing", found
+    assert np.linalg.norm(np.array(found[0]["center_m"]) - centre) < 0.01 * PARAMS.span_m, found
+    assert abs(found[0]["depth_mm"] + 6.0) < 0.6, found
+    one_pass = near(DeviationConfig(baseline_passes=1))
+    assert len(one_pass) == 1 and one_pass[0]["depth_mm"] > found[0]["depth_mm"] + 0.4, one_pass

@@ -84,6 +84,16 @@ class DeviationConfig:
                 "findings on three flights against 1, 0, 2, the dents sized 0.23 / 0.65 mm off against 0.37 / 0.74. "
                 "With edge_margin_mm those go (see there). 120 or 150 mm lose the 3 mm dent again with estimated "
                 "poses. The median lags a bend where its ball is one-sided (the wing tips, in the edge margin)"})
+    baseline_passes: int = field(default=1, metadata={
+        "help": "passes of the local baseline: after each, the vertices more than half the tolerance from it "
+                "(candidate damage) are left out of the next, so a dent or bump filling most of the baseline's "
+                "ball does not pull its own baseline and read shallow and off-centre (1: one plain median). A 70 "
+                "mm wide, 6 mm dent on a 140 mm chord reads 5.07 mm with 1 pass, 5.70 with 3 (the test); the "
+                "small test flight's 12 mm dent 6.4 -> 7.9 mm. But at the tolerance's floor (truth poses) the "
+                "trimmed baseline lets noise regions grow: demo flights (session 28), 2 or 3 passes give 2 false "
+                "findings on one undamaged flight (seed 1) and 3 passes one on the estimated-pose damaged flight, "
+                "where 1 pass has none on six; the 3 and 4 mm dents move by under 0.25 mm. For damage wider than "
+                "half the baseline radius"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -361,6 +371,28 @@ def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_verti
     return out
 
 
+def _tolerance(dev: np.ndarray, cfg: DeviationConfig) -> tuple[float, float]:
+    """(noise sigma, effective tolerance) in metres of a deviation field: 1.4826 MAD of its assessed values."""
+    fin = dev[np.isfinite(dev)]
+    sigma = 1.4826 * float(np.median(np.abs(fin - np.median(fin)))) if len(fin) else 0.0
+    return sigma, max(cfg.tolerance_mm / 1000.0, cfg.noise_factor * sigma)
+
+
+def _robust_baseline(mesh: LabelledMesh, dev: np.ndarray, cfg: DeviationConfig) -> np.ndarray:
+    """:func:`local_baseline` over ``cfg.baseline_passes`` passes, each leaving out the vertices beyond half the
+    tolerance from the previous one: the damage itself no longer lifts the median it is judged against, while the
+    noise, cut on both sides alike, leaves the median where it was."""
+    radius = cfg.baseline_radius_mm / 1000.0
+    base = local_baseline(mesh, dev, radius)
+    for _ in range(max(cfg.baseline_passes, 1) - 1):
+        resid = dev - np.where(np.isfinite(base), base, 0.0)
+        _, tol = _tolerance(resid, cfg)
+        keep = np.abs(np.nan_to_num(resid, nan=np.inf)) <= 0.5 * tol
+        nxt = local_baseline(mesh, np.where(keep, dev, np.nan), radius)
+        base = np.where(np.isfinite(nxt), nxt, base)   # where the candidates leave too few, the last pass
+    return base
+
+
 def _compactness(mesh: LabelledMesh, region: np.ndarray, areas: np.ndarray, center: np.ndarray,
                  adjacency=None) -> float:
     """How round a region is *on the surface*: ``0.9 A / (pi r90^2)``, with ``r90`` the geodesic radius (along
@@ -480,13 +512,11 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         dev = np.where(near_edge, np.nan, dev)
     baseline_abs = None
     if cfg.baseline_radius_mm > 0:
-        base = local_baseline(aligned, dev, cfg.baseline_radius_mm / 1000.0)
+        base = _robust_baseline(aligned, dev, cfg)
         have = np.isfinite(base)
         baseline_abs = np.abs(base[have & np.isfinite(dev)]) * 1000
         dev = np.where(have, dev - np.where(have, base, 0.0), dev)
-    fin = dev[np.isfinite(dev)]
-    sigma = 1.4826 * float(np.median(np.abs(fin - np.median(fin)))) if len(fin) else 0.0
-    tol = max(cfg.tolerance_mm / 1000.0, cfg.noise_factor * sigma)
+    sigma, tol = _tolerance(dev, cfg)
     findings, elongated = [], []
     for sign, kind in ((-1, "dent"), (1, "bump")):
         signed = np.nan_to_num(sign * dev, nan=0.0)
