@@ -45,8 +45,8 @@ class PipelineConfig:
     refine_keypoints: bool = field(default=True, metadata={
         "help": "refine matched keypoints against earlier views (core/keypoint_refine.py; demo poses 0.16 -> 0.08 %)"})
     feature_study_images: int = field(default=4, metadata={
-        "help": "images (spread over the flight, taken as adjacent pairs) of the report's feature study, the "
-                "paper's Table 1 and Fig. 13 with the pipeline's extractor (0: skip)"})
+        "help": "consecutive images of one drone, from the middle of its flight, in the report's feature study "
+                "(the paper's Table 1 and Fig. 13 with the pipeline's extractor; 0: skip)"})
     use_masks: bool = field(default=True, metadata={
         "help": "segment the parts and densify inside them; off: no segmentation, dense on whole images "
                 "(scenes that are not aircraft, Fig. 17a)"})
@@ -128,12 +128,13 @@ def _feature_study(report, images: dict, stamps: dict, feature_cfg, n: int, out:
     seq = max(drones.values(), key=len)
     start = max(0, (len(seq) - n) // 2)
     names = seq[start:start + n]
+    chosen = [(i, images[i]) for i in names]
     try:
-        study = study_features([(i, images[i]) for i in names], feature_cfg)
+        study = study_features(chosen, feature_cfg)
     except WingInspectionError as err:
         report.add_error("features", str(err))
         return
-    paths = write_study(study, [(i, images[i]) for i in names], out)
+    paths = write_study(study, chosen, out)
     report.add_section("features", {
         "extractor": study["extractor"], "images": names, "pairs": study["pairs"],
         "table1": [{k: r[k] for k in ("v1", "keypoints_mean", "matches", "share_nnd_below_0.5")}
@@ -200,12 +201,15 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     from wing_inspection.core.features import FeatureConfig
     from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
 
-    print("[pipeline] modules 2+3: features, matches, poses")
-    t0 = time.perf_counter()
     feature_cfg = FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints,
                                 refine_keypoints=cfg.refine_keypoints)
-    if cfg.feature_study_images > 1:
+    if cfg.feature_study_images > 1:   # timed apart: the poses' time stays the mapping's own
+        print("[pipeline] module 2: feature study (Table 1, Fig. 13)")
+        t0 = time.perf_counter()
         _feature_study(report, images, flight["stamps"], feature_cfg, cfg.feature_study_images, out / "features")
+        timings["features"] = time.perf_counter() - t0
+    print("[pipeline] modules 2+3: features, matches, poses")
+    t0 = time.perf_counter()
     per_image_cam = {i: cams[i.split("/")[0]] for i in images}
     # one time-ordered stream: drones flying together interleave, so neighbours in time are cross-drone pairs;
     # window 2 + 2 retrieved: as accurate as window 4 on the demo flight (0.140 against 0.134 % of span) in 57 % of

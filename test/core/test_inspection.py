@@ -42,6 +42,21 @@ def _move(c: LabelledCloud, T: np.ndarray) -> LabelledCloud:
     return LabelledCloud(c.points @ T[:3, :3].T + T[:3, 3], c.colors, c.normals @ R.T, c.parts, c.views, c.confidence)
 
 
+def _press_dent(cloud: LabelledCloud, y_frac: float, radius_m: float, depth_m: float,
+                upper_wing_only: bool = True) -> np.ndarray:
+    """Push a ``(1 - (r/R)^2)^2`` dent into ``cloud`` (in place) on the right wing's upper skin, mid-chord at
+    ``y_frac`` of the span outboard; returns its centre. ``upper_wing_only`` False moves every point within R."""
+    p, n = cloud.points, cloud.normals
+    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
+    centre = p[top[np.argmin(np.abs(p[top, 1] + y_frac * PARAMS.span_m) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
+    r = np.linalg.norm(p - centre, axis=1) / radius_m
+    dent = r < 1
+    if upper_wing_only:
+        dent &= (cloud.parts == 2) & (n[:, 2] > 0.5)
+    p[dent] -= (depth_m * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
+    return centre
+
+
 @pytest.fixture(scope="module")
 def aircraft():
     ref = build_aircraft(PARAMS)
@@ -190,12 +205,8 @@ def test_an_elongated_departure_is_listed_apart_from_the_findings(aircraft):
     findings; the default (0.35) keeps the dent a finding."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 7)
+    centre = _press_dent(cloud, 0.3, 0.03, 0.004, upper_wing_only=False)
     p, n = cloud.points, cloud.normals
-    wing = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
-    centre = p[wing[np.argmin(np.abs(p[wing, 1] + 0.3 * PARAMS.span_m) + np.abs(p[wing, 0] - np.median(p[wing, 0])))]]
-    r = np.linalg.norm(p - centre, axis=1) / 0.03
-    dent = r < 1
-    p[dent] -= (0.004 * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
     top = (cloud.parts == 3) & (n[:, 2] > 0.8)
     x0 = float(np.median(p[top, 0]))
     across, along = np.abs(p[:, 1]) / 0.008, np.abs(p[:, 0] - x0) / 0.08
@@ -230,11 +241,7 @@ def test_the_baseline_judges_a_dent_against_the_surrounding_skin(aircraft):
     half = 0.5 * PARAMS.span_m
     wings = np.isin(cloud.parts, (1, 2))
     p[wings, 2] += 0.006 * (np.abs(p[wings, 1]) / half) ** 2
-    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
-    centre = p[top[np.argmin(np.abs(p[top, 1] + 0.3 * PARAMS.span_m) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
-    r = np.linalg.norm(p - centre, axis=1) / 0.025
-    dent = (r < 1) & (cloud.parts == 2) & (n[:, 2] > 0.5)
-    p[dent] -= (0.003 * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
+    centre = _press_dent(cloud, 0.3, 0.025, 0.003)
     mesh, _ = poisson_mesh(cloud)
     plain = compare_to_reference(mesh, ref, DeviationConfig(baseline_radius_mm=0), cloud)
     local = compare_to_reference(mesh, ref, DeviationConfig(baseline_radius_mm=80), cloud)
@@ -263,12 +270,7 @@ def test_a_wide_dent_is_sized_against_the_skin_beside_it(aircraft):
     sized within 10 % (5.70 mm)."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 200_000, 0.0003, 13)
-    p, n = cloud.points, cloud.normals
-    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
-    centre = p[top[np.argmin(np.abs(p[top, 1] + 0.15 * PARAMS.span_m) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
-    r = np.linalg.norm(p - centre, axis=1) / 0.07
-    dent = (cloud.parts == 2) & (n[:, 2] > 0.5) & (r < 1)
-    p[dent] -= (0.006 * (1 - r[dent] ** 2) ** 2)[:, None] * n[dent]
+    centre = _press_dent(cloud, 0.15, 0.07, 0.006)
     mesh, _ = poisson_mesh(cloud)
 
     def near(cfg):
