@@ -6,7 +6,7 @@ pose_node:
     - drone2/camera
     min_images: 6
     update_every: 4
-    settle_s: 1.0
+    settle_s: 5.0
     output_dir: ''
     frame_id: world
     pose_priors_file: ''

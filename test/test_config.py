@@ -58,3 +58,33 @@ def test_node_yaml_holds_every_parameter_with_its_default(node_name, module, cla
         assert cfg == cls(), f"{node_name}.yaml differs from the defaults of {cls_name}"
         assert all(describe(cls).values())
     assert set(params) == names
+
+
+def test_graph_overrides_take_the_parameters_types(tmp_path):
+    """``--set pose_node.settle_s=15`` reaches the node as 15.0: a ROS DOUBLE parameter refuses an INTEGER, and
+    the node would die at start-up on a value a user wrote naturally; a malformed override is refused."""
+    import numpy as np
+    import yaml
+
+    from wing_inspection.graph import GraphConfig, GraphError, plan_graph
+    from wing_inspection.io.bag import BagWriter
+    from wing_inspection.io.convert import numpy_to_image
+
+    bag = tmp_path / "flight"
+    with BagWriter(bag) as w:
+        w.write("/drone1/camera/image_raw", "sensor_msgs/msg/Image",
+                numpy_to_image(np.zeros((8, 8, 3), np.uint8), "rgb8", w.kit, stamp_ns=1, frame_id="drone1"), 1)
+    cfg = GraphConfig(overrides=("pose_node.settle_s=15", "pose_node.update_every=6",
+                                 "feature_node.max_keypoints=512"))
+    procs, drones = plan_graph(bag, tmp_path / "run", cfg)
+    assert drones == ["drone1"]
+
+    def params(name):
+        return yaml.safe_load((tmp_path / "run" / "params" / f"{name}.yaml").read_text())["/**"]["ros__parameters"]
+
+    pose = params("pose_node")
+    assert pose["settle_s"] == 15.0 and isinstance(pose["settle_s"], float)
+    assert pose["update_every"] == 6 and isinstance(pose["update_every"], int)
+    assert params("feature_node")["max_keypoints"] == 512
+    with pytest.raises(GraphError, match="node.param=value"):
+        plan_graph(bag, tmp_path / "run2", GraphConfig(overrides=("settle_s=15",)))

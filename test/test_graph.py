@@ -19,6 +19,8 @@ from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simu
 
 # 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here);
 # 16 images per drone instead of 24: the file took 981 s instead of ~1450 s on session 11's AMD EPYC, both dents still found
+# the inspection node reports when the graph asks (bag played, poses and cloud complete), not on each pause of the
+# cloud: on 2 cores its interim reports (20-40 s each) slowed the upstream nodes (session 29: 364 -> 250 s a run)
 # --timeout and the subprocess timeouts are hang guards, not speed checks: on a 2.0 GHz Xeon without AMX
 # (session 10) the graph needed > 900 s, twice what it took on the AMX machines
 KEYPOINTS = 512
@@ -41,7 +43,7 @@ def _graph_cmd(sim, out, *extra, verb="graph"):
     return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
             "--timeout", "2400", "--set", "feature_node.resize_long_edge=0",
             "--set", f"feature_node.max_keypoints={KEYPOINTS}",
-            "--set", "inspection_node.settle_s=20.0", "--set", "pose_node.update_every=6", *extra]
+            "--set", "inspection_node.settle_s=300", "--set", "pose_node.update_every=6", *extra]
 
 
 @pytest.fixture(scope="module")

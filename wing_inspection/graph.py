@@ -87,6 +87,18 @@ def _drones_in(bag: Path) -> tuple[list[str], dict[str, int]]:
     return drones, counts
 
 
+def _typed(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``overrides`` with whole numbers given for a float parameter made floats: ``--set node.settle_s=15`` must
+    not fail on the ROS parameter's type (DOUBLE, given INTEGER)."""
+    out = {}
+    for k, v in overrides.items():
+        d = defaults.get(k)
+        if isinstance(d, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        out[k] = v
+    return out
+
+
 def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False) -> tuple[list[NodeProc], list[str]]:
     """The node processes (params files written) and the drones.
 
@@ -111,7 +123,8 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
     procs: list[NodeProc] = []
 
     def add(name: str, exe: str, params: dict[str, Any], ns: str = "/", remaps: tuple[str, ...] = ()) -> None:
-        values = {**_params(exe), **params, **over.get(exe, {}), **over.get(name, {})}
+        base = {**_params(exe), **params}
+        values = {**base, **_typed(base, over.get(exe, {})), **_typed(base, over.get(name, {}))}
         values = {k: v for k, v in values.items() if v != []}  # rcl cannot type an empty array: keep the default
         pfile = out / "params" / f"{name}.yaml"
         pfile.write_text(yaml.safe_dump({"/**": {"ros__parameters": values}}, sort_keys=False))

@@ -100,10 +100,11 @@ def test_undamaged_aircraft_gives_no_finding(aircraft):
     assert res.findings == [] and res.stats["p90_abs_mm"] < 0.6
 
 
-def test_interpolated_points_lower_a_findings_confidence(aircraft):
-    """A smooth 4 mm dent in the dense cloud is a confident finding when its points were measured; when they are
-    hole fills (confidence under measured_confidence) it is still reported without measured_only, at the depth
-    the fills give, but its confidence says that stereo did not measure it."""
+@pytest.fixture(scope="module")
+def filled_dent(aircraft):
+    """A smooth 4 mm dent (radius 35 mm) on the right wing, its points measured (confidence 0.9) or hole fills
+    (0.125); for each, the mesh and the comparison with and without ``measured_only``:
+    ``(centre, cloud, {conf: mesh}, {(conf, measured_only): DeviationResult})``."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 150_000, 0.0003, 5)
     wing = np.nonzero(cloud.parts == 2)[0]
@@ -111,39 +112,40 @@ def test_interpolated_points_lower_a_findings_confidence(aircraft):
     r = np.linalg.norm(cloud.points - centre, axis=1) / 0.035
     patch = r < 1
     cloud.points[patch] -= (0.004 * (1 - r[patch] ** 2) ** 2)[:, None] * cloud.normals[patch]   # a smooth dent
-    found = {}
+    meshes, results = {}, {}
     for conf in (0.9, 0.125):
         cloud.confidence[patch] = conf
-        mesh, _ = poisson_mesh(cloud)
-        found[conf] = compare_to_reference(mesh, ref, DeviationConfig(measured_only=False), cloud).findings
+        meshes[conf], _ = poisson_mesh(cloud)
+        for only in (False, True):
+            results[conf, only] = compare_to_reference(meshes[conf], ref, DeviationConfig(measured_only=only), cloud)
+    return centre, cloud, meshes, results
+
+
+def test_interpolated_points_lower_a_findings_confidence(filled_dent):
+    """A smooth 4 mm dent in the dense cloud is a confident finding when its points were measured; when they are
+    hole fills (confidence under measured_confidence) it is still reported without measured_only, at the depth
+    the fills give, but its confidence says that stereo did not measure it."""
+    centre, _, _, results = filled_dent
+    found = {conf: results[conf, False].findings for conf in (0.9, 0.125)}
+    print(found)
+    for conf in found:
         assert len(found[conf]) == 1 and found[conf][0]["kind"] == "dent" and found[conf][0]["part"] == "right_wing"
         assert -5.0 < found[conf][0]["depth_mm"] < -2.5   # smoothed by the 5 mm support and Poisson
         assert np.linalg.norm(found[conf][0]["center_m"] - centre) < 0.01
-    print(found)
     assert found[0.9][0]["measured_share"] == 1.0 and found[0.9][0]["confidence"] > 0.9
     assert found[0.125][0]["measured_share"] < 0.3 and found[0.125][0]["confidence"] < 0.3
 
 
-def test_measured_only_assesses_only_what_stereo_measured(aircraft):
+def test_measured_only_assesses_only_what_stereo_measured(aircraft, filled_dent):
     """With measured_only a dent the fills carry (their confidence under measured_confidence) is no finding and its
     vertices are not assessed, while a measured one is found at the same depth as without."""
     ref, _, _ = aircraft
-    cloud = _cloud(ref, 150_000, 0.0003, 6)
-    wing = np.nonzero(cloud.parts == 2)[0]
-    centre = cloud.points[wing[np.argmin(np.abs(cloud.points[wing, 1] + 0.25 * PARAMS.span_m))]]
-    r = np.linalg.norm(cloud.points - centre, axis=1) / 0.035
-    patch = r < 1
-    cloud.points[patch] -= (0.004 * (1 - r[patch] ** 2) ** 2)[:, None] * cloud.normals[patch]
-    got = {}
-    for conf in (0.9, 0.125):
-        cloud.confidence[patch] = conf
-        mesh, _ = poisson_mesh(cloud)
-        got[conf] = [compare_to_reference(mesh, ref, DeviationConfig(measured_only=m), cloud) for m in (False, True)]
-    both, only = got[0.9]
+    centre, cloud, meshes, results = filled_dent
+    both, only = results[0.9, False], results[0.9, True]
     assert len(both.findings) == len(only.findings) == 1
     assert abs(both.findings[0]["depth_mm"] - only.findings[0]["depth_mm"]) < 0.2
     assert both.stats["measured_vertices"] == only.stats["measured_vertices"]
-    both, only = got[0.125]
+    both, only = results[0.125, False], results[0.125, True]
     assert len(both.findings) == 1 and only.findings == []
     # the dent's ~3,800 mm2 (r 35 mm) is left unassessed, the rest of the aircraft is not
     lost = both.stats["measured_vertices"] - only.stats["measured_vertices"]
@@ -153,7 +155,7 @@ def test_measured_only_assesses_only_what_stereo_measured(aircraft):
     with pytest.raises(DeviationError, match="no measured point"):
         c = LabelledCloud(cloud.points, cloud.colors, cloud.normals, cloud.parts, cloud.views,
                           np.full(len(cloud), 0.125, np.float32))
-        compare_to_reference(mesh, ref, DeviationConfig(measured_only=True), c)
+        compare_to_reference(meshes[0.125], ref, DeviationConfig(measured_only=True), c)
 
 
 def test_bad_input_becomes_a_report_error(aircraft, tmp_path):

@@ -66,6 +66,7 @@ class InspectionNode(Node):
         self.cloud_time = 0.0
         self.reported_stamp = -1
         self.reports = 0
+        self._last = None   # (marker, report message, status text) of the last report
         self._request = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -106,8 +107,19 @@ class InspectionNode(Node):
                 settled = self.cloud is not None and time.monotonic() - self.cloud_time > self.node_cfg.settle_s
             if (asked or (settled and version != done_version)) and self.cloud is not None:
                 self._request.clear()
+                if version == done_version and self._last is not None:
+                    self._republish()   # asked again about the cloud it has just reported on
+                    continue
                 done_version = version
                 self.inspect()
+
+    def _republish(self) -> None:
+        """The last report again (its cloud has not changed since): a request costs no new inspection."""
+        marker, msg, text = self._last
+        if marker is not None:
+            self.pub_mesh.publish(marker)
+        self.pub_report.publish(msg)
+        self._status(f"{text} (cloud unchanged: republished)")
 
     def inspect(self) -> None:
         """Mesh + deviation + report of the latest cloud; publishes marker and report."""
@@ -130,20 +142,25 @@ class InspectionNode(Node):
         self.reported_stamp = stamp
         self.reports += 1
         mesh = res["deviation"].mesh if res["deviation"] is not None else res["mesh"]
+        marker = None
         if mesh is not None:
             cols = deviation_colors(res["deviation"].deviation_m * 1000, self.cfg.heatmap_limit_mm) \
                 if res["deviation"] is not None else mesh.vertex_colors
-            self.pub_mesh.publish(self._marker(mesh, cols, stamp))
-        self.pub_report.publish(self.kit.new("wing_inspection_msgs/msg/InspectionReport", {
+            marker = self._marker(mesh, cols, stamp)
+            self.pub_mesh.publish(marker)
+        msg = self.kit.new("wing_inspection_msgs/msg/InspectionReport", {
             "header": header_dict(stamp, self.node_cfg.frame_id), "schema_version": SCHEMA_VERSION,
             "aircraft_id": self.cfg.aircraft_id, "report_dir": str(out.resolve()),
             "findings": [{"part": int(Part.from_label(f["part"])), "kind": f["kind"],
                           "center": {"x": f["center_m"][0], "y": f["center_m"][1], "z": f["center_m"][2]},
                           "area_mm2": f["area_mm2"], "depth_mm": f["depth_mm"], "extent_mm": f["extent_mm"],
-                          "confidence": f["confidence"]} for f in res["findings"]]}))
+                          "confidence": f["confidence"]} for f in res["findings"]]})
+        self.pub_report.publish(msg)
         errs = "; ".join(f"{e['stage']}: {e['message']}" for e in report.errors)
-        self._status(f"report {self.reports}: {len(res['findings'])} findings from {len(cloud)} points in "
-                     f"{time.perf_counter() - t0:.1f} s -> {paths['html']}{' | errors: ' + errs if errs else ''}")
+        text = (f"report {self.reports}: {len(res['findings'])} findings from {len(cloud)} points in "
+                f"{time.perf_counter() - t0:.1f} s -> {paths['html']}{' | errors: ' + errs if errs else ''}")
+        self._last = (marker, msg, text)
+        self._status(text)
 
     def _marker(self, mesh: LabelledMesh, colors, stamp: int):
         from geometry_msgs.msg import Point

@@ -37,8 +37,10 @@ class PoseNodeConfig:
         "help": "namespaces whose features, matches and camera_info feed the one model"})
     min_images: int = field(default=6, metadata={"help": "images before the first reconstruction"})
     update_every: int = field(default=4, metadata={"help": "new images between model updates"})
-    settle_s: float = field(default=1.0, metadata={
-        "help": "also update when new features/matches have come and nothing else for this long"})
+    settle_s: float = field(default=5.0, metadata={
+        "help": "also update when new features/matches have come and nothing else for this long (the end of a "
+                "stream, a pause): with 1 s every image of a slow stream made an update, and on the 2-core test "
+                "machine the pose and dense updates it set off slowed the feature node 4x (session 29)"})
     output_dir: str = field(default="", metadata={"help": "write the COLMAP model and poses.json here"})
     frame_id: str = field(default="world", metadata={"help": "frame of poses, paths and points"})
     pose_priors_file: str = field(default="", metadata={
@@ -142,9 +144,13 @@ class PoseNode(Node):
             with self._lock:
                 n = len(self.features)
                 news = self._pending + self._pending_matches
-                settled = news > 0 and time.monotonic() - self._last_msg >= self.node_cfg.settle_s
-                due = n >= self.node_cfg.min_images and (
-                    (self.model is not None and self._pending >= self.node_cfg.update_every) or settled)
+                quiet = time.monotonic() - self._last_msg
+                settled = news > 0 and quiet >= self.node_cfg.settle_s
+                # the first model as soon as min_images are in, then every update_every new images, and
+                # whatever came since once the stream has been quiet for settle_s; an image's matches follow
+                # its features at once, so a burst is let finish first (0.3 s)
+                due = news > 0 and quiet >= 0.3 and n >= self.node_cfg.min_images and (
+                    self.model is None or self._pending >= self.node_cfg.update_every or settled)
                 if not due:
                     continue
                 cams = {i: self._camera_of(i) for i in self.features}
