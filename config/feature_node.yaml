@@ -8,6 +8,7 @@ feature_node:
     use_mask: false
     mask_wait_s: 1.0
     image_id_prefix: ''
+    output_dir: ''
     cameras: []
     extractor: aliked
     matcher: lightglue

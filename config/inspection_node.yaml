@@ -6,6 +6,7 @@ inspection_node:
     marker_faces: 40000
     report_at_shutdown: true
     frame_id: aircraft
+    upstream_dirs: []
     reference_path: ''
     reference_transform: []
     aircraft_id: aircraft

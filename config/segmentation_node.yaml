@@ -3,6 +3,8 @@ segmentation_node:
   ros__parameters:
     queue_size: 16
     publish_masked_image: true
+    output_dir: ''
+    overlay_every: 10
     model_path: ''
     score_threshold: 0.5
     mask_threshold: 0.5

@@ -64,6 +64,17 @@ def test_graph_end_to_end(small_flight, graph_run):
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["schema_version"] == "1.0" and (out / "report" / "report.html").stat().st_size > 50_000
     assert (out / "dense" / "dense_points.ply").stat().st_size > 10_000
+    # the live report holds the upstream modules too, from what their nodes wrote: calibration (Fig. 10), feature
+    # counts, poses (Fig. 14), part overlays (Fig. 15)
+    sec, figs = report["sections"], report["figures"]
+    drones = [f"drone{k + 1}" for k in range(cfg.drones)]
+    assert sorted(sec["calibration"]) == drones and all(sec["calibration"][d]["rms_px"] < 0.5 for d in drones), sec
+    assert sec["features"]["images"] == cfg.drones * cfg.images_per_drone and sec["features"]["keypoints_mean"] > 200
+    assert sec["features"]["matches_per_pair_median"] > 20, sec["features"]   # 38 at 512 keypoints (session 29)
+    assert sec["poses"]["registered"] == cfg.drones * cfg.images_per_drone and sec["poses"]["points"] > 300, sec
+    assert sorted(sec["segmentation"]) == drones and all(v["shown"] >= 1 for v in sec["segmentation"].values())
+    assert len(figs["calibration"]) == 2 * cfg.drones and len(figs["poses"]) == 1 and len(figs["segmentation"]) >= 2
+    assert all((out / "report" / f["file"]).stat().st_size > 1000 for v in figs.values() for f in v)
     truth = load_truth(sim)["damage"]["damages"]
     from wing_inspection.core.evaluation import evaluate_findings
 

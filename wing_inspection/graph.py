@@ -8,7 +8,9 @@ overrides, written to ``DIR/params/`` so each run says exactly what it used. Log
 ``DIR/logs/<node>.log``. Once every node is up the ``bag_player`` plays the flight; the launcher records
 every output topic into ``DIR/outputs.mcap``, waits until the bag is played and the graph has been quiet
 for ``settle_s`` with a report newer than the last dense cloud, then stops the nodes with SIGINT. A node
-that exits early is reported with its name and exit code, and the launcher exits non-zero.
+that exits early is reported with its name and exit code, and the launcher exits non-zero. The report
+(``DIR/report``) gathers what the upstream nodes wrote (``DIR/calibration/<drone>``, ``DIR/features``,
+``DIR/poses``, ``DIR/masks/<drone>``: Fig. 10, the live feature counts, Fig. 14, 15) beside modules 5 and 6.
 """
 
 from __future__ import annotations
@@ -143,14 +145,18 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
                 ns=f"/{d}/calibration", remaps=(f"camera_info:=/{d}/camera/camera_info",))
         # a bag at full speed outruns the networks: queues as long as the bag, nothing dropped
         add(f"segmentation_node_{d}", "segmentation_node", {"publish_masked_image": False, "queue_size": 2000,
-                                                             "threads": 0 if in_process else 1},
+                                                             "threads": 0 if in_process else 1,
+                                                             "output_dir": str(out / "masks" / d)},
             ns=f"/{d}/camera")
     # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
-    add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000})
+    add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000, "output_dir": str(out / "features")})
     add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses")})
     add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense")})
+    # the report gathers what the upstream nodes wrote (Fig. 10, 14, 15), as the offline pipeline's does
+    upstream = [str(out / "calibration" / d) for d in drones if any(p.name == f"calibration_node_{d}" for p in procs)]
+    upstream += [str(out / "features"), str(out / "poses")] + [str(out / "masks" / d) for d in drones]
     add("inspection_node", "inspection_node", {"reference_path": cfg.reference_path, "aircraft_id": cfg.aircraft_id,
-                                               "output_dir": str(out / "report")})
+                                               "output_dir": str(out / "report"), "upstream_dirs": upstream})
     play = [f"/{d}/camera/image_raw" for d in drones]
     play += [f"/{d}/calibration/image_raw" for d in drones if cfg.calibrate and f"/{d}/calibration/image_raw" in topics]
     if not cfg.calibrate:

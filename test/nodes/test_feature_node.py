@@ -33,7 +33,8 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
     with open(log, "w") as out:
         proc = subprocess.Popen([str(venv_bin / "feature_node"), "--ros-args", "-r", "__ns:=/drone1/camera",
                                  "-p", "extractor:=sift", "-p", "matcher:=mutual_nn", "-p", "nn_threshold:=0.9",
-                                 "-p", "window:=2", "-p", "retrieval_k:=1", "-p", "verify_px:=1.5"], stdout=out, stderr=subprocess.STDOUT)
+                                 "-p", "window:=2", "-p", "retrieval_k:=1", "-p", "verify_px:=1.5",
+                                 "-p", f"output_dir:={tmp_path / 'features'}"], stdout=out, stderr=subprocess.STDOUT)
     try:
         # features/matches are volatile: wait until the node's publishers have matched our subscriptions too
         ready = lambda: (pub.get_subscription_count() > 0 and info.get_subscription_count() > 0  # noqa: E731
@@ -65,3 +66,11 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
     text = log.read_text()
     assert "skipping image" in text and "unknown image encoding" in text
     assert "bad camera_info" in text and "no camera_info" not in text
+    # the counts for the inspection report (core/upstream.py): the same keypoints and pairs as the messages
+    import json
+
+    stats = json.loads((tmp_path / "features" / "feature_stats.json").read_text())
+    assert list(stats["images"]) == ids and stats["extractor"] == "sift" and stats["window"] == 2
+    assert stats["images"][ids[0]]["keypoints"] == len(f0)
+    got = {(a, b): n for b, v in stats["images"].items() for a, n in v["matches"].items()}
+    assert got == {(msg_to_matches(m)[0], msg_to_matches(m)[1]): len(msg_to_matches(m)[2]) for m in matches}

@@ -24,7 +24,8 @@ def test_segmentation_node_masks_every_image(node, tmp_path, venv_bin):
     log = tmp_path / "node.log"
     with open(log, "w") as out:
         proc = subprocess.Popen([str(venv_bin / "segmentation_node"), "--ros-args", "-r", "__ns:=/drone2/camera",
-                                 "-p", "threads:=1"], stdout=out, stderr=subprocess.STDOUT)
+                                 "-p", "threads:=1", "-p", f"output_dir:={tmp_path / 'overlays'}",
+                                 "-p", "overlay_every:=2"], stdout=out, stderr=subprocess.STDOUT)
     try:
         ready = lambda: (pub.get_subscription_count() > 0  # noqa: E731
                          and node.count_publishers("/drone2/camera/parts/mask") > 0
@@ -51,3 +52,10 @@ def test_segmentation_node_masks_every_image(node, tmp_path, venv_bin):
         assert rgb.shape == (360, 480, 3) and not rgb[lab == 0].any() and rgb[lab > 0].any()
     text = log.read_text()
     assert text.count("skipping image") >= 2 and "unknown image encoding" in text
+    # every 2nd image's part overlay (Fig. 15) for the inspection report, named by its stamp; nothing half written
+    written = sorted(p.name for p in (tmp_path / "overlays").iterdir())
+    assert written == [f"overlay_{5 * 10**9}.png", f"overlay_{7 * 10**9}.png"], written
+    import cv2
+
+    ov = cv2.imread(str(tmp_path / "overlays" / written[0]))[..., ::-1]
+    assert ov.shape == (360, 480, 3) and np.abs(ov.astype(int) - views[0].rgb).max() > 50   # coloured parts

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -132,13 +133,17 @@ def write_model(model: SparseModel, out: Path, frame: tuple | None = None) -> No
     stats = {k: {"registered": s.registered, "keypoints": s.num_keypoints, "observations": s.num_observations,
                  "mean_reproj_error_px": None if np.isnan(s.mean_reproj_error_px) else round(s.mean_reproj_error_px, 4)}
              for k, s in sorted(model.stats.items())}
-    (out / "sparse_stats.json").write_text(json.dumps({
+    # the stats and the plot are written whole and renamed: a live pose node rewrites them on every update while
+    # the inspection node may be reading them (core/upstream.py)
+    (out / ".sparse_stats.json.tmp").write_text(json.dumps({
         "registered": len(model.registered), "images": len(model.stats), "points": int(len(model.points)),
         "mean_track_length": float(model.track_lengths.mean()) if len(model.track_lengths) else 0.0,
         "mean_reproj_error_px": model.mean_reproj_error_px, "seconds": model.seconds, "per_image": stats}, indent=1) + "\n")
+    os.replace(out / ".sparse_stats.json.tmp", out / "sparse_stats.json")
     _write_ply(out / "sparse_points.ply", model.points, model.colors)
     if model.cam_from_world:
-        plot_poses(model, out / "poses.png")
+        plot_poses(model, out / ".poses.tmp.png")
+        os.replace(out / ".poses.tmp.png", out / "poses.png")
 
 
 def _write_ply(path: Path, pts: np.ndarray, cols: np.ndarray) -> None:

@@ -42,6 +42,10 @@ class FeatureNodeConfig:
     use_mask: bool = field(default=False, metadata={"help": "drop keypoints outside parts/mask (same stamp)"})
     mask_wait_s: float = field(default=1.0, metadata={"help": "how long to wait for the mask of an image"})
     image_id_prefix: str = field(default="", metadata={"help": "prefix of image ids (default: the node namespace)"})
+    output_dir: str = field(default="", metadata={
+        "help": "write feature_stats.json here (keypoints per image, verified matches per pair, seconds; when the "
+                "queue is empty, every 10 images, at shutdown) for the inspection report (inspection_node "
+                "upstream_dirs); empty: none"})
     cameras: tuple[str, ...] = field(default=(), metadata={
         "help": "serve these namespaces from one node as one time-ordered stream, so drones flying together get "
                 "cross-drone pairs (e.g. ['drone1/camera','drone2/camera']); empty: this node's own image_raw"})
@@ -109,6 +113,7 @@ class FeatureNode(Node):
         self.queue: collections.deque = collections.deque(maxlen=self.node_cfg.queue_size)
         self.dropped = 0
         self.processed = 0
+        self.stats: dict[str, dict] = {}   # image id -> keypoints, seconds, matches per partner (output_dir)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="features", daemon=True)
@@ -162,6 +167,7 @@ class FeatureNode(Node):
                                             f"({type(err).__name__}: {err}); skipped")
 
     def _process(self, msg, ns: str = "") -> None:
+        t0 = time.perf_counter()
         stamp = stamp_to_ns(msg.header.stamp)
         rgb = image_msg_to_rgb8(msg)
         mask = None
@@ -201,10 +207,34 @@ class FeatureNode(Node):
                                                     frame_id=frame))
         self.cache.append(_Cached(image_id, stamp, feats, _global_descriptor(feats), detected, gray, scale, camera))
         self.processed += 1
+        if self.node_cfg.output_dir:
+            self.stats[image_id] = {"keypoints": int(len(feats)), "seconds": round(time.perf_counter() - t0, 3),
+                                    "matches": {o.image_id: int(len(m)) for o, m in matches}}
+            if self.processed % 10 == 0 or not self.queue:   # when idle (the stream's end) or every 10 images
+                self._write_stats()
+
+    def _write_stats(self) -> None:
+        """``feature_stats.json`` in ``output_dir``, written whole and renamed (a reader never sees half)."""
+        import json
+        import os
+        from pathlib import Path
+
+        out = Path(self.node_cfg.output_dir)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            tmp = out / ".feature_stats.json.tmp"
+            tmp.write_text(json.dumps({"extractor": self.cfg.extractor, "matcher": self.cfg.matcher,
+                                       "window": self.node_cfg.window, "retrieval_k": self.node_cfg.retrieval_k,
+                                       "images": dict(self.stats)}))
+            os.replace(tmp, out / "feature_stats.json")
+        except OSError as err:
+            self.get_logger().warning(f"cannot write feature_stats.json into {out}: {err}")
 
     def destroy_node(self) -> None:
         self._stop.set()
         self._worker.join(timeout=10)
+        if self.node_cfg.output_dir and self.stats:
+            self._write_stats()
         super().destroy_node()
 
 

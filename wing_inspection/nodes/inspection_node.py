@@ -6,6 +6,8 @@ writes ``output_dir/report.html`` + ``report.json``. Publishes ``mesh`` (visuali
 TRIANGLE_LIST coloured by deviation, or by image colour without a reference; decimated to
 ``marker_faces``), ``inspection/report`` (wing_inspection_msgs/InspectionReport) and ``inspection/status``.
 A stage that fails (empty cloud, reference that does not overlap) is an error in the report, never a crash.
+With ``upstream_dirs`` each report also holds the calibration, pose and segmentation nodes' results and figures
+(see core/upstream.py). A request about a cloud already reported republishes that report.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from wing_inspection.core.parts import Part
 from wing_inspection.core.render_views import deviation_colors
 from wing_inspection.core.report import SCHEMA_VERSION, Report
 from wing_inspection.core.surface import MeshConfig
+from wing_inspection.core.upstream import add_upstream
 from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud
 from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
@@ -40,6 +43,9 @@ class InspectionNodeConfig:
     marker_faces: int = field(default=40000, metadata={"help": "triangles of the published mesh marker"})
     report_at_shutdown: bool = field(default=True, metadata={"help": "inspect the latest cloud when stopped"})
     frame_id: str = field(default="aircraft", metadata={"help": "frame of the marker and the report"})
+    upstream_dirs: tuple[str, ...] = field(default=(), metadata={
+        "help": "output folders of the upstream nodes (calibration_node's, pose_node's, segmentation_node's): "
+                "their results and figures (Fig. 10, 14, 15) go into each report (core/upstream.py)"})
 
 
 class InspectionNode(Node):
@@ -129,6 +135,7 @@ class InspectionNode(Node):
             return
         out = Path(self.node_cfg.output_dir)
         report = Report(self.cfg.aircraft_id)
+        add_upstream(report, self.node_cfg.upstream_dirs)
         report.add_section("dense", {"points": len(cloud), "stamp_ns": stamp})
         if self.reference_error:
             report.add_error("reference", self.reference_error)

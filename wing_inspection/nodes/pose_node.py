@@ -12,11 +12,13 @@ topic, never fatal.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from rclpy.node import Node
 
 from wing_inspection.core.poses import (
@@ -38,9 +40,10 @@ class PoseNodeConfig:
     min_images: int = field(default=6, metadata={"help": "images before the first reconstruction"})
     update_every: int = field(default=4, metadata={"help": "new images between model updates"})
     settle_s: float = field(default=5.0, metadata={
-        "help": "also update when new features/matches have come and nothing else for this long (the end of a "
-                "stream, a pause): with 1 s every image of a slow stream made an update, and on the 2-core test "
-                "machine the pose and dense updates it set off slowed the feature node 4x (session 29)"})
+        "help": "also update when new features/matches have come and nothing else for this long, and for 2.5 "
+                "times the stream's median gap between new images (the end of a stream, a pause): with 1 s, and "
+                "without the gap rule, each image of a slow stream made an update, and on the 2-core test machine "
+                "the pose and dense work that set off slowed the feature node 4x (session 29)"})
     output_dir: str = field(default="", metadata={"help": "write the COLMAP model and poses.json here"})
     frame_id: str = field(default="world", metadata={"help": "frame of poses, paths and points"})
     pose_priors_file: str = field(default="", metadata={
@@ -68,6 +71,7 @@ class PoseNode(Node):
         self._pending = 0          # new images since the last update
         self._pending_matches = 0  # new matches since the last update
         self._last_msg = time.monotonic()
+        self._arrivals: collections.deque = collections.deque(maxlen=9)   # when the latest new images came
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -114,6 +118,7 @@ class PoseNode(Node):
         with self._lock:
             if image_id not in self.features:
                 self._pending += 1
+                self._arrivals.append(time.monotonic())
             self.features[image_id] = feats
             self.stamps[image_id] = stamp
             self._last_msg = time.monotonic()
@@ -145,7 +150,10 @@ class PoseNode(Node):
                 n = len(self.features)
                 news = self._pending + self._pending_matches
                 quiet = time.monotonic() - self._last_msg
-                settled = news > 0 and quiet >= self.node_cfg.settle_s
+                # a stream slower than settle_s per image is not a paused one: quiet means 2.5 of its usual gaps
+                gaps = np.diff(np.asarray(self._arrivals))
+                settled = news > 0 and quiet >= max(self.node_cfg.settle_s,
+                                                    2.5 * float(np.median(gaps)) if len(gaps) >= 3 else 0.0)
                 # the first model as soon as min_images are in, then every update_every new images, and
                 # whatever came since once the stream has been quiet for settle_s; an image's matches follow
                 # its features at once, so a burst is let finish first (0.3 s)
@@ -203,7 +211,6 @@ class PoseNode(Node):
         and extent of the cameras), so each update comes in another similarity frame. The similarity from the new
         to the published camera centres (robust Umeyama over the images both have) keeps ``poses``, the paths and
         the points in one frame for the whole flight; the dense node then only follows true refinements."""
-        import numpy as np
 
         from wing_inspection.core.evaluation import camera_center, robust_similarity
 

@@ -2,18 +2,21 @@
 
 Mask R-CNN runs on a worker thread fed by a bounded queue; the executor only queues messages. Both
 outputs carry the header of their image, so downstream nodes pair them by stamp. A bad message
-(unknown encoding, empty image) is logged and skipped.
+(unknown encoding, empty image) is logged and skipped. With ``output_dir`` every ``overlay_every``-th image's
+part overlay (Fig. 15) is written there for the inspection report.
 """
 
 from __future__ import annotations
 
 import collections
+import os
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from rclpy.node import Node
 
-from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, SegmentationError, masked_image
+from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, SegmentationError, masked_image, overlay
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, numpy_to_image
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
@@ -25,6 +28,10 @@ class SegmentationNodeConfig:
 
     queue_size: int = field(default=16, metadata={"help": "images waiting for the worker; the oldest is dropped"})
     publish_masked_image: bool = field(default=True, metadata={"help": "also publish parts/masked_image"})
+    output_dir: str = field(default="", metadata={
+        "help": "write the part overlay (Fig. 15) of every overlay_every-th image here as overlay_<stamp>.png, "
+                "for the inspection report (inspection_node upstream_dirs); empty: none"})
+    overlay_every: int = field(default=10, metadata={"help": "which images get an overlay file (1: all)"})
 
 
 class SegmentationNode(Node):
@@ -83,9 +90,25 @@ class SegmentationNode(Node):
             masked = numpy_to_image(masked_image(rgb, seg.label), "rgb8", self.kit)
             masked.header = msg.header
             self.pub_masked.publish(masked)
+        if self.node_cfg.output_dir and self.processed % max(self.node_cfg.overlay_every, 1) == 0:
+            self._write_overlay(rgb, seg.label, stamp_to_ns(msg.header.stamp))
         self.processed += 1
         parts = ", ".join(f"{i.part.label} {i.score:.2f}" for i in seg.instances) or "no aircraft"
         self.get_logger().debug(f"image {stamp_to_ns(msg.header.stamp)}: {parts}")
+
+    def _write_overlay(self, rgb, label, stamp: int) -> None:
+        """``overlay_<stamp>.png``, written whole and renamed: a reader never sees half a file."""
+        import cv2
+
+        out = Path(self.node_cfg.output_dir)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            tmp = out / f".overlay_{stamp}.png.tmp"
+            _, data = cv2.imencode(".png", cv2.cvtColor(overlay(rgb, label), cv2.COLOR_RGB2BGR))
+            tmp.write_bytes(data.tobytes())
+            os.replace(tmp, out / f"overlay_{stamp}.png")
+        except OSError as err:   # a full disk costs the figure, not the masks
+            self.get_logger().warning(f"cannot write the overlay into {out}: {err}")
 
     def destroy_node(self) -> None:
         self._stop.set()
