@@ -19,8 +19,8 @@ def _png(path, value):
 def test_upstream_folders_fill_the_module_sections_and_bad_files_become_errors(tmp_path):
     cal, poses, masks = tmp_path / "calibration" / "drone1", tmp_path / "poses", tmp_path / "masks" / "drone1"
     cal.mkdir(parents=True)
-    (cal / "calibration.json").write_text(json.dumps({"camera": "drone1", "rms_px": 0.21, "views_used": 12,
-                                                      "views_total": 14}))
+    (cal / "calibration.json").write_text(json.dumps({"camera": {"name": "drone1", "width": 640, "height": 480},
+                                                      "rms_px": 0.21, "views_used": 12, "views_total": 14}))
     _png(cal / "per_view_errors.png", 10)
     _png(cal / "board_poses.png", 20)
     poses.mkdir()

@@ -84,7 +84,8 @@ def add_upstream(report: Report, dirs: list[str | Path] | tuple[str | Path, ...]
             continue
         calib = d / "calibration.json"
         if calib.is_file() and (doc := _json(report, "calibration", calib)) is not None:
-            name = str(doc.get("camera") or d.name)
+            cam = doc.get("camera")   # the camera model as calibrated: its name is the drone's
+            name = str((cam.get("name") if isinstance(cam, dict) else cam) or d.name)
             report.add_section("calibration", {name: {
                 "rms_px": doc.get("rms_px"), "views": doc.get("views_used", len(doc.get("views", []))),
                 "views_total": doc.get("views_total")}})

@@ -6,8 +6,8 @@ writes ``output_dir/report.html`` + ``report.json``. Publishes ``mesh`` (visuali
 TRIANGLE_LIST coloured by deviation, or by image colour without a reference; decimated to
 ``marker_faces``), ``inspection/report`` (wing_inspection_msgs/InspectionReport) and ``inspection/status``.
 A stage that fails (empty cloud, reference that does not overlap) is an error in the report, never a crash.
-With ``upstream_dirs`` each report also holds the calibration, pose and segmentation nodes' results and figures
-(see core/upstream.py). A request about a cloud already reported republishes that report.
+With ``upstream_dirs`` each report also holds the calibration, feature, pose and segmentation nodes' results and
+figures (see core/upstream.py). A request about a cloud already reported republishes that report.
 """
 
 from __future__ import annotations
@@ -44,8 +44,9 @@ class InspectionNodeConfig:
     report_at_shutdown: bool = field(default=True, metadata={"help": "inspect the latest cloud when stopped"})
     frame_id: str = field(default="aircraft", metadata={"help": "frame of the marker and the report"})
     upstream_dirs: tuple[str, ...] = field(default=(), metadata={
-        "help": "output folders of the upstream nodes (calibration_node's, pose_node's, segmentation_node's): "
-                "their results and figures (Fig. 10, 14, 15) go into each report (core/upstream.py)"})
+        "help": "output folders of the upstream nodes (calibration_node's, feature_node's, pose_node's, "
+                "segmentation_node's): their results and figures (Fig. 10, the live feature counts, Fig. 14, 15) go "
+                "into each report (core/upstream.py)"})
 
 
 class InspectionNode(Node):
