@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -133,17 +132,20 @@ def write_model(model: SparseModel, out: Path, frame: tuple | None = None) -> No
     stats = {k: {"registered": s.registered, "keypoints": s.num_keypoints, "observations": s.num_observations,
                  "mean_reproj_error_px": None if np.isnan(s.mean_reproj_error_px) else round(s.mean_reproj_error_px, 4)}
              for k, s in sorted(model.stats.items())}
-    # the stats and the plot are written whole and renamed: a live pose node rewrites them on every update while
-    # the inspection node may be reading them (core/upstream.py)
-    (out / ".sparse_stats.json.tmp").write_text(json.dumps({
-        "registered": len(model.registered), "images": len(model.stats), "points": int(len(model.points)),
-        "mean_track_length": float(model.track_lengths.mean()) if len(model.track_lengths) else 0.0,
-        "mean_reproj_error_px": model.mean_reproj_error_px, "seconds": model.seconds, "per_image": stats}, indent=1) + "\n")
-    os.replace(out / ".sparse_stats.json.tmp", out / "sparse_stats.json")
+    # the stats and the plot are written whole: a live pose node rewrites them on every update while the
+    # inspection node may be reading them (core/upstream.py)
+    from wing_inspection.core.upstream import written_whole
+
+    with written_whole(out / "sparse_stats.json") as tmp:
+        tmp.write_text(json.dumps({
+            "registered": len(model.registered), "images": len(model.stats), "points": int(len(model.points)),
+            "mean_track_length": float(model.track_lengths.mean()) if len(model.track_lengths) else 0.0,
+            "mean_reproj_error_px": model.mean_reproj_error_px, "seconds": model.seconds, "per_image": stats},
+            indent=1) + "\n")
     _write_ply(out / "sparse_points.ply", model.points, model.colors)
     if model.cam_from_world:
-        plot_poses(model, out / ".poses.tmp.png")
-        os.replace(out / ".poses.tmp.png", out / "poses.png")
+        with written_whole(out / "poses.png") as tmp:
+            plot_poses(model, tmp)
 
 
 def _write_ply(path: Path, pts: np.ndarray, cols: np.ndarray) -> None:

@@ -13,6 +13,9 @@ a file that cannot be read (truncated JSON, a PNG half written) is an error in t
 from __future__ import annotations
 
 import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,16 @@ import numpy as np
 from wing_inspection.core.report import Report
 
 OVERLAY_PREFIX = "overlay_"
+
+
+@contextmanager
+def written_whole(path: str | Path) -> Iterator[Path]:
+    """Write to the yielded hidden temporary beside ``path`` (same suffix, so writers infer the format); it
+    becomes ``path`` in one rename when the block ends: a reader of the upstream folders never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    yield tmp
+    os.replace(tmp, path)
 
 
 def _read_png(path: Path) -> np.ndarray | None:

@@ -17,6 +17,7 @@ import collections
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
@@ -31,6 +32,9 @@ from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
 
 
+STATS_EVERY_S = 5.0   # feature_stats.json: the longest its counts lag the stream
+
+
 @dataclass(frozen=True)
 class FeatureNodeConfig:
     """Parameters of feature_node besides :class:`FeatureConfig`."""
@@ -43,8 +47,8 @@ class FeatureNodeConfig:
     mask_wait_s: float = field(default=1.0, metadata={"help": "how long to wait for the mask of an image"})
     image_id_prefix: str = field(default="", metadata={"help": "prefix of image ids (default: the node namespace)"})
     output_dir: str = field(default="", metadata={
-        "help": "write feature_stats.json here (keypoints per image, verified matches per pair, seconds; when the "
-                "queue is empty, every 10 images, at shutdown) for the inspection report (inspection_node "
+        "help": "write feature_stats.json here (keypoints per image, verified matches per pair, seconds; at most "
+                "every 5 s while new images come, and at shutdown) for the inspection report (inspection_node "
                 "upstream_dirs); empty: none"})
     cameras: tuple[str, ...] = field(default=(), metadata={
         "help": "serve these namespaces from one node as one time-ordered stream, so drones flying together get "
@@ -114,6 +118,7 @@ class FeatureNode(Node):
         self.dropped = 0
         self.processed = 0
         self.stats: dict[str, dict] = {}   # image id -> keypoints, seconds, matches per partner (output_dir)
+        self._stats_dirty, self._stats_written = False, 0.0
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="features", daemon=True)
@@ -153,6 +158,7 @@ class FeatureNode(Node):
 
     def _work(self) -> None:
         while not self._stop.is_set():
+            self._write_stats()   # due counts (output_dir), also while idle: the stream's last images
             if not self._wake.wait(0.2):
                 continue
             self._wake.clear()
@@ -210,31 +216,32 @@ class FeatureNode(Node):
         if self.node_cfg.output_dir:
             self.stats[image_id] = {"keypoints": int(len(feats)), "seconds": round(time.perf_counter() - t0, 3),
                                     "matches": {o.image_id: int(len(m)) for o, m in matches}}
-            if self.processed % 10 == 0 or not self.queue:   # when idle (the stream's end) or every 10 images
-                self._write_stats()
+            self._stats_dirty = True
 
-    def _write_stats(self) -> None:
-        """``feature_stats.json`` in ``output_dir``, written whole and renamed (a reader never sees half)."""
+    def _write_stats(self, force: bool = False) -> None:
+        """``feature_stats.json`` in ``output_dir``, written whole (a reader never sees half), at most every
+        ``STATS_EVERY_S``: the whole flight's counts are rewritten each time, so not after every image."""
         import json
-        import os
-        from pathlib import Path
 
+        from wing_inspection.core.upstream import written_whole
+
+        if not self._stats_dirty or (not force and time.monotonic() - self._stats_written < STATS_EVERY_S):
+            return
+        self._stats_dirty, self._stats_written = False, time.monotonic()
         out = Path(self.node_cfg.output_dir)
         try:
             out.mkdir(parents=True, exist_ok=True)
-            tmp = out / ".feature_stats.json.tmp"
-            tmp.write_text(json.dumps({"extractor": self.cfg.extractor, "matcher": self.cfg.matcher,
-                                       "window": self.node_cfg.window, "retrieval_k": self.node_cfg.retrieval_k,
-                                       "images": dict(self.stats)}))
-            os.replace(tmp, out / "feature_stats.json")
+            with written_whole(out / "feature_stats.json") as tmp:
+                tmp.write_text(json.dumps({"extractor": self.cfg.extractor, "matcher": self.cfg.matcher,
+                                           "window": self.node_cfg.window, "retrieval_k": self.node_cfg.retrieval_k,
+                                           "images": dict(self.stats)}))
         except OSError as err:
             self.get_logger().warning(f"cannot write feature_stats.json into {out}: {err}")
 
     def destroy_node(self) -> None:
         self._stop.set()
         self._worker.join(timeout=10)
-        if self.node_cfg.output_dir and self.stats:
-            self._write_stats()
+        self._write_stats(force=True)
         super().destroy_node()
 
 

@@ -9,7 +9,6 @@ part overlay (Fig. 15) is written there for the inspection report.
 from __future__ import annotations
 
 import collections
-import os
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 from rclpy.node import Node
 
 from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, SegmentationError, masked_image, overlay
+from wing_inspection.core.upstream import OVERLAY_PREFIX, written_whole
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, numpy_to_image
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
@@ -97,16 +97,14 @@ class SegmentationNode(Node):
         self.get_logger().debug(f"image {stamp_to_ns(msg.header.stamp)}: {parts}")
 
     def _write_overlay(self, rgb, label, stamp: int) -> None:
-        """``overlay_<stamp>.png``, written whole and renamed: a reader never sees half a file."""
+        """``overlay_<stamp>.png``, written whole (a reader never sees half a file)."""
         import cv2
 
         out = Path(self.node_cfg.output_dir)
         try:
             out.mkdir(parents=True, exist_ok=True)
-            tmp = out / f".overlay_{stamp}.png.tmp"
-            _, data = cv2.imencode(".png", cv2.cvtColor(overlay(rgb, label), cv2.COLOR_RGB2BGR))
-            tmp.write_bytes(data.tobytes())
-            os.replace(tmp, out / f"overlay_{stamp}.png")
+            with written_whole(out / f"{OVERLAY_PREFIX}{stamp}.png") as tmp:
+                cv2.imwrite(str(tmp), cv2.cvtColor(overlay(rgb, label), cv2.COLOR_RGB2BGR))
         except OSError as err:   # a full disk costs the figure, not the masks
             self.get_logger().warning(f"cannot write the overlay into {out}: {err}")
 
