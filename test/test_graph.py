@@ -20,7 +20,7 @@ from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simu
 # 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here);
 # 16 images per drone instead of 24: the file took 981 s instead of ~1450 s on session 11's AMD EPYC, both dents still found
 # the inspection node reports when the graph asks (bag played, poses and cloud complete), not on each pause of the
-# cloud: on 2 cores its interim reports (20-40 s each) slowed the upstream nodes (session 29: 364 -> 250 s a run)
+# cloud: on 2 cores its interim reports (20-40 s each) slowed the upstream nodes (session 29: 364 -> 209 s a graph run)
 # --timeout and the subprocess timeouts are hang guards, not speed checks: on a 2.0 GHz Xeon without AMX
 # (session 10) the graph needed > 900 s, twice what it took on the AMX machines
 KEYPOINTS = 512
@@ -70,7 +70,7 @@ def test_graph_end_to_end(small_flight, graph_run):
     drones = [f"drone{k + 1}" for k in range(cfg.drones)]
     assert sorted(sec["calibration"]) == drones and all(sec["calibration"][d]["rms_px"] < 0.5 for d in drones), sec
     assert sec["features"]["images"] == cfg.drones * cfg.images_per_drone and sec["features"]["keypoints_mean"] > 200
-    assert sec["features"]["matches_per_pair_median"] > 20, sec["features"]   # 38 at 512 keypoints (session 29)
+    assert sec["features"]["matches_per_pair_median"] > 20, sec["features"]   # 38-44 at 512 keypoints (session 29)
     assert sec["poses"]["registered"] == cfg.drones * cfg.images_per_drone and sec["poses"]["points"] > 300, sec
     assert sorted(sec["segmentation"]) == drones and all(v["shown"] >= 1 for v in sec["segmentation"].values())
     assert len(figs["calibration"]) == 2 * cfg.drones and len(figs["poses"]) == 1 and len(figs["segmentation"]) >= 2
