@@ -88,3 +88,25 @@ def test_graph_overrides_take_the_parameters_types(tmp_path):
     assert params("feature_node")["max_keypoints"] == 512
     with pytest.raises(GraphError, match="node.param=value"):
         plan_graph(bag, tmp_path / "run2", GraphConfig(overrides=("settle_s=15",)))
+
+
+def test_graph_refuses_an_earlier_runs_folder_unless_told_to_replace_it(tmp_path):
+    """A second run into a folder an earlier one wrote would list the first run's overlays and files in its
+    report: it is refused (exit code 2) with what to do; ``--overwrite`` removes exactly the run's own outputs."""
+    from wing_inspection.graph import RUN_OUTPUTS, GraphError, prepare_output
+
+    out = tmp_path / "run"
+    prepare_output(out, overwrite=False)                     # a new folder
+    prepare_output(out, overwrite=False)                     # an empty one
+    (out / "masks" / "drone1").mkdir(parents=True)
+    (out / "masks" / "drone1" / "overlay_17.png").write_bytes(b"old")
+    (out / "graph_result.json").write_text("{}")
+    (out / "notes.txt").write_text("the inspector's own file")
+    with pytest.raises(GraphError, match="earlier run .*masks.*--overwrite") as err:
+        prepare_output(out, overwrite=False)
+    assert err.value.code == 2 and (out / "masks" / "drone1" / "overlay_17.png").exists()
+    prepare_output(out, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and "notes.txt" not in RUN_OUTPUTS
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(GraphError, match="is a file"):
+        prepare_output(tmp_path / "file", overwrite=True)

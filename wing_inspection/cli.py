@@ -337,7 +337,8 @@ def _cmd_graph(args: argparse.Namespace, in_process: bool = False) -> int:
     cfg = GraphConfig(drones=args.drones, reference_path=args.reference or "", rate=args.rate,
                       settle_s=args.settle, timeout_s=args.timeout, calibrate=not args.no_calibrate,
                       board=tuple(args.board) if args.board else (9, 6), square_m=args.square_mm / 1000.0,
-                      record=not args.no_record, aircraft_id=args.aircraft_id, overrides=tuple(args.set or ()))
+                      record=not args.no_record, aircraft_id=args.aircraft_id, overrides=tuple(args.set or ()),
+                      overwrite=args.overwrite)
     try:
         res = run_graph(args.bag, Path(args.out), cfg, in_process=in_process)
     except GraphError as err:
@@ -392,6 +393,8 @@ def _graph_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-record", action="store_true", help="do not record outputs.mcap")
     p.add_argument("--aircraft-id", default="aircraft")
     p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a node parameter")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what an earlier run left in --out (else such a folder is refused, exit 2)")
 
 
 def build_parser() -> argparse.ArgumentParser:

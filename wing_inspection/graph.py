@@ -58,6 +58,33 @@ class GraphConfig:
     aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
     overrides: tuple[str, ...] = field(default=(), metadata={
         "help": "extra parameters 'node.param=value' (YAML value), e.g. dense_node.max_image_size=640"})
+    overwrite: bool = field(default=False, metadata={
+        "help": "replace what an earlier run left in the output folder (else a folder holding one is refused)"})
+
+
+# what a run writes into its output folder: an earlier run's files there would mix into this one's report (the
+# segmentation overlays are named by stamp, the report lists every file of the upstream folders)
+RUN_OUTPUTS = ("calibration", "features", "poses", "masks", "dense", "report", "params", "logs", "outputs.mcap",
+               "graph_result.json", "pids.json")
+
+
+def prepare_output(out: Path, overwrite: bool) -> None:
+    """Make ``out`` ready for a run: refuse (:class:`GraphError`, code 2) a folder an earlier run wrote into, or with
+    ``overwrite`` remove exactly what that run wrote (:data:`RUN_OUTPUTS`; anything else there is left alone)."""
+    import shutil
+
+    if out.exists() and not out.is_dir():
+        raise GraphError(f"{out} is a file, not a folder: choose another --out", code=2)
+    old = [out / n for n in RUN_OUTPUTS if (out / n).exists() or (out / n).is_symlink()]
+    if old and not overwrite:
+        raise GraphError(f"{out} holds an earlier run ({', '.join(p.name for p in old)}): its files would mix into "
+                         "this run's report; pass --overwrite to replace them, or choose another --out", code=2)
+    for p in old:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
 
 
 def _bin(name: str) -> str:
@@ -322,7 +349,7 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
     from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
 
     bag, out = Path(bag), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_output(out, cfg.overwrite)
     procs, drones = plan_graph(bag, out, cfg, in_process=in_process)
     counts = _drones_in(bag)[1]
     total_images = sum(counts.get(f"/{d}/camera/image_raw", 0) for d in drones)
