@@ -61,6 +61,7 @@ dense_node:
     geo_depth_gsd: 1.25
     occlusion_gap_rel: 0.05
     voxel_m: 0.0
+    fuse_measured_first: true
     mask_erode_px: 2
     contour_band_px: 0
     silhouette_confirm_px: 0

@@ -123,6 +123,25 @@ def test_voxel_fusion_and_ply_round_trip(tmp_path):
     assert np.array_equal(back.views, f.views) and np.array_equal(back.colors, f.colors)
 
 
+def test_voxel_fusion_prefers_measured_points_over_fills():
+    """A voxel holding a measured point is that point alone (a fill does not pull it flat nor lower its
+    confidence); a voxel with fills only is their mean."""
+    meas = [[0.0002, 0.0002, 0.0025]]                                     # a bump's crest, measured once
+    fills = [[0.0003, 0.0001, 0.0010], [0.0006, 0.0004, 0.0011], [0.0004, 0.0008, 0.0009]]   # filled flat
+    lone = [[0.0052, 0.0001, 0.0001], [0.0058, 0.0003, 0.0003]]          # a hole nothing measured
+    pts = np.array(meas + fills + lone)
+    conf = np.array([0.8, 0.125, 0.125, 0.125, 0.125, 0.125], np.float32)
+    c = LabelledCloud(pts, None, None, None, np.array([4, 2, 2, 2, 3, 3]), conf)
+    f = voxel_fuse(c, 0.004, prefer_confidence=0.25)
+    assert len(f) == 2
+    i, j = np.argsort(f.points[:, 0])
+    assert np.allclose(f.points[i], meas[0]) and f.confidence[i] == np.float32(0.8) and f.views[i] == 4
+    assert np.allclose(f.points[j], np.mean(lone, 0)) and f.confidence[j] == np.float32(0.125)
+    plain = voxel_fuse(c, 0.004)                                         # all averaged: the crest at 1.4 mm
+    k = int(np.argmin(plain.points[:, 0]))
+    assert plain.points[k, 2] < 0.0015 and plain.confidence[k] < 0.3
+
+
 def test_voxel_fusion_equals_a_plain_per_voxel_loop():
     rng = np.random.default_rng(4)
     n = 3000
@@ -763,6 +782,36 @@ def test_the_consistency_checks_depth_tolerance_follows_the_ground_sample_distan
             count, _, _ = rec._confirm(1, ys, xs, np.array([1 + 1.0 / f, 1 + 1.6 / f]), True)
             want = [2, 0] if gsd or f == 400 else [0, 0]           # 0.003: 1.2 footprints at 400 px, 0.3 at 100
             assert count.tolist() == want, (f, gsd, count)
+
+
+def test_a_measured_depth_is_averaged_with_measurements_only():
+    """Fusion of a measured crest (a bump in a plain panel): of the three other views, two measured it and one
+    filled its hole flat, 0.8 footprints behind. All three confirm it, but its point is the mean of the
+    measurements; a filled depth still averages with every depth that confirms it. Off, the fill pulls it back."""
+    from wing_inspection.core.dense import DepthMap
+
+    H, W, f = 60, 80, 100.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    views = []
+    for c in (-0.02, 0.0, 0.02, 0.04):                        # a plane at z = 1
+        T = np.eye(4)
+        T[0, 3] = -c
+        views.append(DenseView(f"v{len(views)}", np.zeros((H, W, 3), np.uint8), K, T, np.ones((H, W), np.uint8)))
+    for first in (True, False):
+        rec = DenseReconstructor(DenseConfig(check_views=3, fuse_measured_first=first))
+        for v in views:
+            rec.add_view(v)
+        for i in range(4):
+            filled = i == 3
+            d = np.full((H, W), 1 + 0.8 / f if filled else 1.0, np.float32)
+            rec.depth_maps[i] = DepthMap(d, np.zeros((H, W, 3), np.float32), np.ones((H, W), np.float32),
+                                         [j for j in range(4) if j != i], 0.0, np.full((H, W), not filled))
+        ys, xs = np.array([30, 30]), np.array([40, 40])
+        count, seen, mean = rec._confirm(1, ys, xs, np.ones(2), True, own_measured=np.array([True, False]))
+        assert count.tolist() == [3, 3] and seen.tolist() == [3, 3]
+        want = 1.0 if first else 1 + 0.2 / f                  # the fill is one of four points in the mean
+        assert mean[0, 2] == pytest.approx(want, abs=1e-5), (first, mean[0])
+        assert mean[1, 2] == pytest.approx(1 + 0.2 / f, abs=1e-5)
 
 
 def test_a_source_whose_epipolar_lines_run_along_the_texture_scores_nothing():

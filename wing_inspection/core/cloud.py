@@ -121,21 +121,38 @@ def read_cloud_ply(path: str | Path) -> LabelledCloud:
                          one("confidence", np.float32))
 
 
-def voxel_fuse(cloud: LabelledCloud, voxel_m: float) -> LabelledCloud:
-    """One point per occupied voxel: mean position, colour and normal, majority part, summed views."""
-    if len(cloud) == 0 or voxel_m <= 0:
-        return cloud
-    keys = np.floor(cloud.points / voxel_m).astype(np.int64)
+def _voxel_index(points: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's voxel (0..m-1, the voxels in the order of their (x, y, z) indices) and each voxel's count."""
+    keys = np.floor(points / voxel_m).astype(np.int64)
     keys -= keys.min(0)
     ext = keys.max(0) + 1
     if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
-        # one integer per voxel, ordered as the rows (x, y, z) are; a 1-D unique and the bincounts below take
-        # 0.35 s for 700k points, against 1.5 s for unique(axis=0) and np.add.at
+        # one integer per voxel, ordered as the rows (x, y, z) are; a 1-D unique and the bincounts of voxel_fuse
+        # take 0.35 s for 700k points, against 1.5 s for unique(axis=0) and np.add.at
         _, inv, counts = np.unique((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2],
                                    return_inverse=True, return_counts=True)
     else:
         _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
+    return inv.ravel(), counts
+
+
+def voxel_fuse(cloud: LabelledCloud, voxel_m: float, prefer_confidence: float | None = None) -> LabelledCloud:
+    """One point per occupied voxel: mean position, colour and normal, majority part, summed views.
+
+    ``prefer_confidence``: in a voxel that holds points of at least this confidence (measured depths), only those
+    are averaged; the others (hole fills, interpolated) make a voxel's point only where nothing was measured. A
+    fill is a smooth guess across a hole: averaged in, it pulls a measurement towards itself and, by the mean
+    confidence, turns a measured voxel into an interpolated one, most where the skin departs from the fill's model
+    (a bump in a plain panel, seen measured by a few views and filled flat by the others)."""
+    if len(cloud) == 0 or voxel_m <= 0:
+        return cloud
+    if prefer_confidence is not None and cloud.confidence is not None:
+        strong = cloud.confidence >= prefer_confidence
+        if strong.any() and not strong.all():
+            inv, counts = _voxel_index(cloud.points, voxel_m)
+            has = np.bincount(inv, weights=strong, minlength=len(counts)) > 0
+            cloud = cloud.select(strong | ~has[inv])
+    inv, counts = _voxel_index(cloud.points, voxel_m)
     m = len(counts)
 
     def mean(a):

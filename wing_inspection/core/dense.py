@@ -206,6 +206,13 @@ class DenseConfig:
         "help": "a check view whose surface lies in front of a depth by less than this share of the depth, and "
                 "faces it, disagrees (a highlight's virtual image lies a few mm behind a shiny convex skin); 0: off"})
     voxel_m: float = field(default=0.0, metadata={"help": "fusion voxel (m); 0: the median ground sample distance"})
+    fuse_measured_first: bool = field(default=True, metadata={
+        "help": "measurements before guesses: a measured depth's point is the mean of the agreeing views' measured "
+                "depths (their fills may confirm it but are not averaged in), and a fusion voxel that holds measured "
+                "points is their mean alone; hole fills make a voxel only where none was measured (false: the mean "
+                "of all, so the fills pull measurements flat and, by the mean confidence, make measured voxels "
+                "interpolated ones: the demo's 2.5 mm fuselage bump, truth poses, had 38 measured points within "
+                "half its radius and was missed)"})
     mask_erode_px: int = field(default=2, metadata={
         "help": "shrink the masks by this much: windows on the silhouette straddle a depth edge"})
     min_views: int = field(default=3, metadata={"help": "drop fused points seen by fewer views"})
@@ -724,13 +731,16 @@ class DenseReconstructor:
         return dm.depth if dm.measured is None else np.where(dm.measured, dm.depth, np.nan)
 
     def _confirm(self, i: int, ys: np.ndarray, xs: np.ndarray, d: np.ndarray, filled_ok,
-                 measured_only: bool = False, normals: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 measured_only: bool = False, normals: np.ndarray | None = None,
+                 own_measured: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """How many check views' depth maps agree with view ``i``'s depths ``d`` at pixels (``ys``, ``xs``), how
-        many hold an unoccluded depth there at all, and the sum of the agreeing 3-D points (the view's own
+        many hold an unoccluded depth there at all, and the mean of the agreeing 3-D points (the view's own
         included). ``filled_ok``: per pixel, may a filled depth of another view confirm it; ``measured_only``: use
         the other views' measured depths alone; ``normals`` (world, per pixel): with ``occlusion_gap_rel``, a view
-        whose surface lies just in front of the point and faces it counts as holding a depth there.
+        whose surface lies just in front of the point and faces it counts as holding a depth there;
+        ``own_measured`` (per pixel, with ``fuse_measured_first``): a measured depth's mean takes the agreeing
+        views' measured depths only (another view's fill may confirm it, but is a guess: averaged in, the fills
+        of the views that saw a plain panel's bump unmeasured pulled its measured crest ~1 mm flat).
 
         In torch float32 (every core; 0.3 um at 3 m, far below the check's tolerances): the same test in numpy
         float64 took twice as long, and its BLAS threads spinning on the small matrix products slowed any other thread
@@ -746,6 +756,9 @@ class DenseReconstructor:
         rays = torch.stack([x, y, torch.ones_like(x)], 1) @ t32(np.linalg.inv(v.K).T)
         Xw = (rays * d_t[:, None] - t32(v.t)) @ t32(v.R)
         acc = Xw.clone()
+        n_acc = torch.ones(len(d), dtype=torch.float32)
+        pure = (torch.from_numpy(np.asarray(own_measured, bool)) if own_measured is not None and cfg.fuse_measured_first
+                else None)
         count = torch.zeros(len(d), dtype=torch.int32)
         seen = torch.zeros(len(d), dtype=torch.int32)
         filled_ok = torch.from_numpy(np.broadcast_to(np.asarray(filled_ok, bool), (len(d),)).copy())
@@ -809,8 +822,12 @@ class DenseReconstructor:
                 dist2 = (c @ c) - 2 * (Xw @ c) + X2
                 near |= (dot > 0) & (dot * dot > 0.04 * dist2) & (dsrc > z * (1 - cfg.occlusion_gap_rel))
             seen += ok & near
-            acc += torch.where(good[:, None], Xj, 0.0)
-        return count.numpy(), seen.numpy(), acc.double().numpy()
+            use = good
+            if pure is not None and dmj.measured is not None:
+                use = good & (~pure | torch.from_numpy(dmj.measured).reshape(-1)[pix])
+            acc += torch.where(use[:, None], Xj, 0.0)
+            n_acc += use
+        return count.numpy(), seen.numpy(), (acc / n_acc[:, None]).double().numpy()
 
     def _fill_support(self, i: int) -> np.ndarray | None:
         """View ``i``'s measured depths that enough other views' measured depths confirm (NaN elsewhere): what its
@@ -984,17 +1001,18 @@ class DenseReconstructor:
         # a filled depth must be confirmed by measured depths, not by other views' fills (unless told otherwise)
         filled_ok = (np.ones(len(ys), bool) if (self.cfg.fill_confirm_fills or dm.measured is None)
                      else dm.measured[ys, xs])
-        count, seen, acc = self._confirm(i, ys, xs, dm.depth[ys, xs], filled_ok, normals=dm.normal[ys, xs])
+        count, seen, mean = self._confirm(i, ys, xs, dm.depth[ys, xs], filled_ok, normals=dm.normal[ys, xs],
+                                          own_measured=dm.measured[ys, xs] if dm.measured is not None else None)
         # with many views around, a few agreeing ones are not enough: a wrong depth finds some by chance
         keep = (count >= self.cfg.min_consistent) & (count >= self.cfg.min_consistent_ratio * seen)
-        pts = acc[keep] / (count[keep, None] + 1)
+        pts = mean[keep]
         yk, xk = ys[keep], xs[keep]
         parts = v.label[yk, xk] if v.label is not None else np.zeros(len(yk), np.uint8)
         return LabelledCloud(pts, v.image[yk, xk], dm.normal[yk, xk], parts, count[keep] + 1, dm.confidence[yk, xk])
 
     def finish(self, raw: LabelledCloud, voxel: float) -> LabelledCloud:
         """Voxel fusion, then the view-count and isolated-point filters."""
-        cloud = voxel_fuse(raw, voxel)
+        cloud = voxel_fuse(raw, voxel, 0.5 * self.cfg.min_ncc if self.cfg.fuse_measured_first else None)
         if len(cloud) and cloud.views is not None and self.cfg.min_views > 1:
             cloud = cloud.select(cloud.views >= self.cfg.min_views)
         if len(cloud) and self.cfg.outlier_neighbors > 0 and voxel > 0:
