@@ -30,9 +30,10 @@ this is our own MVS, written for a laptop CPU:
    ``min_consistent`` of the ``check_views`` (any overlapping view up to ``check_max_angle_deg``) reproject
    onto it within ``geo_px`` (their depth sampled bilinearly) and ``geo_depth_gsd``, and those are at least
    ``min_consistent_ratio`` of the views that hold an unoccluded depth there; its point is the mean of the
-   agreeing back-projections.
+   agreeing back-projections (of a measured depth: the agreeing measured ones, ``fuse_measured_first``).
 6. **Fusion**: one point per ``voxel_m`` voxel (auto: the ground sample distance), with mean colour and
-   normal, the majority part label of the masks and the number of views that saw it.
+   normal, the majority part label of the masks and the number of views that saw it; where a voxel holds
+   measured points, the fills in it are left out (``fuse_measured_first``).
 """
 
 from __future__ import annotations
