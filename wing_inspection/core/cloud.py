@@ -121,21 +121,6 @@ def read_cloud_ply(path: str | Path) -> LabelledCloud:
                          one("confidence", np.float32))
 
 
-def _voxel_index(points: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Each point's voxel (0..m-1, the voxels in the order of their (x, y, z) indices) and each voxel's count."""
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    keys -= keys.min(0)
-    ext = keys.max(0) + 1
-    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
-        # one integer per voxel, ordered as the rows (x, y, z) are; a 1-D unique and the bincounts of voxel_fuse
-        # take 0.35 s for 700k points, against 1.5 s for unique(axis=0) and np.add.at
-        _, inv, counts = np.unique((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2],
-                                   return_inverse=True, return_counts=True)
-    else:
-        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    return inv.ravel(), counts
-
-
 def voxel_fuse(cloud: LabelledCloud, voxel_m: float, prefer_confidence: float | None = None) -> LabelledCloud:
     """One point per occupied voxel: mean position, colour and normal, majority part, summed views.
 
@@ -146,14 +131,25 @@ def voxel_fuse(cloud: LabelledCloud, voxel_m: float, prefer_confidence: float | 
     (a bump in a plain panel, seen measured by a few views and filled flat by the others)."""
     if len(cloud) == 0 or voxel_m <= 0:
         return cloud
+    keys = np.floor(cloud.points / voxel_m).astype(np.int64)
+    keys -= keys.min(0)
+    ext = keys.max(0) + 1
+    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
+        # one integer per voxel, ordered as the rows (x, y, z) are; a 1-D unique and the bincounts below take
+        # 0.35 s for 700k points, against 1.5 s for unique(axis=0) and np.add.at
+        _, inv, counts = np.unique((keys[:, 0] * ext[1] + keys[:, 1]) * ext[2] + keys[:, 2],
+                                   return_inverse=True, return_counts=True)
+    else:
+        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    m = len(counts)
     if prefer_confidence is not None and cloud.confidence is not None:
         strong = cloud.confidence >= prefer_confidence
         if strong.any() and not strong.all():
-            inv, counts = _voxel_index(cloud.points, voxel_m)
-            has = np.bincount(inv, weights=strong, minlength=len(counts)) > 0
-            cloud = cloud.select(strong | ~has[inv])
-    inv, counts = _voxel_index(cloud.points, voxel_m)
-    m = len(counts)
+            # every voxel keeps a point, so the voxel indices stay as they are
+            keep = strong | ~(np.bincount(inv, weights=strong, minlength=m) > 0)[inv]
+            cloud, inv = cloud.select(keep), inv[keep]
+            counts = np.bincount(inv, minlength=m)
 
     def mean(a):
         a = np.asarray(a, np.float64).reshape(len(inv), -1)

@@ -31,8 +31,11 @@ def written_whole(path: str | Path) -> Iterator[Path]:
     becomes ``path`` in one rename when the block ends: a reader of the upstream folders never sees half a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    yield tmp
-    os.replace(tmp, path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)   # a write that failed leaves no hidden temporary behind
 
 
 def _read_png(path: Path) -> np.ndarray | None:

@@ -171,6 +171,7 @@ class FeatureNode(Node):
                 except Exception as err:  # the worker must never die silently
                     self.get_logger().error(f"features failed on image at {stamp_to_ns(msg.header.stamp)} ns "
                                             f"({type(err).__name__}: {err}); skipped")
+                self._write_stats()   # a backlog is worked off in this loop: its counts are due meanwhile too
 
     def _process(self, msg, ns: str = "") -> None:
         t0 = time.perf_counter()
