@@ -41,25 +41,13 @@ import numpy as np
 from wing_inspection.core.cloud import read_cloud_ply
 from wing_inspection.core.dense import DenseConfig, DenseView, dense_reconstruct, prepare_view
 from wing_inspection.core.evaluation import camera_center, distance_to_mesh, evaluate_findings, evaluate_poses, umeyama
+from wing_inspection.core.keypoint_refine import _sample   # bilinear [N x P x 2] sampling (N < 32767 rows)
 from wing_inspection.pipeline import load_flight
 from wing_inspection.sim.flight import camera_from_json
 
 HALF = 5            # patch half width (samples)
 MIN_STD = 5.0       # grey-level std of an anchor patch
 MIN_NCC = 0.9
-
-
-def _project(v: DenseView, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    Xc = X @ v.R.T + v.t
-    return Xc[:, :2] / Xc[:, 2:3] * [v.K[0, 0], v.K[1, 1]] + v.K[:2, 2], Xc[:, 2]
-
-
-def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``img`` at ``uv [N x P x 2]`` (cv2.remap takes maps under 32767 rows)."""
-    m = uv.reshape(-1, uv.shape[-2], 2).astype(np.float32)
-    out = [cv2.remap(img, m[k:k + 30000, :, 0], m[k:k + 30000, :, 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE) for k in range(0, len(m), 30000)]
-    return np.concatenate(out).reshape(uv.shape[:-1])
 
 
 def dense_tracks(views: list[DenseView], cloud, n_points: int, seed: int = 0) -> tuple[np.ndarray, dict]:
@@ -76,13 +64,13 @@ def dense_tracks(views: list[DenseView], cloud, n_points: int, seed: int = 0) ->
     facing = np.zeros((len(P), len(views)))
     for j, v in enumerate(views):
         h, w = v.shape
-        uv, z = _project(v, cloud.points)               # z-buffer of the whole cloud at 1/4 size
+        uv, z = v.project(cloud.points)               # z-buffer of the whole cloud at 1/4 size
         q = (uv / 4).astype(int)
         ok = (z > 0) & (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w // 4) & (q[:, 1] < h // 4)
         zb = np.full((h // 4, w // 4), np.inf)
         np.minimum.at(zb, (q[ok, 1], q[ok, 0]), z[ok])
         zb = cv2.erode(zb.astype(np.float32), np.ones((3, 3), np.uint8))
-        uv, z = _project(v, P)
+        uv, z = v.project(P)
         ray = v.center - P
         c = np.sum(ray * N, 1) / np.linalg.norm(ray, axis=1)
         m = 3 * HALF
@@ -103,10 +91,10 @@ def dense_tracks(views: list[DenseView], cloud, n_points: int, seed: int = 0) ->
         pts = np.flatnonzero((vis.sum(1) >= 3) & (anchor == j))
         if not len(pts):
             continue
-        uv0, z = _project(v, P[pts])
+        uv0, z = v.project(P[pts])
         s = z / v.K[0, 0]
         g3 = P[pts, None] + (gu[None, :, None] * T1[pts, None] + gv[None, :, None] * T2[pts, None]) * s[:, None, None]
-        I = _sample(grey[j], _project(v, g3.reshape(-1, 3))[0].reshape(len(pts), -1, 2))
+        I = _sample(grey[j], v.project(g3.reshape(-1, 3))[0].reshape(len(pts), -1, 2))
         Iz = I - I.mean(1, keepdims=True)
         sd = np.sqrt((Iz ** 2).mean(1))
         for p, row, g, u, good in zip(pts, Iz / np.maximum(sd[:, None], 1e-6), g3, uv0, sd > MIN_STD):
@@ -118,8 +106,8 @@ def dense_tracks(views: list[DenseView], cloud, n_points: int, seed: int = 0) ->
         if not len(pts):
             continue
         R = np.stack([patch[p] for p in pts])
-        uvg = _project(v, np.stack([grid[p] for p in pts]).reshape(-1, 3))[0].reshape(len(pts), -1, 2)
-        c0 = _project(v, P[pts])[0]
+        uvg = v.project(np.stack([grid[p] for p in pts]).reshape(-1, 3))[0].reshape(len(pts), -1, 2)
+        c0 = v.project(P[pts])[0]
         d = np.zeros((len(pts), 2))
         for _ in range(10):
             q = uvg + d[:, None]
