@@ -18,13 +18,16 @@ from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
 # 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here);
+# 512x384 images and feature_node window 2 + retrieval 1 (the other drone's image of the same moment and the
+# drone's own previous one; window 3 added pairs of 3-18 matches): the file took 666 s against 821 s at 640x480 and
+# window 3 + retrieval 2 (session 32, same machine), all 32 images registered, both damages found
 # 16 images per drone instead of 24: the file took 981 s instead of ~1450 s on session 11's AMD EPYC, both dents still found
 # the inspection node reports when the graph asks (bag played, poses and cloud complete), not on each pause of the
 # cloud: on 2 cores its interim reports (20-40 s each) slowed the upstream nodes (session 29: 364 -> 209 s a graph run)
 # --timeout and the subprocess timeouts are hang guards, not speed checks: on a 2.0 GHz Xeon without AMX
 # (session 10) the graph needed > 900 s, twice what it took on the AMX machines
 KEYPOINTS = 512
-# dents deep enough to see at 640 px (about 1.7 mm per pixel on the 1 m model)
+# dents deep enough to see at 512 px (about 2.1 mm per pixel on the 1 m model)
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
           DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
 
@@ -32,7 +35,7 @@ DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0
 @pytest.fixture(scope="module")
 def small_flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("graph") / "sim"
-    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=16, width=640, height=480,
+    cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=16, width=512, height=384,
                                 calib_views=14, seg_images=0, damage=DAMAGE, depression_deg=(40.0, 22.0))
     simulate_to_folder(cfg, out, progress=False)
     return out, cfg
@@ -42,7 +45,8 @@ def _graph_cmd(sim, out, *extra, verb="graph"):
     bag = ["--bag", str(bag_path_for(sim, "mcap"))] if verb == "graph" else [str(bag_path_for(sim, "mcap"))]
     return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
             "--timeout", "2400", "--set", "feature_node.resize_long_edge=0",
-            "--set", f"feature_node.max_keypoints={KEYPOINTS}",
+            "--set", f"feature_node.max_keypoints={KEYPOINTS}", "--set", "feature_node.window=2",
+            "--set", "feature_node.retrieval_k=1",
             "--set", "inspection_node.settle_s=300", "--set", "pose_node.update_every=6", *extra]
 
 
