@@ -8,9 +8,19 @@ pixels of the 13 x 13 window around the point carry a measured depth, their erro
 
 Usage: .venv/bin/python bench/diag_site_views.py X,Y,Z [--undamaged] [--flight-seed S] [--views 11,35,57]
                                                         [--set dense_field=value ...] [--cache F.pkl]
-  X,Y,Z     the point (aircraft frame, m), e.g. a finding's center_m
+                                                        [--radius MM] [--width PX] [--matte]
+  X,Y,Z     the point (aircraft frame, m), e.g. a finding's center_m (one starting with "-" goes after "--")
   --views   only these view indices (the depth of each view takes 1-2 s on 2 cores)
   --cache   keep the rendered views in this file and reuse them (rendering the 72 views takes 1.5 min)
+  --radius  also sum up, over the views listed, every pixel whose truth surface point lies within 0.3, 0.3-0.6
+            and 0.6-0.9 times this radius of the point (e.g. a damage's centre and radius): how many carry a
+            measured depth, its error's median and median absolute value
+  --width   render the flight at this width (the demo's 960; height 3/4 of it) and process it at full size
+  --matte   render the skin without its specular term
+
+Session 32 asked it why the demo's 2.5 mm bump (fuselage, R 20 mm) is missed: its crest's depths scatter by
+about the bump's height in every view, truth poses, matte, at 960 px and at 1920 px (half the ground sample
+distance) alike; what measures more of the crest is a larger window in millimetres, not more pixels.
 
 Session 21 found with it why the wings' false findings lie where they do: the views from behind read 7-30 mm
 behind the skin at y 0.295 because their pixels there lie within 5 px of the silhouette (mask_erode_px 5 removed
@@ -36,7 +46,12 @@ def _views(args) -> tuple[list, object]:
     if args.cache and os.path.exists(args.cache):
         with open(args.cache, "rb") as fh:
             return pickle.load(fh)
-    cfg = SimConfig.from_preset("demo", **({"damage": ()} if args.undamaged else {}))
+    if args.matte:
+        from diag_truth_pose_findings import render_matte  # beside this script
+
+        render_matte()
+    size = {"width": args.width, "height": args.width * 3 // 4} if args.width else {}
+    cfg = SimConfig.from_preset("demo", **({"damage": ()} if args.undamaged else {}), **size)
     scene, reference, damages = build_flight_scene(cfg)
     truth = apply_geometric_damage(reference, damages)
     views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world.copy(), r.part)
@@ -59,6 +74,9 @@ def main() -> None:
     ap.add_argument("--views", default="")
     ap.add_argument("--set", action="append", default=[], help="DenseConfig field=value")
     ap.add_argument("--cache", default="")
+    ap.add_argument("--radius", type=float, default=0.0, help="mm")
+    ap.add_argument("--width", type=int, default=0)
+    ap.add_argument("--matte", action="store_true")
     args = ap.parse_args()
     views, truth = _views(args)
     scene = o3d.t.geometry.RaycastingScene()
@@ -76,11 +94,14 @@ def main() -> None:
         hit = scene.cast_rays(o3d.core.Tensor(np.hstack([o, rays @ v.R]).astype(np.float32)))
         return hit["t_hit"].numpy().astype(float)      # the rays have z = 1: t is the depth
 
-    rec = DenseReconstructor(_config_with(args.set))
+    base = DenseConfig(max_image_size=max(DenseConfig().max_image_size, args.width))
+    rec = DenseReconstructor(_config_with(args.set, base))
     for v in views:
         rec.add_view(v)
     rec.set_points(sample_surface(truth, 3000, np.random.default_rng(0))[0])
     only = {int(x) for x in args.views.split(",")} if args.views else None
+    rings = {"< 0.3 R": (0.0, 0.3), "0.3-0.6 R": (0.3, 0.6), "0.6-0.9 R": (0.6, 0.9)}
+    ring_px = {name: [0, []] for name in rings}     # pixels, errors of the measured ones (mm)
     print("view  centre (m)            pixel      inc  measured  error median p10 p90 (mm)  NCC   sources")
     for i, v in enumerate(views):
         if only is not None and i not in only:
@@ -109,6 +130,29 @@ def main() -> None:
         conf = float(np.median(dm.confidence[ys, xs][ok])) if ok.any() else 0.0
         print(f"{i:4d}  {np.array2string(v.center, precision=2, suppress_small=True):22s} ({u:4.0f},{w:4.0f})"
               f"  {inc:4.1f}  {ok.sum():3d}/169   {stats}      {conf:.2f}  {dm.sources}")
+        if args.radius:
+            r_m = args.radius / 1000
+            half = int(np.ceil(v.K[0, 0] * r_m / z[0])) + 2
+            ys, xs = np.mgrid[max(wi - half, 0):min(wi + half + 1, h), max(ui - half, 0):min(ui + half + 1, W)]
+            ys, xs = ys.ravel(), xs.ravel()
+            t = truth_depth(v, ys, xs)
+            hit = np.isfinite(t)
+            rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
+            X = v.center + (rays * np.where(hit, t, 0)[:, None]) @ v.R      # camera -> world: R^T x
+            q = np.linalg.norm(X - S, axis=1) / r_m
+            md = dm.depth[ys, xs]
+            ok = dm.measured[ys, xs] & np.isfinite(md) & hit
+            for name, (lo, hi) in rings.items():
+                sel = hit & (q >= lo) & (q < hi)
+                ring_px[name][0] += int(sel.sum())
+                ring_px[name][1].append(((md - t) * 1000)[sel & ok])
+    if args.radius:
+        print(f"within {args.radius:g} mm of the point (R), every view above: measured pixels, error median, "
+              f"median |error| (mm; positive: behind the skin)")
+        for name, (total, errs) in ring_px.items():
+            e = np.concatenate(errs) if errs else np.zeros(0)
+            stats = f"{np.median(e):+.2f}  {np.median(np.abs(e)):.2f}" if len(e) else "-  -"
+            print(f"  {name:10s} {len(e):6d} of {total:6d}   {stats}")
 
 
 if __name__ == "__main__":

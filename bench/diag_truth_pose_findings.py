@@ -46,6 +46,14 @@ def _config_with(items: list[str], base=DenseConfig()):
     return dataclasses.replace(base, **kw)
 
 
+def render_matte() -> None:
+    """From now on the simulator renders the skin without its specular term."""
+    import wing_inspection.sim.render as render
+
+    shiny = render.skin_albedo
+    render.skin_albedo = lambda *a, **k: (shiny(*a, **k)[0], 0.0 * shiny(*a, **k)[1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--set", action="append", default=[], help="DenseConfig field=value")
@@ -58,10 +66,7 @@ def main() -> None:
     ap.add_argument("--oracle", default="", help="error:MM or incidence:DEG (see above)")
     args = ap.parse_args()
     if args.matte:
-        import wing_inspection.sim.render as render
-
-        shiny = render.skin_albedo
-        render.skin_albedo = lambda *a, **k: (shiny(*a, **k)[0], 0.0 * shiny(*a, **k)[1])
+        render_matte()
     cfg = SimConfig.from_preset("demo", **({"damage": ()} if args.undamaged else {}))
     scene, reference, damages = build_flight_scene(cfg)
     truth = apply_geometric_damage(reference, damages)
