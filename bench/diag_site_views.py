@@ -43,9 +43,16 @@ from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_fli
 
 
 def _views(args) -> tuple[list, object]:
+    made_with = {"undamaged": args.undamaged, "flight_seed": args.flight_seed, "width": args.width,
+                 "matte": args.matte}
     if args.cache and os.path.exists(args.cache):
         with open(args.cache, "rb") as fh:
-            return pickle.load(fh)
+            cached = pickle.load(fh)
+        if len(cached) != 3 or cached[2] != made_with:
+            old = cached[2] if len(cached) == 3 else "an older version of this script"
+            raise SystemExit(f"{args.cache} holds views rendered with {old}, not {made_with}: "
+                             "remove it or name another --cache")
+        return cached[0], cached[1]
     if args.matte:
         from diag_truth_pose_findings import render_matte  # beside this script
 
@@ -58,7 +65,7 @@ def _views(args) -> tuple[list, object]:
              for f, cam, r in render_flight(dataclasses.replace(cfg, seed=args.flight_seed), scene)]
     if args.cache:
         with open(args.cache, "wb") as fh:
-            pickle.dump((views, truth), fh)
+            pickle.dump((views, truth, made_with), fh)
     return views, truth
 
 

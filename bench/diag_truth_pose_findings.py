@@ -51,7 +51,12 @@ def render_matte() -> None:
     import wing_inspection.sim.render as render
 
     shiny = render.skin_albedo
-    render.skin_albedo = lambda *a, **k: (shiny(*a, **k)[0], 0.0 * shiny(*a, **k)[1])
+
+    def matte(*a, **k):
+        albedo, specular = shiny(*a, **k)
+        return albedo, 0.0 * specular
+
+    render.skin_albedo = matte
 
 
 def main() -> None:
