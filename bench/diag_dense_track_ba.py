@@ -64,7 +64,7 @@ def dense_tracks(views: list[DenseView], cloud, n_points: int, seed: int = 0) ->
     facing = np.zeros((len(P), len(views)))
     for j, v in enumerate(views):
         h, w = v.shape
-        uv, z = v.project(cloud.points)               # z-buffer of the whole cloud at 1/4 size
+        uv, z = v.project(cloud.points)                 # z-buffer of the whole cloud at 1/4 size
         q = (uv / 4).astype(int)
         ok = (z > 0) & (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w // 4) & (q[:, 1] < h // 4)
         zb = np.full((h // 4, w // 4), np.inf)

@@ -95,10 +95,13 @@ def main() -> None:
     n = truth.face_normals()[int(cp["primitive_ids"].numpy()[0])]
     print(f"point on the truth surface {np.round(S, 4).tolist()}, normal {np.round(n, 3).tolist()}")
 
+    def world_rays(v, ys, xs):
+        """The pixels' rays in the world frame, scaled to z = 1 in the view: a depth times it is the offset."""
+        return np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T @ v.R
+
     def truth_depth(v, ys, xs):
-        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
         o = np.repeat(v.center[None], len(xs), 0)
-        hit = scene.cast_rays(o3d.core.Tensor(np.hstack([o, rays @ v.R]).astype(np.float32)))
+        hit = scene.cast_rays(o3d.core.Tensor(np.hstack([o, world_rays(v, ys, xs)]).astype(np.float32)))
         return hit["t_hit"].numpy().astype(float)      # the rays have z = 1: t is the depth
 
     base = DenseConfig(max_image_size=max(DenseConfig().max_image_size, args.width))
@@ -144,8 +147,7 @@ def main() -> None:
             ys, xs = ys.ravel(), xs.ravel()
             t = truth_depth(v, ys, xs)
             hit = np.isfinite(t)
-            rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
-            X = v.center + (rays * np.where(hit, t, 0)[:, None]) @ v.R      # camera -> world: R^T x
+            X = v.center + world_rays(v, ys, xs) * np.where(hit, t, 0)[:, None]
             q = np.linalg.norm(X - S, axis=1) / r_m
             md = dm.depth[ys, xs]
             ok = dm.measured[ys, xs] & np.isfinite(md) & hit
