@@ -1,4 +1,4 @@
-# ROS 2 parameters of dense_node: DenseNodeConfig, DenseConfig (nodes/dense_node.py; core/dense.py).
+# ROS 2 parameters of dense_node: DenseNodeConfig, DenseConfig (nodes/dense_node.py; core/dense/config.py).
 dense_node:
   ros__parameters:
     cameras:
@@ -24,9 +24,7 @@ dense_node:
     depth_samples: 48
     levels: 2
     refine_radius: 3
-    slanted_sweeps: false
     refine_iters: 1
-    propagation_iters: 0
     window: 7
     masked_windows: true
     part_windows: true
@@ -34,8 +32,6 @@ dense_node:
     min_texture: 1.0
     min_detail_snr: 2.5
     detail_order: 1
-    centre_window: 0
-    epipolar_snr: 0.0
     fill_radius_px: 32
     fill_order: 2
     fill_max_residual: 0.008
@@ -43,17 +39,13 @@ dense_node:
     fill_from_confirmed: true
     fill_support_views: 2
     fill_support_ratio: 0.4
-    fill_support_edge_px: 0.0
     fill_confirm_fills: true
     hull_fill: true
     hull_max_outside: 2
     hull_search_rel: 0.06
     hull_rim_rel: 0.003
-    hull_min_tangent: 0
-    hull_tangent_px: 2.5
     min_consistent: 3
     min_consistent_ratio: 0.6
-    cross_view: false
     check_views: 12
     check_max_angle_deg: 70.0
     geo_px: 2.0
@@ -63,8 +55,6 @@ dense_node:
     voxel_m: 0.0
     fuse_measured_first: true
     mask_erode_px: 2
-    contour_band_px: 0
-    silhouette_confirm_px: 0
     min_views: 3
     outlier_neighbors: 6
     min_mask_pixels: 400

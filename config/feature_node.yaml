@@ -1,7 +1,7 @@
-# ROS 2 parameters of feature_node: FeatureNodeConfig (nodes/feature_node.py) and FeatureConfig (core/features.py).
+# ROS 2 parameters of feature_node: FeatureNodeConfig (nodes/feature_node.py), FeatureConfig (core/features.py) and StreamPairConfig (core/pairs.py).
 feature_node:
   ros__parameters:
-    window: 3
+    window: 2
     retrieval_k: 2
     cache_size: 40
     queue_size: 16

@@ -22,7 +22,7 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 VENV_BIN = Path(sys.executable).parent
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def shared_data() -> Path:
     """The read-only real images (``../shared/data``)."""
     if not SHARED_DATA.is_dir():
@@ -30,7 +30,7 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def venv_bin() -> Path:
     """bin/ of the environment running the tests (console scripts live there)."""
     return VENV_BIN

@@ -36,7 +36,7 @@ def test_topic_mapping():
 
 @pytest.mark.parametrize("node_name,module,classes", [
     ("calibration_node", "wing_inspection.nodes.calibration_node", ["CalibrationNodeConfig", "CalibrationConfig"]),
-    ("feature_node", "wing_inspection.nodes.feature_node", ["FeatureNodeConfig", "FeatureConfig"]),
+    ("feature_node", "wing_inspection.nodes.feature_node", ["FeatureNodeConfig", "FeatureConfig", "StreamPairConfig"]),
     ("pose_node", "wing_inspection.nodes.pose_node", ["PoseNodeConfig", "PoseConfig"]),
     ("segmentation_node", "wing_inspection.nodes.segmentation_node", ["SegmentationNodeConfig", "SegmentationConfig"]),
     ("dense_node", "wing_inspection.nodes.dense_node", ["DenseNodeConfig", "DenseConfig"]),

@@ -17,16 +17,16 @@ from wing_inspection.io.bag import BagReader
 from wing_inspection.sim.aircraft import DamageSpec
 from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simulate_to_folder
 
-# 512 keypoints per image instead of 2048 keeps LightGlue's CPU time per pair near 0.3 s (three full runs here);
-# 512x384 images and feature_node window 2 + retrieval 1 (the other drone's image of the same moment and the
-# drone's own previous one; window 3 added pairs of 3-18 matches): the file took 666 s against 821 s at 640x480 and
-# window 3 + retrieval 2 (session 32, same machine), all 32 images registered, both damages found
-# 16 images per drone instead of 24: the file took 981 s instead of ~1450 s on session 11's AMD EPYC, both dents still found
-# the inspection node reports when the graph asks (bag played, poses and cloud complete), not on each pause of the
-# cloud: on 2 cores its interim reports (20-40 s each) slowed the upstream nodes (session 29: 364 -> 209 s a graph run)
-# --timeout and the subprocess timeouts are hang guards, not speed checks: on a 2.0 GHz Xeon without AMX
-# (session 10) the graph needed > 900 s, twice what it took on the AMX machines
+# A small flight for 2 CPU cores: 16 images per drone at 512x384, 512 keypoints per image (LightGlue near 0.3 s a
+# pair on CPU), feature_node window 2 + retrieval 1 (the other drone's image of the same moment and the drone's own
+# previous one). The inspection node reports when the graph asks (bag played, poses and cloud complete), not on
+# each pause of the cloud: interim reports slow the upstream nodes on 2 cores. --timeout and the subprocess
+# timeouts are hang guards, not speed checks. docs/performance.md has the measured times.
 KEYPOINTS = 512
+# one parameter file for the three paths (graph, run, inspect): they read it the same way
+PARAMS = {"feature_node": {"ros__parameters": {"max_keypoints": KEYPOINTS, "window": 2, "retrieval_k": 1}},
+          "pose_node": {"ros__parameters": {"update_every": 6}},
+          "inspection_node": {"ros__parameters": {"settle_s": 300.0}}}
 # dents deep enough to see at 512 px (about 2.1 mm per pixel on the 1 m model)
 DAMAGE = (DamageSpec("dent", Part.RIGHT_WING, 0.5, 0.4, radius_m=0.06, depth_m=0.012),
           DamageSpec("bump", Part.LEFT_WING, 0.55, 0.4, radius_m=0.06, depth_m=0.012))
@@ -38,16 +38,16 @@ def small_flight(tmp_path_factory):
     cfg = SimConfig.from_preset("demo", seed=2, drones=2, images_per_drone=16, width=512, height=384,
                                 calib_views=14, seg_images=0, damage=DAMAGE, depression_deg=(40.0, 22.0))
     simulate_to_folder(cfg, out, progress=False)
+    import yaml
+
+    (out / "params.yaml").write_text(yaml.safe_dump(PARAMS))
     return out, cfg
 
 
 def _graph_cmd(sim, out, *extra, verb="graph"):
     bag = ["--bag", str(bag_path_for(sim, "mcap"))] if verb == "graph" else [str(bag_path_for(sim, "mcap"))]
     return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
-            "--timeout", "2400", "--set", "feature_node.resize_long_edge=0",
-            "--set", f"feature_node.max_keypoints={KEYPOINTS}", "--set", "feature_node.window=2",
-            "--set", "feature_node.retrieval_k=1",
-            "--set", "inspection_node.settle_s=300", "--set", "pose_node.update_every=6", *extra]
+            "--timeout", "2400", "--params", str(sim / "params.yaml"), *extra]
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +74,7 @@ def test_graph_end_to_end(small_flight, graph_run):
     drones = [f"drone{k + 1}" for k in range(cfg.drones)]
     assert sorted(sec["calibration"]) == drones and all(sec["calibration"][d]["rms_px"] < 0.5 for d in drones), sec
     assert sec["features"]["images"] == cfg.drones * cfg.images_per_drone and sec["features"]["keypoints_mean"] > 200
-    assert sec["features"]["matches_per_pair_median"] > 20, sec["features"]   # 38-44 at 512 keypoints (session 29)
+    assert sec["features"]["matches_per_pair_median"] > 20, sec["features"]   # 38-44 measured at 512 keypoints
     assert sec["poses"]["registered"] == cfg.drones * cfg.images_per_drone and sec["poses"]["points"] > 300, sec
     assert sorted(sec["segmentation"]) == drones and all(v["shown"] >= 1 for v in sec["segmentation"].values())
     assert len(figs["calibration"]) == 2 * cfg.drones and len(figs["poses"]) == 1 and len(figs["segmentation"]) >= 2
@@ -143,7 +143,7 @@ def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
     offline = tmp_path / "offline"
     proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "inspect", str(bag_path_for(sim, "mcap")),
                            "--out", str(offline), "--reference", str(sim / "truth" / "aircraft_reference.ply"),
-                           "--board", "9x6", "--max-keypoints", str(KEYPOINTS)], capture_output=True, text=True,
+                           "--board", "9x6", "--params", str(sim / "params.yaml")], capture_output=True, text=True,
                           timeout=3000)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     # module 2's study in the offline report (the paper's Table 1 and Fig. 13): fewer keypoints at a higher

@@ -71,7 +71,7 @@ def _demo_graph(bag: Path, sim_dir: Path, out: Path, board: dict) -> int:
 
     cfg = GraphConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), board=(board["cols"], board["rows"]),
                       square_m=board["square_m"], aircraft_id="sim-demo",
-                      overrides=("feature_node.resize_long_edge=0",), overwrite=True)
+                      overwrite=True)
     try:
         res = run_graph(bag, out / "graph", cfg)
     except GraphError as err:

@@ -27,8 +27,8 @@ from typing import Any
 
 import yaml
 
+from wing_inspection.config import ConfigError, StageParams
 from wing_inspection.errors import WingInspectionError
-from wing_inspection.paths import config_file
 
 
 class GraphError(WingInspectionError):
@@ -58,6 +58,8 @@ class GraphConfig:
     aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
     overrides: tuple[str, ...] = field(default=(), metadata={
         "help": "extra parameters 'node.param=value' (YAML value), e.g. dense_node.max_image_size=640"})
+    params_file: str = field(default="", metadata={
+        "help": "ROS 2 parameter YAML with a section per node over the shipped config/*.yaml (as inspect reads it)"})
     overwrite: bool = field(default=False, metadata={
         "help": "replace what an earlier run left in the output folder (else a folder holding one is refused)"})
 
@@ -90,11 +92,6 @@ def prepare_output(out: Path, overwrite: bool) -> None:
 def _bin(name: str) -> str:
     cand = Path(sys.executable).parent / name
     return str(cand) if cand.exists() else name
-
-
-def _params(node: str) -> dict[str, Any]:
-    doc = yaml.safe_load(config_file(f"{node}.yaml").read_text()) or {}
-    return dict((doc.get(node) or {}).get("ros__parameters") or {})
 
 
 @dataclass
@@ -141,19 +138,19 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
         raise GraphError(f"{bag} has no /<drone>/camera/image_raw topic", 2)
     (out / "params").mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    over: dict[str, dict[str, Any]] = {}
-    for item in cfg.overrides:
-        key, sep, value = item.partition("=")
-        node, dot, param = key.partition(".")
-        if not sep or not dot:
-            raise GraphError(f"override {item!r} must look like node.param=value", 2)
-        over.setdefault(node, {})[param] = yaml.safe_load(value)
+    try:
+        params_of = StageParams(cfg.params_file or None, cfg.overrides)
+        params_of.check()
+    except ConfigError as err:
+        raise GraphError(str(err), 2) from err
     cams = [f"{d}/camera" for d in drones]
     procs: list[NodeProc] = []
 
-    def add(name: str, exe: str, params: dict[str, Any], ns: str = "/", remaps: tuple[str, ...] = ()) -> None:
-        base = {**_params(exe), **params}
-        values = {**base, **_typed(base, over.get(exe, {})), **_typed(base, over.get(name, {}))}
+    def add(name: str, exe: str, extra: dict[str, Any], ns: str = "/", remaps: tuple[str, ...] = ()) -> None:
+        shipped = params_of.shipped(exe)
+        base = {**_typed(shipped, params_of.values(exe)), **extra}
+        values = {**base, **_typed(shipped, params_of.overrides.get(exe, {})),
+                  **_typed(shipped, params_of.overrides.get(name, {}))}
         values = {k: v for k, v in values.items() if v != []}  # rcl cannot type an empty array: keep the default
         pfile = out / "params" / f"{name}.yaml"
         pfile.write_text(yaml.safe_dump({"/**": {"ros__parameters": values}}, sort_keys=False))

@@ -11,11 +11,15 @@ Stages, each writing under ``out/`` and each a section of the report:
 5. inspection (module 6): Poisson mesh, alignment to the reference, deviation, findings;
 6. ``report.html`` + ``report.json``.
 
-The graph (:mod:`wing_inspection.graph`) runs the same stages as ROS nodes.
+The graph (:mod:`wing_inspection.graph`) runs the same stages as ROS nodes, and both read their stages'
+parameters the same way (:class:`wing_inspection.config.StageParams`: ``config/<node>.yaml``, a user's parameter
+file, ``node.param=value`` overrides): ``feature_node`` for modules 2's features and pairs, ``pose_node`` for
+module 3, ``segmentation_node`` for module 4, ``dense_node`` for module 5, ``inspection_node`` for module 6.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -33,23 +37,22 @@ class PipelineConfig:
 
     reference_path: str = field(default="", metadata={"help": "reference mesh (PLY/OBJ/STL); empty: no deviation"})
     segmenter_path: str = field(default="", metadata={"help": "part segmenter .pt (empty: the shipped one)"})
-    use_truth_masks: bool = field(default=False, metadata={"help": "simulation only: masks from OUT/truth"})
     max_images: int = field(default=500, metadata={"help": "images per camera at most"})
     dense_views: int = field(default=0, metadata={"help": "views used by the dense stage (0: all registered)"})
     fig17_views: int = field(default=8, metadata={"help": "views of the unmasked dense run for Fig. 17 (0: skip)"})
     aircraft_id: str = field(default="aircraft", metadata={"help": "name in the report"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: default)"})
-    max_keypoints: int = field(default=2048, metadata={
-        "help": "ALIKED keypoints per image; LightGlue's time per pair grows with it (2 CPU cores, fp32: ~2.5 s "
-                "at 2048, ~0.8 s at 1024), pose accuracy too (demo flight: 0.134 % of span at 2048, 0.209 % at 1024)"})
-    refine_keypoints: bool = field(default=True, metadata={
-        "help": "refine matched keypoints against earlier views (core/keypoint_refine.py; demo poses 0.16 -> 0.08 %)"})
     feature_study_images: int = field(default=4, metadata={
         "help": "consecutive images of one drone, from the middle of its flight, in the report's feature study "
                 "(the paper's Table 1 and Fig. 13 with the pipeline's extractor; 0: skip)"})
     use_masks: bool = field(default=True, metadata={
         "help": "segment the parts and densify inside them; off: no segmentation, dense on whole images "
                 "(scenes that are not aircraft, Fig. 17a)"})
+    params_file: str = field(default="", metadata={
+        "help": "ROS 2 parameter YAML with sections per node (feature_node, pose_node, segmentation_node, "
+                "dense_node, inspection_node); empty: the shipped config/*.yaml"})
+    overrides: tuple[str, ...] = field(default=(), metadata={
+        "help": "parameters 'node.param=value' (YAML value) over the file, e.g. feature_node.max_keypoints=1024"})
 
 
 def _stage(report, name: str, fn, *args, **kw):
@@ -149,12 +152,16 @@ def _feature_study(report, images: dict, stamps: dict, feature_cfg, n: int, out:
 
 
 def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = PipelineConfig(),
-                 board: tuple[int, int, float] | None = None, truth_dir: Path | None = None) -> dict[str, Any]:
+                 board: tuple[int, int, float] | None = None) -> dict[str, Any]:
     """All stages on ``bag`` into ``out`` (see the module doc); returns the report paths and results."""
     import cv2
     import torch
 
+    from wing_inspection.config import StageParams
     from wing_inspection.core.report import Report
+
+    params = StageParams(cfg.params_file or None, cfg.overrides)
+    params.check()
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -199,10 +206,11 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
 
     # 2+3. features and poses
     from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.pairs import StreamPairConfig
+    from wing_inspection.core.poses import PoseConfig
     from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
 
-    feature_cfg = FeatureConfig(resize_long_edge=0, max_keypoints=cfg.max_keypoints,
-                                refine_keypoints=cfg.refine_keypoints)
+    feature_cfg = params.config(FeatureConfig, "feature_node")
     if cfg.feature_study_images > 1:   # timed apart: the poses' time stays the mapping's own
         print("[pipeline] module 2: feature study (Table 1, Fig. 13)")
         t0 = time.perf_counter()
@@ -211,12 +219,12 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     print("[pipeline] modules 2+3: features, matches, poses")
     t0 = time.perf_counter()
     per_image_cam = {i: cams[i.split("/")[0]] for i in images}
-    # one time-ordered stream: drones flying together interleave, so neighbours in time are cross-drone pairs;
-    # window 2 + 2 retrieved: as accurate as window 4 on the demo flight (0.140 against 0.134 % of span) in 57 % of
-    # the LightGlue pairs
+    # one time-ordered stream, paired as the feature node pairs it: drones flying together interleave, so
+    # neighbours in time are cross-drone pairs
     stream = {"flight": sorted(images, key=lambda i: (flight["stamps"][i], i))}
     model = run_sparse(images, per_image_cam, stream, out / "sparse", feature_cfg,
-                       pair_cfg=PairConfig(mode="sequential", window=2, retrieval_k=2))
+                       params.config(PoseConfig, "pose_node"),
+                       pair_cfg=PairConfig.stream(params.config(StreamPairConfig, "feature_node")))
     timings["poses"] = time.perf_counter() - t0
     memory["poses"] = meter.take()
     report.add_section("poses", {"registered": len(model.registered), "images": len(images),
@@ -232,15 +240,13 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     masks = {}
     if not cfg.use_masks:
         print("  skipped (use_masks off): dense on whole images")
-    elif cfg.use_truth_masks and truth_dir is not None:
-        truth = json.loads((truth_dir / "poses.json").read_text())
-        for t in truth["images"]:
-            if t["image_id"] in images:
-                masks[t["image_id"]] = cv2.imread(str(truth_dir / t["mask"]), cv2.IMREAD_UNCHANGED)
     else:
         from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, overlay
 
-        seg = PartSegmenter(SegmentationConfig(model_path=cfg.segmenter_path))
+        seg_cfg = params.config(SegmentationConfig, "segmentation_node")
+        if cfg.segmenter_path:
+            seg_cfg = dataclasses.replace(seg_cfg, model_path=cfg.segmenter_path)
+        seg = PartSegmenter(seg_cfg)
         from tqdm import tqdm
 
         for i in tqdm(sorted(images), desc="segment", unit="img"):
@@ -253,8 +259,7 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     timings["segmentation"] = time.perf_counter() - t0
     memory["segmentation"] = meter.take()
     report.add_section("segmentation", {"images": len(masks), "seconds": round(timings["segmentation"], 1),
-                                        "source": "none (use_masks off)" if not cfg.use_masks else
-                                        "truth masks" if cfg.use_truth_masks else "Mask R-CNN"})
+                                        "source": "none (use_masks off)" if not cfg.use_masks else "Mask R-CNN"})
 
     # 5. dense
     from wing_inspection.core.cloud import write_cloud_ply
@@ -266,7 +271,8 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     if cfg.dense_views and len(ids) > cfg.dense_views:
         ids = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, cfg.dense_views).round()]
     views = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in ids]
-    dense = dense_reconstruct(views, model.points, DenseConfig(use_masks=cfg.use_masks), progress=True)
+    dense_cfg = params.config(DenseConfig, "dense_node", use_masks=cfg.use_masks)
+    dense = dense_reconstruct(views, model.points, dense_cfg, progress=True)
     timings["dense"] = time.perf_counter() - t0
     memory["dense"] = meter.take()
     write_cloud_ply(out / "dense" / "dense_points.ply", dense.cloud)
@@ -279,8 +285,8 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         # consecutive images in time (neighbouring viewpoints), so each has sources for the sweep
         near = sorted(model.cam_from_world, key=lambda i: (flight["stamps"][i], i))[: cfg.fig17_views]
         sub = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in near]
-        sub_masked = dense_reconstruct(sub, model.points, DenseConfig()).cloud
-        unmasked = dense_reconstruct(sub, model.points, DenseConfig(use_masks=False)).cloud
+        sub_masked = dense_reconstruct(sub, model.points, dataclasses.replace(dense_cfg, use_masks=True)).cloud
+        unmasked = dense_reconstruct(sub, model.points, dataclasses.replace(dense_cfg, use_masks=False)).cloud
         report.add_section("dense", {"fig17_views": len(sub), "fig17_points_with_masks": len(sub_masked),
                                      "fig17_points_without_masks": len(unmasked)})
         from wing_inspection.core.inspection import cloud_figures
@@ -290,14 +296,17 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         memory["fig17"] = meter.take()
 
     # 6. inspection
-    from wing_inspection.core.inspection import inspect_cloud, load_reference
+    from wing_inspection.core.deviation import DeviationConfig
+    from wing_inspection.core.inspection import InspectionConfig, inspect_cloud, load_reference
+    from wing_inspection.core.surface import MeshConfig
 
     print("[pipeline] module 6: mesh, deviation, findings")
     t0 = time.perf_counter()
     reference = None
     if cfg.reference_path:
         reference = _stage(report, "reference", load_reference, cfg.reference_path)
-    res = inspect_cloud(dense.cloud, out, report, reference)
+    res = inspect_cloud(dense.cloud, out, report, reference, params.config(InspectionConfig, "inspection_node"),
+                        params.config(MeshConfig, "inspection_node"), params.config(DeviationConfig, "inspection_node"))
     timings["inspection"] = time.perf_counter() - t0
     memory["inspection"] = meter.take()
     timings["total"] = time.perf_counter() - t_all

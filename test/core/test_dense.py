@@ -11,7 +11,8 @@ from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.cloud import LabelledCloud, read_cloud_ply, voxel_fuse, write_cloud_ply
 from wing_inspection.core.dense import (
     DenseConfig, DenseError, DenseReconstructor, DenseView, dense_reconstruct, fill_depth_holes, prepare_view)
-from wing_inspection.core.evaluation import closest_face, distance_to_mesh, part_label_agreement, sample_surface
+from wing_inspection.core.evaluation import part_label_agreement
+from wing_inspection.core.geometry import closest_face, distance_to_mesh, sample_surface
 from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
 
@@ -167,7 +168,7 @@ def test_voxel_fusion_equals_a_plain_per_voxel_loop():
 
 
 def test_batched_cholesky_solves_and_flags_what_is_not_positive_definite():
-    from wing_inspection.core.dense import _batched_cholesky_solve
+    from wing_inspection.core.dense.holes import batched_cholesky_solve as _batched_cholesky_solve
 
     rng = np.random.default_rng(5)
     N, n = 200, 6
@@ -354,7 +355,7 @@ def test_box_filter_is_the_mean_of_the_pixels_inside_each_window(shape, k):
     """The NCC's window mean (shifted adds) against a direct mean over the window's pixels inside the grid."""
     import torch
 
-    from wing_inspection.core.dense import _box
+    from wing_inspection.core.dense.ncc import box as _box
 
     x = torch.rand(*shape, generator=torch.Generator().manual_seed(k))
     got = _box(x, k).numpy()
@@ -372,7 +373,7 @@ def test_valid_box_filter_is_the_interior_of_the_padded_one():
     """The tiles' window means (windows inside the tile) equal the full filter's away from the edges."""
     import torch
 
-    from wing_inspection.core.dense import _box, _box_valid
+    from wing_inspection.core.dense.ncc import box as _box, box_valid as _box_valid
 
     x = torch.rand(4, 3, 38, 38, generator=torch.Generator().manual_seed(3))
     np.testing.assert_allclose(_box_valid(x, 7).numpy(), _box(x, 7)[..., 3:35, 3:35].numpy(), rtol=0, atol=2e-6)
@@ -382,7 +383,7 @@ def test_valid_box_filter_is_the_interior_of_the_padded_one():
 def test_mean_of_the_best_sources_is_the_mean_of_the_largest_scores(n_src, n_best):
     import torch
 
-    from wing_inspection.core.dense import _mean_of_best
+    from wing_inspection.core.dense.ncc import mean_of_best as _mean_of_best
 
     g = torch.Generator().manual_seed(n_src)
     scores = [torch.rand(3, 7, 5, generator=g) * 2 - 1 for _ in range(n_src)]
@@ -396,7 +397,7 @@ def test_masked_windows_match_the_aircraft_and_ignore_the_background(crop):
     from elsewhere sees behind a silhouette) scores NCC 1 with windows weighted by the mask, not without."""
     import torch
 
-    from wing_inspection.core.dense import _box, _box_valid, _ncc_for_hypotheses
+    from wing_inspection.core.dense.ncc import box as _box, box_valid as _box_valid, ncc_for_hypotheses as _ncc_for_hypotheses
 
     S, k = 38, 7
     g = torch.Generator().manual_seed(5)
@@ -457,7 +458,7 @@ def test_part_windows_keep_a_skin_next_to_a_nearer_part_at_its_own_depth():
     matches neither depth; windows of the pixel's own part hold the skin's depth."""
     import cv2
 
-    from wing_inspection.core.dense import _sweep_by_part
+    from wing_inspection.core.dense.sweep import sweep_by_part as _sweep_by_part
 
     views, depths = _two_skins()
     ref = views[1]
@@ -524,7 +525,7 @@ def _plate(half, thick):
 def test_visual_hull_depth_meets_a_convex_skin_and_tolerates_an_occluded_mask():
     import cv2
 
-    from wing_inspection.core.dense import _hull_depth, _silhouette_stack
+    from wing_inspection.core.dense.hull import hull_depth as _hull_depth, silhouette_stack as _silhouette_stack
 
     r = 0.1
     views, depths = _ring_views(_sphere(r))
@@ -556,7 +557,8 @@ def test_visual_hull_depth_meets_a_convex_skin_and_tolerates_an_occluded_mask():
 def test_hull_fills_an_untextured_underside_but_not_a_flat_skin_it_cannot_bound():
     """The hole under a sphere (the belly) takes the hull's depths, which meet its measured rim; a hole in the top of
     a plate seen only from above does not: the masks bound it by a roof far above the skin, which its rim refutes."""
-    from wing_inspection.core.dense import DepthMap, _normals_from_depth
+    from wing_inspection.core.dense import DepthMap
+    from wing_inspection.core.dense.views import normals_from_depth as _normals_from_depth
 
     for shape, hole_of, want, i in ((_sphere(0.1), lambda X: X[:, 2] < -0.05, "filled", 5),        # 12 deg ring
                                     (_plate(0.15, 0.02), lambda X: (np.abs(X[:, :2]).max(1) < 0.06) &
@@ -590,62 +592,13 @@ def test_hull_fills_an_untextured_underside_but_not_a_flat_skin_it_cannot_bound(
             assert inside.sum() > 1000 and np.isfinite(got).mean() == 0
 
 
-def test_tangent_views_tell_a_hull_on_a_convex_skin_from_a_roof_over_a_flat_one():
-    """The hull under a sphere lies where many views' contours cross it (20-26 of the 72 ring views within 2.5 px);
-    the hull over a plate seen only from above is a roof 3-6 cm above its top, cut by a few views' cones (3-10).
-    With hull_min_tangent the sphere's belly still takes the hull's depths."""
-    import cv2
-
-    from wing_inspection.core.dense import DepthMap, _hull_depth, _normals_from_depth, _silhouette_stack, \
-        _tangent_views
-
-    counts = {}
-    for name, shape, i, sel in (("sphere", _sphere(0.1), 3, lambda X: X[:, 2] < -0.05),
-                                ("plate", _plate(0.15, 0.02), 24 + 5,
-                                 lambda X: (np.abs(X[:, :2]).max(1) < 0.06) & (X[:, 2] > 0.009))):
-        views, depths = _ring_views(shape)
-        ref, truth = views[i], depths[i]
-        ys, xs = np.nonzero(np.isfinite(truth))
-        X = (np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(ref.K).T) * truth[ys, xs, None] @ ref.R \
-            - ref.R.T @ ref.t
-        ys, xs, z = ys[sel(X)], xs[sel(X)], truth[ys[sel(X)], xs[sel(X)]]
-        stack = _silhouette_stack([cv2.distanceTransform(np.pad(v.label > 0, 1).astype(np.uint8), cv2.DIST_L2, 5)
-                                   [1:-1, 1:-1] for v in views], "cpu")
-        h = _hull_depth(ref, ys, xs, views, stack, 0.9 * z, 1.1 * z, 2, "cpu")
-        ok = np.isfinite(h)
-        assert ok.mean() > 0.95
-        off = np.median(h[ok] - z[ok])
-        counts[name] = _tangent_views(ref, ys[ok], xs[ok], h[ok], views, stack, 2.5, "cpu")
-        print(name, 1000 * off, np.percentile(counts[name], [5, 50, 95]))
-        assert (abs(off) < 0.002) if name == "sphere" else (off < -0.02)       # the roof stands 2 cm off or more
-    assert np.percentile(counts["sphere"], 5) >= 15 and np.percentile(counts["plate"], 95) <= 12
-    # the belly of the sphere keeps its hull fill with the gate on
-    views, depths = _ring_views(_sphere(0.1))
-    rec = DenseReconstructor(DenseConfig(hull_min_tangent=12))
-    for v in views:
-        rec.add_view(v)
-    i = 5
-    v, truth = views[i], depths[i].astype(np.float32)
-    ys, xs = np.nonzero(np.isfinite(truth))
-    X = (np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(v.K).T) * truth[ys, xs, None] @ v.R - v.R.T @ v.t
-    hole = np.zeros(truth.shape, bool)
-    hole[ys[X[:, 2] < -0.05], xs[X[:, 2] < -0.05]] = True
-    measured = np.isfinite(truth) & ~hole
-    depth = np.where(measured, truth, np.nan).astype(np.float32)
-    rec.depth_maps[i] = DepthMap(depth, _normals_from_depth(depth, v), measured.astype(np.float32), [], 0.0,
-                                 measured.copy())
-    rec._hull_fill(i, depth.copy())
-    inside = hole & rec._roi(v)
-    assert np.isfinite(rec.depth_maps[i].depth[inside]).mean() > 0.85
-
-
 def test_each_part_is_swept_over_its_own_scene_points_depths():
     """The two skins (far part 1 at 1.0 m, near part 2 at 0.85 m): each part's sweep range holds its own scene
     points' depths (+ the margin) inside the view's range; a part with fewer than 10 points keeps the view's. Swept
     so, each skin still gets its depth."""
     import cv2
 
-    from wing_inspection.core.dense import _part_depth_range, _sweep_by_part
+    from wing_inspection.core.dense.sweep import part_depth_range as _part_depth_range, sweep_by_part as _sweep_by_part
 
     views, depths = _two_skins()
     ref = views[1]
@@ -677,7 +630,8 @@ def test_quadratic_detail_removes_curved_shading_and_keeps_texture():
     a highlight's crest) keeps detail after a linear ramp but none after the quadratic, while texture keeps it."""
     import torch
 
-    from wing_inspection.core.dense import _box, _window_detail
+    from wing_inspection.core.dense.ncc import box as _box
+    from wing_inspection.core.dense.texture import window_detail as _window_detail
 
     S, k = 40, 7
     yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64), indexing="ij")
@@ -699,60 +653,6 @@ def test_quadratic_detail_removes_curved_shading_and_keeps_texture():
     resid = w - B @ np.linalg.lstsq(B, w, rcond=None)[0]
     assert abs(float(detail(tex + shading, 2)[20, 12]) - resid.std()) < 0.05
     assert float(detail(tex + shading, 2)[inner].min()) > 5      # texture stays
-
-
-def test_weighted_detail_is_the_plain_one_with_full_weights_and_ignores_a_masked_out_edge():
-    """The texture gate of the contour band: with every weight 1 it equals the plain ramp-removed std; a skin
-    whose weighted pixels hold only a ramp has no detail even where the plain window spans a silhouette."""
-    import torch
-
-    from wing_inspection.core.dense import _weighted_detail, _window_detail
-
-    S, k = 40, 7
-    g = torch.rand(S, S, generator=torch.Generator().manual_seed(3)) * 80
-    var = torch.nn.functional.avg_pool2d(g[None, None] ** 2, k, 1, k // 2, count_include_pad=False)[0, 0] - \
-        torch.nn.functional.avg_pool2d(g[None, None], k, 1, k // 2, count_include_pad=False)[0, 0] ** 2
-    inner = (slice(k, S - k), slice(k, S - k))
-    np.testing.assert_allclose(_weighted_detail(g, torch.ones(S, S), k)[inner].numpy(),
-                               _window_detail(g, var, k)[inner].numpy(), rtol=1e-3, atol=1e-2)
-    # a ramp on the skin (columns < 20), a dark background beyond: the plain window sees the edge
-    yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float32), torch.arange(S, dtype=torch.float32), indexing="ij")
-    skin = (xx < 20).float()
-    img = torch.where(skin > 0, 100 + 2.0 * xx + 0.5 * yy, torch.full_like(xx, 10.0))
-    m = torch.nn.functional.avg_pool2d(img[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
-    v = torch.nn.functional.avg_pool2d(img[None, None] ** 2, k, 1, k // 2, count_include_pad=False)[0, 0] - m * m
-    edge = (slice(k, S - k), slice(17, 20))
-    assert float(_window_detail(img, v, k)[edge].min()) > 10
-    assert float(_weighted_detail(img, skin, k)[edge].max()) < 0.05
-    # a window weighing under a third of its pixels has no detail at all
-    assert float(_weighted_detail(img * 0 + g, skin, k)[k:S - k, 22].max()) == 0.0
-
-
-def test_silhouette_confirmation_needs_a_view_that_sees_the_point_inside_its_mask():
-    """With silhouette_confirm_px, a depth next to its view's silhouette is confirmed only by views that see the
-    point well inside their own mask; an interior depth is confirmed as before."""
-    from wing_inspection.core.dense import DepthMap
-
-    H, W, f = 60, 80, 100.0
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
-    views = []
-    for c in (-0.02, 0.0, 0.02):            # a plane at z = 1 whose mask ends 20 px from each side
-        T = np.eye(4)
-        T[0, 3] = -c
-        lab = np.zeros((H, W), np.uint8)
-        lab[10:50, 20:60] = 1
-        views.append(DenseView(f"v{len(views)}", np.zeros((H, W, 3), np.uint8), K, T, lab))
-    for cfg, edge_count in ((DenseConfig(check_views=2), 2), (DenseConfig(check_views=2, silhouette_confirm_px=5), 0)):
-        rec = DenseReconstructor(cfg)
-        for v in views:
-            rec.add_view(v)
-        for i, v in enumerate(views):
-            d = np.where(v.label > 0, 1.0, np.nan).astype(np.float32)
-            rec.depth_maps[i] = DepthMap(d, np.zeros((H, W, 3), np.float32), np.ones((H, W), np.float32),
-                                         [j for j in range(3) if j != i], 0.0, np.isfinite(d))
-        ys, xs = np.array([30, 30]), np.array([22, 40])      # 2 px inside the silhouette; the mask's middle
-        count, seen, _ = rec._confirm(1, ys, xs, np.ones(2), True)
-        assert count.tolist() == [edge_count, 2], (cfg.silhouette_confirm_px, count)
 
 
 def test_the_consistency_checks_depth_tolerance_follows_the_ground_sample_distance():
@@ -812,120 +712,6 @@ def test_a_measured_depth_is_averaged_with_measurements_only():
         want = 1.0 if first else 1 + 0.2 / f                  # the fill is one of four points in the mean
         assert mean[0, 2] == pytest.approx(want, abs=1e-5), (first, mean[0])
         assert mean[1, 2] == pytest.approx(1 + 0.2 / f, abs=1e-5)
-
-
-def test_a_source_whose_epipolar_lines_run_along_the_texture_scores_nothing():
-    """A plane whose paint varies across rows only (seams, stripes): sources beside the reference see it shift
-    along the rows, where nothing changes, so every depth matches; with epipolar_snr they score nothing there,
-    while sources above and below still pin the depth down."""
-    from wing_inspection.core.dense import _plane_sweep
-
-    H, W, f = 64, 80, 100.0
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
-    rng = np.random.default_rng(3)
-    ys = np.arange(-200, 200, dtype=float) / f
-    tex = np.convolve(rng.uniform(40, 220, len(ys)), np.ones(3) / 3, mode="same")
-
-    def view(name, cx, cy):
-        T = np.eye(4)
-        T[:3, 3] = [-cx, -cy, 0.0]
-        g = np.interp((np.arange(H) - H / 2) / f + cy, ys, tex)       # the plane z = 1 seen from (cx, cy, 0)
-        img = np.repeat(np.repeat(g[:, None], W, 1)[..., None], 3, 2)
-        return DenseView(name, np.clip(img + rng.normal(0, 1.0, img.shape), 0, 255).astype(np.uint8), K, T)
-
-    ref = view("ref", 0.0, 0.0)
-    roi = np.zeros((H, W), bool)
-    roi[12:-12, 12:-12] = True
-    got = {}
-    for side, shifts in (("beside", ((0.05, 0.0), (-0.05, 0.0))), ("above", ((0.0, 0.05), (0.0, -0.05)))):
-        sources = [view(f"s{k}", *c) for k, c in enumerate(shifts)]
-        for snr in (0.0, 1.5):
-            cfg = DenseConfig(levels=1, depth_samples=64, min_detail_snr=0.0, epipolar_snr=snr)
-            d, _ = _plane_sweep(ref, sources, roi, (0.8, 1.25), cfg, "cpu")
-            got[side, snr] = (float(np.isfinite(d[roi]).mean()), float((np.abs(d[roi] - 1.0) < 0.005).mean()))
-    print(got)
-    assert got["beside", 0.0][0] > 0.9 and got["beside", 0.0][1] < 0.5    # depths everywhere, most of them wrong
-    assert got["beside", 1.5][0] < 0.02                                      # no depth where nothing pins it
-    assert got["above", 1.5][1] > 0.9 and got["above", 0.0][1] > 0.9        # the well-posed case keeps its depths
-
-
-def test_centre_window_keeps_only_the_pixels_on_a_lone_seam_of_a_slanted_skin():
-    """A slanted plain skin with one seam: every window that reaches the seam matches on it, so the plain pixels
-    beside it take the seam's depth, off by their distance to it times the slope; with centre_window 3 only the
-    pixels on the seam keep a depth, and those are right."""
-    from wing_inspection.core.dense import _plane_sweep
-
-    H, W, f = 48, 96, 100.0
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
-    rng = np.random.default_rng(4)
-    xn = (np.arange(W) - W / 2) / f
-
-    def view(name, cx):
-        t = (1 + cx) / (1 - xn)                           # the plane z = 1 + x along each pixel column's ray
-        X = cx + t * xn
-        g = 200 - 120 * np.exp(-(X / 0.006) ** 2)          # a dark seam along y at x = 0
-        img = np.repeat(np.repeat(g[None], H, 0)[..., None], 3, 2) + rng.normal(0, 1.0, (H, W, 3))
-        T = np.eye(4)
-        T[0, 3] = -cx
-        return DenseView(name, np.clip(img, 0, 255).astype(np.uint8), K, T), np.tile(t, (H, 1))
-
-    ref, truth = view("ref", 0.0)
-    sources = [view(f"s{k}", c)[0] for k, c in enumerate((0.06, -0.06))]
-    roi = np.zeros((H, W), bool)
-    roi[8:-8, 8:-8] = True
-    got = {}
-    for cw in (0, 3):
-        cfg = DenseConfig(levels=1, depth_samples=96, centre_window=cw)
-        d, _ = _plane_sweep(ref, sources, roi, (0.6, 1.6), cfg, "cpu")
-        kept = roi & np.isfinite(d)
-        off = np.abs(np.nonzero(kept)[1] - W / 2)     # each kept pixel's distance to the seam (px)
-        err = np.abs(d - truth)[kept] / truth[kept]
-        got[cw] = (float(off.max()), float(np.median(err[off >= 2])) if (off >= 2).any() else 0.0,
-                   float(np.median(err[off < 2])))
-    print(got)
-    assert got[0][0] >= 4 and got[0][1] > 0.02      # pixels 2-4 px beside the seam kept, off by over 2 %
-    assert got[3][0] <= 2.5                         # only the seam's own pixels keep a depth
-    assert got[3][2] < 0.015 and got[0][2] < 0.015  # and on the seam the depth is close
-
-
-def test_depths_next_to_the_silhouette_support_no_fill():
-    """Views around a curved skin match their blurred silhouettes the same wrong way and confirm each other: here
-    every view's 6 px band along its silhouette reads 3 % behind a plane. With fill_support_edge_px 7 the hole in
-    the middle is filled from the interior depths only and lands on the plane; without, the band bends the fit."""
-    from wing_inspection.core.dense import DepthMap
-
-    H, W, f = 60, 80, 100.0
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
-    views = []
-    for c in (-0.02, 0.0, 0.02):
-        T = np.eye(4)
-        T[0, 3] = -c
-        lab = np.zeros((H, W), np.uint8)
-        lab[10:50, 20:60] = 1
-        views.append(DenseView(f"v{len(views)}", np.zeros((H, W, 3), np.uint8), K, T, lab))
-    band = np.zeros((H, W), bool)
-    band[10:50, 20:60] = True
-    band[16:44, 26:54] = False
-    hole = np.zeros((H, W), bool)
-    hole[22:38, 32:48] = True
-    err = {}
-    for edge in (0.0, 7.0):           # the band's pixels lie 1-6 px from the outside
-        rec = DenseReconstructor(DenseConfig(check_views=2, fill_support_edge_px=edge, fill_radius_px=16))
-        for v in views:
-            rec.add_view(v)
-        for i, v in enumerate(views):
-            d = np.where(v.label > 0, np.where(band, 1.03, 1.0), np.nan).astype(np.float32)
-            d[hole] = np.nan
-            rec.depth_maps[i] = DepthMap(d, np.zeros((H, W, 3), np.float32), np.ones((H, W), np.float32),
-                                         [j for j in range(3) if j != i], 0.0, np.isfinite(d))
-        support = rec._fill_support(1)
-        assert np.isfinite(support[band]).any() == (edge == 0)      # the band is confirmed, so it supports without
-        assert np.isfinite(support[~band & ~hole & (views[1].label > 0)]).mean() > 0.6   # the interior does
-        rec._fill_holes(1, support)
-        filled = rec.depth_maps[1].depth[hole]
-        err[edge] = (float(np.isfinite(filled).mean()), float(np.nanmax(np.abs(filled - 1.0))))
-    assert err[7.0][0] == 1.0 and err[7.0][1] < 1e-4, err
-    assert err[0.0][1] > 2e-3, err             # the band bends the fits (some fail their residual test)
 
 
 def test_views_worked_on_in_parallel_give_what_one_thread_gives_and_torch_threads_come_back(flight):

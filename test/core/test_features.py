@@ -10,9 +10,11 @@ import torch
 
 from wing_inspection.core.camera import CameraModel, distort_normalized
 from wing_inspection.core.evaluation import correspondence_errors
-from wing_inspection.core.features import (
-    FeatureConfig, FeatureError, Features, covisibility_pairs, exhaustive_pairs, extract_features, global_descriptors,
-    Matches, match_features, mutual_nn, retrieval_pairs, sequential_pairs, superpoint_network, verified, verify_matches)
+from wing_inspection.core.features import FeatureConfig, FeatureError, Features, extract_features, Matches, superpoint_network
+from wing_inspection.core.matching import match_features, mutual_nn, verified, verify_matches
+from wing_inspection.core.pairs import (
+    StreamPairConfig, covisibility_pairs, exhaustive_pairs, global_descriptors, retrieval_pairs, sequential_pairs,
+    stream_pairs, stream_partners)
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg, msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, RosbagsKit
 from wing_inspection.io.typestore import typestore
@@ -210,6 +212,37 @@ def test_pair_selection():
              for k, a in enumerate(np.linspace(0, 2 * np.pi, 12, endpoint=False))}
     cov = covisibility_pairs(poses, max_angle_deg=40, k=2)
     assert ("c0", "c1") in cov and ("c0", "c6") not in cov
+
+
+def test_stream_pairs_match_each_image_with_its_predecessors_and_its_look_alikes_in_the_cache():
+    """The feature node's rule, which the offline pipeline applies to the recorded stream: the previous ``window``
+    images (latest first), then the ``retrieval_k`` most similar older ones still in the cache; an image without
+    keypoints gets its predecessors only."""
+    rng = np.random.default_rng(4)
+    looks = rng.normal(size=(3, 16))          # three places the orbit passes again and again
+    stream = [f"drone{1 + k % 2}/{k}" for k in range(12)]
+    sig = {}
+    for k, i in enumerate(stream):
+        g = looks[k % 3] + 0.05 * rng.normal(size=16)
+        sig[i] = (g / np.linalg.norm(g)).astype(np.float32)
+    cfg = StreamPairConfig(window=2, retrieval_k=1, cache_size=6)
+    pairs = stream_pairs(stream, sig, cfg)
+    by_later = {}
+    for a, b in pairs:
+        by_later.setdefault(b, []).append(a)
+    assert stream[0] not in by_later and by_later[stream[1]] == [stream[0]]
+    for k in range(3, 12):
+        partners = by_later[stream[k]]
+        assert partners[:2] == [stream[k - 1], stream[k - 2]]
+        # the look-alike: same place (k mod 3), older than the window, still in the cache of 6
+        assert len(partners) == 3 and int(partners[2].split("/")[1]) % 3 == k % 3, partners
+        assert k - 6 <= int(partners[2].split("/")[1]) < k - 2
+    assert all(a != b for a, b in pairs) and len(set(pairs)) == len(pairs)
+    # the incremental form on a cache, as the node calls it: indices into the cache, oldest first
+    cache = [sig[i] for i in stream[:5]]
+    assert stream_partners(cache, sig[stream[5]], cfg) == [4, 3, 2]
+    assert stream_partners(cache, np.zeros(16, np.float32), cfg) == [4, 3]
+    assert stream_partners([], sig[stream[0]], cfg) == []
 
 
 @pytest.mark.parametrize("kit_name", ["rclpy", "rosbags"])

@@ -48,52 +48,19 @@ class DeviationConfig:
     min_area_mm2: float = field(default=150.0, metadata={"help": "smallest finding (area beyond tolerance)"})
     min_vertices: int = field(default=12, metadata={"help": "smallest finding (mesh vertices)"})
     min_compactness: float = field(default=0.35, metadata={
-        "help": "least compactness of a geometric finding (1: round, ~width / length): the larger of its in-plane "
-                "second-moment ratio and 0.9 area / (pi r90^2), r90 the geodesic radius holding 90 % of its area; "
-                "stereo errors on an aircraft lie along lines (silhouettes, the tail's leading edges, the fin "
-                "root, the fuselage beside the tail) while dents and bumps are compact; longer regions are "
-                "reported as 'elongated' deviations beside the findings (0: every region is a finding). With "
-                "measured_only (session 26), the demo flights' false findings read 0.10-0.34 with truth poses "
-                "(flight seed 0; seed 1 has two at 0.40 and 0.55, the damaged flight one at 0.86) and 0.10-0.26 "
-                "with estimated poses, the dents 0.46 / 0.63 and 0.64; a 12 mm bump read 0.60-0.65 with estimated "
-                "poses at 640 px (session 15)"})
+        "help": "least compactness of a finding (0..1; 1 round, ~width / length); longer regions are reported as "
+                "elongated deviations (0: every region is a finding)"})
     smooth_iterations: int = field(default=2, metadata={"help": "neighbour averaging of the deviation field"})
     edge_margin_mm: float = field(default=10.0, metadata={
-        "help": "vertices this close to an edge of the reference (a wing tip, a leading or trailing edge, the "
-                "fin's top: its normals turn by over 60 degrees within 10 mm) or to a junction of two parts are not "
-                "assessed: every view sees such places near its silhouette or past the other part, and stereo "
-                "there is least reliable; the share left out is in the stats (0: off). Demo flights (session 27), "
-                "10 mm (16-17 % of the vertices) with baseline_radius_mm 80: no false finding on any of five "
-                "flights (estimated poses damaged / undamaged, truth poses one damaged and two undamaged) against "
-                "1 / 1 / 1 / 1 / 0 with the baseline alone and 0 / 0 / 1 / 0 / 2 with neither; the 3 mm dent found "
-                "with estimated poses (1.84 mm deep; missed with neither), the dents with truth poses 0.25 / 0.69 "
-                "mm off. Chosen on those five; a sixth flight held out (truth poses, flight seed 2, undamaged): 0 "
-                "false findings against 2 with neither and 1 with the baseline alone. Alone, the margin leaves "
-                "0 / 0 / 1 / 1 / 1. A dent on an edge or a junction is not assessed"})
+        "help": "vertices this close (mm) to an edge of the reference or a junction of two parts are not assessed "
+                "(0: off)"})
     baseline_radius_mm: float = field(default=80.0, metadata={
-        "help": "findings are judged against the surrounding skin, as a dent gauge measures a dent: each vertex's "
-                "deviation less the median deviation of the same part's assessed vertices facing the same way "
-                "within this radius (the baseline). It takes out what varies slowly over the aircraft, a "
-                "reconstruction's residual bending (pose drift) or a wing's flex against the reference's shape, "
-                "and leaves what is smaller than the radius; keep it several times the largest dent radius of "
-                "interest (0: off, deviation against the reference as aligned). 80 mm on the demo flights "
-                "(session 27): with estimated poses the deviation noise is mostly such slow bending (sigma 0.84 "
-                "mm, 0.35 after a 20 mm median is taken out), so the adaptive tolerance falls from 2.52 / 2.20 mm to "
-                "1.55 / 1.55 (damaged / undamaged) and the 3 mm dent is found (at 2.07 mm) where it was missed, "
-                "but alone the fin gains a false finding on each (0 / 0 before); with truth poses 1, 1, 0 false "
-                "findings on three flights against 1, 0, 2, the dents sized 0.23 / 0.65 mm off against 0.37 / 0.74. "
-                "With edge_margin_mm those go (see there). 120 or 150 mm lose the 3 mm dent again with estimated "
-                "poses. The median lags a bend where its ball is one-sided (the wing tips, in the edge margin)"})
+        "help": "findings are judged against the skin around them: each vertex's deviation less the median of its "
+                "part's assessed vertices facing the same way within this radius (mm; keep it several times the "
+                "largest dent radius; 0: off)"})
     baseline_passes: int = field(default=1, metadata={
-        "help": "passes of the local baseline: after each, the vertices more than half the tolerance from it "
-                "(candidate damage) are left out of the next, so a dent or bump filling most of the baseline's "
-                "ball does not pull its own baseline and read shallow and off-centre (1: one plain median). A 70 "
-                "mm wide, 6 mm dent on a 140 mm chord reads 5.07 mm with 1 pass, 5.70 with 3 (the test); the "
-                "small test flight's 12 mm dent 6.4 -> 7.9 mm. But at the tolerance's floor (truth poses) the "
-                "trimmed baseline lets noise regions grow: demo flights (session 28), 2 or 3 passes give 2 false "
-                "findings on one undamaged flight (seed 1) and 3 passes one on the estimated-pose damaged flight, "
-                "where 1 pass has none on six; the 3 and 4 mm dents move by under 0.25 mm. For damage wider than "
-                "half the baseline radius"})
+        "help": "passes of the local baseline (>= 1): later passes leave candidate damage out of the median, for "
+                "damage wider than half the baseline radius"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -106,11 +73,7 @@ class DeviationConfig:
     measured_only: bool = field(default=True, metadata={
         "help": "a vertex's deviation comes from the measured dense points alone: the fills shape the mesh but "
                 "are not measurements, so a vertex with fewer than min_support measured points within "
-                "support_radius_mm is not assessed (see the stats' measured_vertices). Demo flights, truth poses, "
-                "with DenseConfig.geo_depth_gsd 1.25 (session 26): 11 and 7 false findings on two undamaged flights "
-                "against 21 and 17 with the fills, 9 against 15 damaged, both dents found either way (sized 0.37 / "
-                "0.74 mm off, with the fills 0.66 / 0.52): the fills sag at the wing tips and carry the measured "
-                "depths' biases into the holes"})
+                "support_radius_mm is not assessed (see the stats' measured_vertices)"})
     icp_max_mm: float = field(default=15.0, metadata={"help": "ICP correspondence distance (reference units: mm)"})
     min_overlap: float = field(default=0.5, metadata={"help": "least share of vertices within icp_max_mm after ICP"})
     alignment: str = field(default="auto", metadata={"help": "auto (parts, else FPFH), parts, fpfh, given, none"})
@@ -138,7 +101,7 @@ def apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> np.ndarray:
-    from wing_inspection.core.evaluation import umeyama
+    from wing_inspection.core.geometry import umeyama
 
     s, R, t = umeyama(src, dst, with_scale=with_scale)
     T = np.eye(4)
@@ -177,7 +140,7 @@ def align_to_reference(model_points: np.ndarray, reference: LabelledMesh, cfg: D
     """Similarity ``reference_from_model`` (see the module doc); refuses a fit that overlaps too little."""
     import open3d as o3d
 
-    from wing_inspection.core.evaluation import sample_surface
+    from wing_inspection.core.geometry import sample_surface
 
     reg = o3d.pipelines.registration
     if len(model_points) < 10:

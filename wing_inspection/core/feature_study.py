@@ -12,7 +12,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from wing_inspection.core.features import FeatureConfig, Features, make_extractor, mutual_nn
+from wing_inspection.core.features import FeatureConfig, Features, make_extractor
+from wing_inspection.core.matching import mutual_nn
 
 V1_VALUES = (0.01, 0.02, 0.03, 0.04)
 V2_VALUES = tuple(round(0.1 * k, 1) for k in range(1, 11))

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from wing_inspection.core.camera import CameraModel
-from wing_inspection.core.evaluation import camera_center, pose_in_frame, umeyama
+from wing_inspection.core.geometry import camera_center, pose_in_frame, umeyama
 from wing_inspection.core.features import Features, Matches
 from wing_inspection.errors import WingInspectionError
 

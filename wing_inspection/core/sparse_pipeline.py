@@ -13,9 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from wing_inspection.core.camera import CameraModel
-from wing_inspection.core.features import (
-    FeatureConfig, Features, exhaustive_pairs, global_descriptors, make_extractor, match_features, retrieval_pairs,
-    sequential_pairs, verified)
+from wing_inspection.core.features import FeatureConfig, Features, make_extractor
+from wing_inspection.core.matching import match_features, verified
+from wing_inspection.core.pairs import (
+    StreamPairConfig, exhaustive_pairs, global_descriptors, image_signature, retrieval_pairs, sequential_pairs,
+    stream_pairs)
 from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, consistent, refine_stream
 from wing_inspection.core.poses import PoseConfig, PoseError, SparseModel, plot_poses, reconstruct, to_metric
 
@@ -24,15 +26,28 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class PairConfig:
-    """Which image pairs are matched."""
+    """Which image pairs are matched (:mod:`wing_inspection.core.pairs`)."""
 
-    mode: str = field(default="auto", metadata={"help": "auto (exhaustive up to 30 images), exhaustive, or sequential"})
-    window: int = field(default=4, metadata={"help": "sequential: next images of the same drone"})
-    retrieval_k: int = field(default=4, metadata={"help": "sequential: plus the k most similar images (loops, drones)"})
+    mode: str = field(default="auto", metadata={
+        "help": "auto (exhaustive up to 30 images, else sequential), exhaustive, sequential (each sequence's next "
+                "images plus a VLAD retrieval over the whole set), or stream (the feature node's rule over one "
+                "time-ordered stream)"})
+    window: int = field(default=4, metadata={"help": "sequential, stream: next images of the same sequence"})
+    retrieval_k: int = field(default=4, metadata={"help": "sequential, stream: plus the k most similar images"})
+    cache_size: int = field(default=40, metadata={"help": "stream: earlier images a new one may be matched with"})
+
+    @classmethod
+    def stream(cls, cfg: StreamPairConfig) -> "PairConfig":
+        """The stream rule with the feature node's sizes."""
+        return cls(mode="stream", window=cfg.window, retrieval_k=cfg.retrieval_k, cache_size=cfg.cache_size)
 
 
 def select_pairs(features: Mapping[str, Features], sequences: Mapping[str, list[str]], cfg: PairConfig) -> list[tuple[str, str]]:
     ids = [i for seq in sequences.values() for i in seq]
+    if cfg.mode == "stream":
+        cfg_s = StreamPairConfig(cfg.window, cfg.retrieval_k, cfg.cache_size)
+        signatures = {i: image_signature(features[i]) for i in ids}
+        return [p for seq in sequences.values() for p in stream_pairs(seq, signatures, cfg_s)]
     if cfg.mode == "exhaustive" or (cfg.mode == "auto" and len(ids) <= 30):
         return exhaustive_pairs(ids)
     pairs = sequential_pairs(dict(sequences), cfg.window)

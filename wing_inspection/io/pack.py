@@ -15,7 +15,7 @@ import numpy as np
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.errors import WingInspectionError
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".pgm", ".ppm")
 EPOCH_NS = 1_700_000_000_000_000_000
 
 

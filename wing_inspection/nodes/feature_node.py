@@ -2,7 +2,8 @@
 
 Inference runs on a worker thread fed by a bounded queue, so the executor never waits on the network.
 Each new image is matched with the previous ``window`` images and with the ``retrieval_k`` most
-similar older images in a bounded cache (loops of the orbit); every pair goes out as one Matches.
+similar older images in a bounded cache (loops of the orbit), the rule of :mod:`wing_inspection.core.pairs`
+that the offline pipeline applies too; every pair goes out as one Matches.
 Before the features go out, their matched keypoints are refined against the nearest earlier image that
 matched them (``refine_keypoints``, see core/keypoint_refine.py), so features precede their matches.
 Each pair's matches that their neighbours' local affine map puts more than ``consistency_px`` from their
@@ -22,9 +23,10 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 
-from wing_inspection.core.features import (
-    FeatureConfig, FeatureError, Features, make_extractor, match_features, verified)
+from wing_inspection.core.features import FeatureConfig, FeatureError, Features, make_extractor
+from wing_inspection.core.matching import match_features, verified
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, consistent, refine_keypoints
+from wing_inspection.core.pairs import StreamPairConfig, image_signature, stream_partners
 from wing_inspection.io.convert import (
     MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy)
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
@@ -39,9 +41,6 @@ STATS_EVERY_S = 5.0   # feature_stats.json: the longest its counts lag the strea
 class FeatureNodeConfig:
     """Parameters of feature_node besides :class:`FeatureConfig`."""
 
-    window: int = field(default=3, metadata={"help": "match each image with this many previous images"})
-    retrieval_k: int = field(default=2, metadata={"help": "plus this many most similar older images in the cache"})
-    cache_size: int = field(default=40, metadata={"help": "features kept for matching (bounded memory)"})
     queue_size: int = field(default=16, metadata={"help": "images waiting for the worker; the oldest is dropped"})
     use_mask: bool = field(default=False, metadata={"help": "drop keypoints outside parts/mask (same stamp)"})
     mask_wait_s: float = field(default=1.0, metadata={"help": "how long to wait for the mask of an image"})
@@ -70,14 +69,6 @@ class _Cached:
     camera: object = None   # CameraModel of its stream's camera_info when there was one
 
 
-def _global_descriptor(f: Features) -> np.ndarray:
-    """Mean of the unit descriptors, normalised: a cheap retrieval signature for the cache."""
-    if len(f) == 0:
-        return np.zeros(max(f.dim, 1), np.float32)
-    g = f.descriptors.mean(axis=0)
-    return g / max(float(np.linalg.norm(g)), 1e-12)
-
-
 class FeatureNode(Node):
     """See the module docstring."""
 
@@ -85,6 +76,7 @@ class FeatureNode(Node):
         super().__init__("feature_node", **node_kwargs)
         self.node_cfg = declare_config(self, FeatureNodeConfig)
         self.cfg = declare_config(self, FeatureConfig)
+        self.pairs = declare_config(self, StreamPairConfig)
         self.refine = RefineConfig.from_features(self.cfg)
         self.kit = RclpyKit()
         self.extractor = make_extractor(self.cfg)  # load weights once, before any message
@@ -113,7 +105,7 @@ class FeatureNode(Node):
             if self.node_cfg.use_mask:
                 self.create_subscription(image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
                                          reliable_qos(50))
-        self.cache: collections.deque = collections.deque(maxlen=self.node_cfg.cache_size)
+        self.cache: collections.deque = collections.deque(maxlen=self.pairs.cache_size)
         self.queue: collections.deque = collections.deque(maxlen=self.node_cfg.queue_size)
         self.dropped = 0
         self.processed = 0
@@ -123,8 +115,8 @@ class FeatureNode(Node):
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="features", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"{self.cfg.extractor} + {self.cfg.matcher}, window {self.node_cfg.window}, "
-                               f"retrieval {self.node_cfg.retrieval_k}")
+        self.get_logger().info(f"{self.cfg.extractor} + {self.cfg.matcher}, window {self.pairs.window}, "
+                               f"retrieval {self.pairs.retrieval_k}")
 
     def _on_image(self, msg, ns: str = "") -> None:
         if len(self.queue) == self.queue.maxlen:
@@ -187,12 +179,8 @@ class FeatureNode(Node):
         image_id = f"{self.prefix[ns]}/{stamp}"
         frame = msg.header.frame_id
         # nearest in the stream first: the previous `window` images (latest first), then the retrieved ones
-        partners = list(self.cache)[-self.node_cfg.window:][::-1] if self.node_cfg.window > 0 else []
-        older = list(self.cache)[:-self.node_cfg.window] if self.node_cfg.window > 0 else list(self.cache)
-        if older and self.node_cfg.retrieval_k > 0 and len(feats):
-            g = _global_descriptor(feats)
-            sims = [float(g @ entry.descriptor) for entry in older]
-            partners += [older[i] for i in np.argsort(sims)[::-1][: self.node_cfg.retrieval_k]]
+        signature = image_signature(feats)
+        partners = [self.cache[k] for k in stream_partners([c.descriptor for c in self.cache], signature, self.pairs)]
         matches = [(other, match_features(other.features, feats, self.cfg)) for other in partners]
         # the grey image is kept only when the refinement will use it (memory of the cache)
         gray, scale = RefineImage.working_gray(rgb, self.cfg.resize_long_edge) if self.refine.enabled else (None, 1.0)
@@ -212,7 +200,7 @@ class FeatureNode(Node):
             self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other.image_id, image_id1=image_id,
                                                     stamp0_ns=other.stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
                                                     frame_id=frame))
-        self.cache.append(_Cached(image_id, stamp, feats, _global_descriptor(feats), detected, gray, scale, camera))
+        self.cache.append(_Cached(image_id, stamp, feats, signature, detected, gray, scale, camera))
         self.processed += 1
         if self.node_cfg.output_dir:
             self.stats[image_id] = {"keypoints": int(len(feats)), "seconds": round(time.perf_counter() - t0, 3),
@@ -234,7 +222,7 @@ class FeatureNode(Node):
             out.mkdir(parents=True, exist_ok=True)
             with written_whole(out / "feature_stats.json") as tmp:
                 tmp.write_text(json.dumps({"extractor": self.cfg.extractor, "matcher": self.cfg.matcher,
-                                           "window": self.node_cfg.window, "retrieval_k": self.node_cfg.retrieval_k,
+                                           "window": self.pairs.window, "retrieval_k": self.pairs.retrieval_k,
                                            "images": dict(self.stats)}))
         except OSError as err:
             self.get_logger().warning(f"cannot write feature_stats.json into {out}: {err}")

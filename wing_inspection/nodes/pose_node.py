@@ -41,9 +41,7 @@ class PoseNodeConfig:
     update_every: int = field(default=4, metadata={"help": "new images between model updates"})
     settle_s: float = field(default=5.0, metadata={
         "help": "also update when new features/matches have come and nothing else for this long, and for 2.5 "
-                "times the stream's median gap between new images (the end of a stream, a pause): with 1 s, and "
-                "without the gap rule, each image of a slow stream made an update, and on the 2-core test machine "
-                "the pose and dense work that set off slowed the feature node 4x (session 29)"})
+                "times the stream's median gap between new images (the end of a stream, a pause; s)"})
     output_dir: str = field(default="", metadata={"help": "write the COLMAP model and poses.json here"})
     frame_id: str = field(default="world", metadata={"help": "frame of poses, paths and points"})
     pose_priors_file: str = field(default="", metadata={
@@ -212,7 +210,7 @@ class PoseNode(Node):
         to the published camera centres (robust Umeyama over the images both have) keeps ``poses``, the paths and
         the points in one frame for the whole flight; the dense node then only follows true refinements."""
 
-        from wing_inspection.core.evaluation import camera_center, robust_similarity
+        from wing_inspection.core.geometry import camera_center, robust_similarity
 
         prev = self.published
         common = sorted(set(model.cam_from_world) & set(prev.cam_from_world)) if prev is not None else []
