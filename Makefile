@@ -1,10 +1,13 @@
-# The README's commands. `make install` sets everything up; `make test` runs the whole suite.
-.PHONY: install test demo bench
+# The README's commands. `make install` sets everything up; `make test` runs the linter and the whole test suite.
+.PHONY: install lint test demo bench
 
 install:
 	./install.sh
 
-test:
+lint:
+	.venv/bin/ruff check .
+
+test: lint
 	.venv/bin/python -m pytest -q --durations=12 test
 
 demo:

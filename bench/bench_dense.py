@@ -21,7 +21,12 @@ import numpy as np
 
 from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
 from wing_inspection.core.evaluation import (
-    distance_to_mesh, evaluate_cloud, part_label_agreement, sample_surface, views_seeing)
+    distance_to_mesh,
+    evaluate_cloud,
+    part_label_agreement,
+    sample_surface,
+    views_seeing,
+)
 from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
 

@@ -21,8 +21,8 @@ import torch
 
 from wing_inspection.core.evaluation import correspondence_errors
 from wing_inspection.core.features import FeatureConfig, extract_features
-from wing_inspection.core.matching import lightglue_uses_bf16, match_features, verified, verify_matches
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, consistent, refine_stream
+from wing_inspection.core.matching import lightglue_uses_bf16, match_features, verified, verify_matches
 from wing_inspection.sim.flight import SimConfig, render_flight
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"

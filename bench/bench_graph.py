@@ -5,7 +5,8 @@
 2. The demo's flight bag through ``wing-inspect graph`` (a process per node) played as fast as DDS takes it
    (rate 0; the nodes' queues hold the whole bag): images per second through features, masks and poses, messages
    lost (target 0), each node's peak memory.
-3. ``../shared/data/sceaux_castle`` (11 x 2832x2128, shrunk to 1600 px for both pipelines) packed into a bag (``wing-inspect pack``), then
+3. ``../shared/data/sceaux_castle`` (11 x 2832x2128, shrunk to 1600 px for both pipelines) packed into a bag
+   (``wing-inspect pack``), then
    ``wing-inspect inspect --no-masks`` (a castle has no aircraft parts): wall time and peak memory per stage;
    the same images through the COLMAP command-line pipeline (Debian ``colmap``, CPU: feature_extractor,
    exhaustive_matcher, mapper; its dense PatchMatch needs CUDA) in the same run, ratio printed.

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 from colmap_cli import colmap_sparse, colmap_sparse_calibrated
 
-from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
 from wing_inspection.core import sparse_pipeline
+from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
 from wing_inspection.core.features import FeatureConfig
 from wing_inspection.core.keypoint_refine import consistent
 from wing_inspection.core.poses import PoseConfig, reconstruct, scale_from_pose_priors, to_metric
@@ -90,10 +90,12 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, v
     if fc.consistency_px > 0:
         label += (f", as many matches dropped at random as the {fc.consistency_px:g} px local consistency drops"
                   if random_peer else f", matches locally consistent within {fc.consistency_px:g} px")
-    print(f"simulated flight, {label}: {e.registered}/{e.total} registered in {t:.0f} s, reprojection {model.mean_reproj_error_px:.2f} px")
+    print(f"simulated flight, {label}: {e.registered}/{e.total} registered in {t:.0f} s, "
+          f"reprojection {model.mean_reproj_error_px:.2f} px")
     print(f"  centre error median {100 * e.center_median_frac:.3f} % of span (target 0.1 %), max {1000 * e.center_max_m:.1f} mm;"
           f" rotation median {e.rotation_median_deg:.3f} deg (target 0.1), max {e.rotation_max_deg:.3f}")
-    print(f"  metric scale from priors (1 % of span noise): {scale.metres_per_unit:.5f} m/unit +- {100 * scale.std / scale.metres_per_unit:.2f} %,"
+    print(f"  metric scale from priors (1 % of span noise): {scale.metres_per_unit:.5f} m/unit "
+          f"+- {100 * scale.std / scale.metres_per_unit:.2f} %,"
           f" error against truth {100 * (scale.metres_per_unit / e.scale - 1):+.2f} %")
     a, b = known_baseline(model, truth)
     length = float(np.linalg.norm(camera_center(truth[a]) - camera_center(truth[b])))
@@ -191,7 +193,8 @@ def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> float | None:
     model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "ours", FeatureConfig(refine_keypoints=refine),
                        PoseConfig(refine_intrinsics=True), PairConfig(mode="exhaustive"), progress=False)
     t_ours = time.perf_counter() - t0
-    print(f"sceaux, keypoint refinement {'on' if refine else 'off'}: wing-inspect {t_ours:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} points, "
+    print(f"sceaux, keypoint refinement {'on' if refine else 'off'}: wing-inspect {t_ours:6.1f} s, "
+          f"{len(model.registered)}/11 registered, {len(model.points)} points, "
           f"{model.mean_reproj_error_px:.3f} px")
     peer = colmap_sparse(DATA, tmp / "colmap") if run_colmap and refine else None
     if not refine:
@@ -201,7 +204,8 @@ def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> float | None:
         return None
     t_colmap, rec = peer
     print(f"sceaux: COLMAP CLI {t_colmap:6.1f} s, {rec.num_reg_images()}/11 registered, {rec.num_points3D()} points, "
-          f"{rec.compute_mean_reprojection_error():.3f} px;  wall-time ratio ours/COLMAP {t_ours / t_colmap:.2f} (target <= 0.33)")
+          f"{rec.compute_mean_reprojection_error():.3f} px;  wall-time ratio ours/COLMAP {t_ours / t_colmap:.2f} "
+          "(target <= 0.33)")
     return t_colmap
 
 

@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, place_damage
+from wing_inspection.sim.aircraft import apply_geometric_damage, build_aircraft, fuselage_shape, place_damage
 from wing_inspection.sim.flight import SimConfig, drone_camera, plan_flight, simulate_to_folder
 from wing_inspection.sim.render import pixel_rays, render
-from wing_inspection.sim.aircraft import fuselage_shape
 from wing_inspection.sim.scene import build_scene
 
 

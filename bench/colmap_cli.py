@@ -50,7 +50,7 @@ def colmap_sparse_calibrated(images: dict, cameras: dict, work: Path):
     for name in images:
         groups.setdefault(cameras[name].name or "camera", []).append(name)
     t0 = time.perf_counter()
-    for gi, (group, names) in enumerate(sorted(groups.items())):
+    for gi, (_group, names) in enumerate(sorted(groups.items())):
         cam = cameras[names[0]]
         K, d = cam.K, np.asarray(cam.dist, float).ravel()
         d = np.concatenate([d, np.zeros(4)])[:4]

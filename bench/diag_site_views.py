@@ -71,7 +71,6 @@ def _views(args) -> tuple[list, object]:
 
 def main() -> None:
     import open3d as o3d
-
     from diag_truth_pose_findings import _config_with  # beside this script
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

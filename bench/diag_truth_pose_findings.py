@@ -28,8 +28,8 @@ import time
 
 import numpy as np
 
-from wing_inspection.core.deviation import DeviationConfig, compare_to_reference
 from wing_inspection.core.dense import DenseConfig, DenseReconstructor, DenseResult, dense_reconstruct, prepare_view
+from wing_inspection.core.deviation import DeviationConfig, compare_to_reference
 from wing_inspection.core.evaluation import distance_to_mesh, evaluate_findings, sample_surface
 from wing_inspection.core.surface import MeshConfig, poisson_mesh
 from wing_inspection.sim.aircraft import apply_geometric_damage

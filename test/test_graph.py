@@ -46,7 +46,8 @@ def small_flight(tmp_path_factory):
 
 def _graph_cmd(sim, out, *extra, verb="graph"):
     bag = ["--bag", str(bag_path_for(sim, "mcap"))] if verb == "graph" else [str(bag_path_for(sim, "mcap"))]
-    return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
+    return [sys.executable, "-m", "wing_inspection.cli", verb, *bag, "--out", str(out),
+            "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "8",
             "--timeout", "2400", "--params", str(sim / "params.yaml"), *extra]
 
 
@@ -171,7 +172,13 @@ def _check_agreement(sim, cfg, runs):
 
     from wing_inspection.core.cloud import read_cloud_ply
     from wing_inspection.core.evaluation import (
-        camera_center, distance_to_mesh, evaluate_findings, evaluate_poses, pose_in_frame, umeyama)
+        camera_center,
+        distance_to_mesh,
+        evaluate_findings,
+        evaluate_poses,
+        pose_in_frame,
+        umeyama,
+    )
     from wing_inspection.core.mesh import read_ply
 
     span = cfg.aircraft.span_m
@@ -216,7 +223,8 @@ def _check_agreement(sim, cfg, runs):
         assert report["findings"], name
         m = evaluate_findings(departures, truth, match_radius_m=0.02)
         found[name] = {did: departures[fi] for fi, did in m.matched}
-    assert set(found["run"]) == set(found["graph"]) == set(found["offline"]) == {d["id"] for d in truth if d["kind"] in ("dent", "bump")}, \
+    geometric = {d["id"] for d in truth if d["kind"] in ("dent", "bump")}
+    assert set(found["run"]) == set(found["graph"]) == set(found["offline"]) == geometric, \
         found
     for did in found["graph"]:
         c = [np.asarray(found[n][did]["center_m"]) for n in found]

@@ -24,7 +24,12 @@ def grade(result: dict, sim_dir: Path, cfg: SimConfig) -> dict:
     """The run against the simulator's truth: poses, masks, dense cloud, findings."""
     from wing_inspection.core.deviation import apply
     from wing_inspection.core.evaluation import (
-        evaluate_findings, evaluate_poses, mask_iou, part_label_agreement, distance_to_mesh)
+        distance_to_mesh,
+        evaluate_findings,
+        evaluate_poses,
+        mask_iou,
+        part_label_agreement,
+    )
     from wing_inspection.core.mesh import read_ply
     from wing_inspection.sim.flight import load_truth
 

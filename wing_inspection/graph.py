@@ -3,8 +3,10 @@
 ``wing-inspect graph --bag BAG --out DIR`` (there is no ``ros2 launch`` in the wheels) starts, per drone
 ``dK``: ``calibration_node`` (``/dK/calibration``, calibrate mode, publishing ``/dK/camera/camera_info``) and
 ``segmentation_node`` (``/dK/camera``); then one ``feature_node`` serving every drone's ``image_raw`` as one
-time-ordered stream (cross-drone pairs), one ``pose_node``, ``dense_node`` and ``inspection_node``. Parameters come from ``config/<node>.yaml`` (``ros__parameters``) with the run's
-overrides, written to ``DIR/params/`` so each run says exactly what it used. Logs go to
+time-ordered stream (cross-drone pairs), one ``pose_node``, ``dense_node`` and ``inspection_node``. Parameters come
+from ``config/<node>.yaml`` (``ros__parameters``), a ``--params`` file and ``--set`` overrides
+(:class:`~wing_inspection.config.StageParams`, as ``inspect`` reads them), with the run's own settings, written to
+``DIR/params/`` so each run says exactly what it used. Logs go to
 ``DIR/logs/<node>.log``. Once every node is up the ``bag_player`` plays the flight; the launcher records
 every output topic into ``DIR/outputs.mcap``, waits until the bag is played and the graph has been quiet
 for ``settle_s`` with a report newer than the last dense cloud, then stops the nodes with SIGINT. A node

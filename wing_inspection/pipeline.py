@@ -99,7 +99,12 @@ def load_flight(bag: Path, max_images: int = 500) -> dict[str, Any]:
 
 def calibrate_from_bag(bag: Path, topics: dict[str, str], out: Path, board: tuple[int, int, float]) -> dict:
     """Module 1 per drone from its chessboard topic; returns {drone: CameraModel}."""
-    from wing_inspection.core.calibration import CalibrationConfig, calibrate_from_chessboard, check_quality, select_views
+    from wing_inspection.core.calibration import (
+        CalibrationConfig,
+        calibrate_from_chessboard,
+        check_quality,
+        select_views,
+    )
     from wing_inspection.core.calibration_output import write_calibration
     from wing_inspection.io.bag import BagReader
 

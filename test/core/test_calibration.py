@@ -10,8 +10,15 @@ import pytest
 
 from wing_inspection.cli import main as cli_main
 from wing_inspection.core.calibration import (
-    CalibrationConfig, CalibrationError, CalibrationQualityError, calibrate_from_chessboard, camera_info_yaml,
-    check_quality, max_distortion_difference_px, read_camera_info_yaml)
+    CalibrationConfig,
+    CalibrationError,
+    CalibrationQualityError,
+    calibrate_from_chessboard,
+    camera_info_yaml,
+    check_quality,
+    max_distortion_difference_px,
+    read_camera_info_yaml,
+)
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.sim.chessboard import Board, board_poses, render_board
 

@@ -10,7 +10,14 @@ import pytest
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.cloud import LabelledCloud, read_cloud_ply, voxel_fuse, write_cloud_ply
 from wing_inspection.core.dense import (
-    DenseConfig, DenseError, DenseReconstructor, DenseView, dense_reconstruct, fill_depth_holes, prepare_view)
+    DenseConfig,
+    DenseError,
+    DenseReconstructor,
+    DenseView,
+    dense_reconstruct,
+    fill_depth_holes,
+    prepare_view,
+)
 from wing_inspection.core.evaluation import part_label_agreement
 from wing_inspection.core.geometry import closest_face, distance_to_mesh, sample_surface
 from wing_inspection.sim.aircraft import apply_geometric_damage
@@ -373,7 +380,8 @@ def test_valid_box_filter_is_the_interior_of_the_padded_one():
     """The tiles' window means (windows inside the tile) equal the full filter's away from the edges."""
     import torch
 
-    from wing_inspection.core.dense.ncc import box as _box, box_valid as _box_valid
+    from wing_inspection.core.dense.ncc import box as _box
+    from wing_inspection.core.dense.ncc import box_valid as _box_valid
 
     x = torch.rand(4, 3, 38, 38, generator=torch.Generator().manual_seed(3))
     np.testing.assert_allclose(_box_valid(x, 7).numpy(), _box(x, 7)[..., 3:35, 3:35].numpy(), rtol=0, atol=2e-6)
@@ -397,7 +405,9 @@ def test_masked_windows_match_the_aircraft_and_ignore_the_background(crop):
     from elsewhere sees behind a silhouette) scores NCC 1 with windows weighted by the mask, not without."""
     import torch
 
-    from wing_inspection.core.dense.ncc import box as _box, box_valid as _box_valid, ncc_for_hypotheses as _ncc_for_hypotheses
+    from wing_inspection.core.dense.ncc import box as _box
+    from wing_inspection.core.dense.ncc import box_valid as _box_valid
+    from wing_inspection.core.dense.ncc import ncc_for_hypotheses as _ncc_for_hypotheses
 
     S, k = 38, 7
     g = torch.Generator().manual_seed(5)
@@ -525,7 +535,8 @@ def _plate(half, thick):
 def test_visual_hull_depth_meets_a_convex_skin_and_tolerates_an_occluded_mask():
     import cv2
 
-    from wing_inspection.core.dense.hull import hull_depth as _hull_depth, silhouette_stack as _silhouette_stack
+    from wing_inspection.core.dense.hull import hull_depth as _hull_depth
+    from wing_inspection.core.dense.hull import silhouette_stack as _silhouette_stack
 
     r = 0.1
     views, depths = _ring_views(_sphere(r))
@@ -598,7 +609,8 @@ def test_each_part_is_swept_over_its_own_scene_points_depths():
     so, each skin still gets its depth."""
     import cv2
 
-    from wing_inspection.core.dense.sweep import part_depth_range as _part_depth_range, sweep_by_part as _sweep_by_part
+    from wing_inspection.core.dense.sweep import part_depth_range as _part_depth_range
+    from wing_inspection.core.dense.sweep import sweep_by_part as _sweep_by_part
 
     views, depths = _two_skins()
     ref = views[1]

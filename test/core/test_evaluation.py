@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from wing_inspection.core.evaluation import (
-    evaluate_cloud, evaluate_findings, evaluate_poses, mask_iou, part_label_agreement, sample_surface, umeyama,
-    views_seeing)
+    evaluate_cloud,
+    evaluate_findings,
+    evaluate_poses,
+    mask_iou,
+    part_label_agreement,
+    sample_surface,
+    umeyama,
+    views_seeing,
+)
 from wing_inspection.sim.aircraft import AircraftParams, build_aircraft
 from wing_inspection.sim.render import look_at
 

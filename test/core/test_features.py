@@ -10,11 +10,25 @@ import torch
 
 from wing_inspection.core.camera import CameraModel, distort_normalized
 from wing_inspection.core.evaluation import correspondence_errors
-from wing_inspection.core.features import FeatureConfig, FeatureError, Features, extract_features, Matches, superpoint_network
+from wing_inspection.core.features import (
+    FeatureConfig,
+    FeatureError,
+    Features,
+    Matches,
+    extract_features,
+    superpoint_network,
+)
 from wing_inspection.core.matching import match_features, mutual_nn, verified, verify_matches
 from wing_inspection.core.pairs import (
-    StreamPairConfig, covisibility_pairs, exhaustive_pairs, global_descriptors, retrieval_pairs, sequential_pairs,
-    stream_pairs, stream_partners)
+    StreamPairConfig,
+    covisibility_pairs,
+    exhaustive_pairs,
+    global_descriptors,
+    retrieval_pairs,
+    sequential_pairs,
+    stream_pairs,
+    stream_partners,
+)
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg, msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, RosbagsKit
 from wing_inspection.io.typestore import typestore
@@ -118,6 +132,7 @@ def test_learned_matching_beats_the_baselines_on_low_texture_skin(flight_views):
 
 def test_real_photos_adjacent_pairs_verify(shared_data):
     from pathlib import Path
+
     import cv2
     folder = Path(shared_data) / "sceaux_castle"
     K = np.loadtxt(folder / "K.txt")

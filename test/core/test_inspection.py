@@ -15,7 +15,13 @@ from wing_inspection.core.inspection import inspect_cloud
 from wing_inspection.core.mesh import LabelledMesh, read_ply
 from wing_inspection.core.report import Report
 from wing_inspection.core.surface import SurfaceError, poisson_mesh, write_meshes
-from wing_inspection.sim.aircraft import AircraftParams, apply_geometric_damage, build_aircraft, default_damage, place_damage
+from wing_inspection.sim.aircraft import (
+    AircraftParams,
+    apply_geometric_damage,
+    build_aircraft,
+    default_damage,
+    place_damage,
+)
 
 PARAMS = AircraftParams(edge_length=1 / 150)
 
@@ -239,7 +245,7 @@ def test_the_baseline_judges_a_dent_against_the_surrounding_skin(aircraft):
     one-sided and lags the bend (the tips keep findings: a known limit of the option, off by default)."""
     ref, _, _ = aircraft
     cloud = _cloud(ref, 200_000, 0.0003, 11)
-    p, n = cloud.points, cloud.normals
+    p, _n = cloud.points, cloud.normals
     half = 0.5 * PARAMS.span_m
     wings = np.isin(cloud.parts, (1, 2))
     p[wings, 2] += 0.006 * (np.abs(p[wings, 1]) / half) ** 2

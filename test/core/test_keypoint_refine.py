@@ -10,7 +10,15 @@ import pytest
 
 from wing_inspection.core.features import Features, Matches
 from wing_inspection.core.keypoint_refine import (
-    LazyRefineImages, RefineConfig, RefineImage, RefineRef, _lk, _local_affines, refine_keypoints, refine_stream)
+    LazyRefineImages,
+    RefineConfig,
+    RefineImage,
+    RefineRef,
+    _lk,
+    _local_affines,
+    refine_keypoints,
+    refine_stream,
+)
 
 W, H = 640, 480
 

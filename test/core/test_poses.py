@@ -8,7 +8,13 @@ import pytest
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.evaluation import camera_center, evaluate_poses
 from wing_inspection.core.features import Features, Matches
-from wing_inspection.core.poses import PoseConfig, PoseError, reconstruct, scale_from_known_length, scale_from_pose_priors
+from wing_inspection.core.poses import (
+    PoseConfig,
+    PoseError,
+    reconstruct,
+    scale_from_known_length,
+    scale_from_pose_priors,
+)
 from wing_inspection.sim.render import look_at
 
 CAMS = [CameraModel(640, 480, [[520.0, 0, 321.3], [0, 521.0, 238.7], [0, 0, 1]], [-0.1, 0.05, 0.001, -0.0005, 0.0]),

@@ -8,18 +8,32 @@ import math
 import numpy as np
 import pytest
 
+from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.evaluation import mask_iou
 from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
 from wing_inspection.core.segmentation import (
-    ModelSpec, PartSegmenter, SegmentationConfig, SegmentationError, build_model, load_model, masked_image,
-    save_model)
+    ModelSpec,
+    PartSegmenter,
+    SegmentationConfig,
+    SegmentationError,
+    build_model,
+    load_model,
+    masked_image,
+    save_model,
+)
 from wing_inspection.core.segmentation_train import (
-    TrainConfig, augment, load_coco, mask_ap, mirror, mirror_label, train_segmenter)
+    TrainConfig,
+    augment,
+    load_coco,
+    mask_ap,
+    mirror,
+    mirror_label,
+    train_segmenter,
+)
 from wing_inspection.sim.aircraft import AircraftParams, build_aircraft
 from wing_inspection.sim.flight import SimConfig, render_flight, simulate_to_folder
 from wing_inspection.sim.render import look_at, render
 from wing_inspection.sim.scene import build_scene
-from wing_inspection.core.camera import CameraModel
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,13 @@ from wing_inspection.cli import main as cli_main
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.bag import BagError, BagReader, BagWriter
 from wing_inspection.io.convert import (
-    camera_info_to_model, image_msg_to_rgb8, image_to_numpy, model_to_camera_info, numpy_to_compressed,
-    numpy_to_image)
+    camera_info_to_model,
+    image_msg_to_rgb8,
+    image_to_numpy,
+    model_to_camera_info,
+    numpy_to_compressed,
+    numpy_to_image,
+)
 
 ENCODINGS = ["rgb8", "bgr8", "mono8", "mono16", "bayer_rggb8"]
 CAM = CameraModel(64, 48, [[60.0, 0, 32.0], [0, 61.0, 24.0], [0, 0, 1]], [0.1, -0.02, 0.001, 0.0, 0.0])

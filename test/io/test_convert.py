@@ -8,9 +8,19 @@ import pytest
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.parts import Part
 from wing_inspection.io.convert import (
-    MessageConversionError, camera_info_to_model, compressed_to_numpy, image_msg_to_rgb8, image_to_numpy,
-    model_to_camera_info, numpy_to_compressed, numpy_to_image, numpy_to_pointcloud2, pointcloud2_to_numpy,
-    points_to_fields, unpack_rgb)
+    MessageConversionError,
+    camera_info_to_model,
+    compressed_to_numpy,
+    image_msg_to_rgb8,
+    image_to_numpy,
+    model_to_camera_info,
+    numpy_to_compressed,
+    numpy_to_image,
+    numpy_to_pointcloud2,
+    pointcloud2_to_numpy,
+    points_to_fields,
+    unpack_rgb,
+)
 from wing_inspection.io.kit import RclpyKit, RosbagsKit
 from wing_inspection.io.typestore import typestore
 

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 import pytest
-
 from helpers.ros import spin_until
+
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.bag import BagWriter
 from wing_inspection.io.convert import image_to_numpy, model_to_camera_info, numpy_to_image

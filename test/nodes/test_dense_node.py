@@ -5,12 +5,18 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
-
 from helpers.ros import spin_until, stop_node
+
 from wing_inspection.core.cloud import read_cloud_ply
 from wing_inspection.core.evaluation import distance_to_mesh, part_label_agreement, sample_surface
 from wing_inspection.io.convert import (
-    cam_from_world_to_pose, model_to_camera_info, numpy_to_image, numpy_to_pointcloud2, pointcloud2_to_cloud, points_to_fields)
+    cam_from_world_to_pose,
+    model_to_camera_info,
+    numpy_to_image,
+    numpy_to_pointcloud2,
+    pointcloud2_to_cloud,
+    points_to_fields,
+)
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import reliable_qos
 from wing_inspection.sim.aircraft import apply_geometric_damage

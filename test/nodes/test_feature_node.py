@@ -5,8 +5,8 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
-
 from helpers.ros import spin_until, stop_node
+
 from wing_inspection.io.convert import model_to_camera_info, numpy_to_image
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit

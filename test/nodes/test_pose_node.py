@@ -8,8 +8,8 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-
 from helpers.ros import spin_until, stop_node
+
 from wing_inspection.core.evaluation import evaluate_poses
 from wing_inspection.io.convert import model_to_camera_info
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from helpers.ros import finish, spin_until, start_helper
+
 from wing_inspection.io.convert import image_to_numpy
 from wing_inspection.io.kit import RclpyKit
 from wing_inspection.nodes.common import best_effort_qos, reliable_qos

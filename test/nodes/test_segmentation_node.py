@@ -5,8 +5,8 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
-
 from helpers.ros import spin_until, stop_node
+
 from wing_inspection.core.evaluation import mask_iou
 from wing_inspection.io.convert import image_to_numpy, numpy_to_image
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns

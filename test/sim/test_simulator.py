@@ -19,7 +19,13 @@ from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
 from wing_inspection.io.bag import BagReader
 from wing_inspection.io.convert import camera_info_to_model, image_msg_to_rgb8
 from wing_inspection.sim.aircraft import (
-    AircraftParams, apply_geometric_damage, build_aircraft, default_damage, fuselage_shape, place_damage)
+    AircraftParams,
+    apply_geometric_damage,
+    build_aircraft,
+    default_damage,
+    fuselage_shape,
+    place_damage,
+)
 from wing_inspection.sim.chessboard import Board, angle_deg, board_poses, project_corners, render_board
 from wing_inspection.sim.flight import SimConfig, camera_from_json, drone_camera, load_truth, simulate_to_folder
 from wing_inspection.sim.render import look_at, pixel_rays, render

@@ -23,7 +23,9 @@ Start here:
   wing-inspect info BAG                   what is in a bag (topics, rates, image sizes)
 """
 
-COMMANDS = ("info", "play", "simulate", "calibrate", "study_features", "sparse", "train_segmenter", "segment", "inspect", "graph", "pack", "demo")   # modules of wing_inspection.cli, in --help order
+# the modules of wing_inspection.cli, one per subcommand (graph holds run too), in --help order
+COMMANDS = ("info", "play", "simulate", "calibrate", "study_features", "sparse", "train_segmenter", "segment", "inspect",
+            "graph", "pack", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,7 +17,8 @@ def _print_calibration(result) -> None:
           f"{len(result.used_views)}/{len(result.views)} views, RMS {result.rms_px:.3f} px")
     for key, val in [("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy)]:
         print(f"  {key} = {val:10.3f} +- {std.get(key, float('nan')):.3f} px")
-    names = ["k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"] if cam.distortion_model != "equidistant" else ["k1", "k2", "k3", "k4"]
+    names = (["k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"] if cam.distortion_model != "equidistant"
+             else ["k1", "k2", "k3", "k4"])
     for key, val in zip(names, cam.dist):
         print(f"  {key} = {val:+.6f} +- {std.get(key, float('nan')):.6f}")
     for v in result.views:
@@ -31,8 +32,13 @@ def _print_calibration(result) -> None:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from wing_inspection.config import load_config
     from wing_inspection.core.calibration import (
-        CalibrationConfig, CalibrationError, CalibrationQualityError, calibrate_from_chessboard, check_quality,
-        select_views)
+        CalibrationConfig,
+        CalibrationError,
+        CalibrationQualityError,
+        calibrate_from_chessboard,
+        check_quality,
+        select_views,
+    )
     from wing_inspection.core.calibration_output import write_calibration
 
     cols, rows = args.board

@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 
-
 def _cmd_demo(args: argparse.Namespace) -> int:
     from wing_inspection.demo import run_demo
 

@@ -6,7 +6,6 @@ import argparse
 import json
 
 
-
 def _cmd_info(args: argparse.Namespace) -> int:
     from wing_inspection.io.bag import BagReader
     from wing_inspection.io.info import bag_summary, format_summary

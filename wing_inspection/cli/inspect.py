@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wing_inspection.cli.common import parse_board, params_options
+from wing_inspection.cli.common import params_options, parse_board
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:

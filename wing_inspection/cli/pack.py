@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wing_inspection.errors import WingInspectionError
 from wing_inspection.cli.common import parse_size, read_camera
+from wing_inspection.errors import WingInspectionError
 
 
 def _cmd_pack(args: argparse.Namespace) -> int:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 
-
 def _cmd_play(args: argparse.Namespace) -> int:
     from wing_inspection.nodes import bag_player
 

@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from wing_inspection.sim.flight import SimConfig, simulate_to_folder
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from wing_inspection.errors import WingInspectionError
 from wing_inspection.cli.common import load_images, read_camera
+from wing_inspection.errors import WingInspectionError
 
 
 def _cmd_sparse(args: argparse.Namespace) -> int:
@@ -51,7 +51,7 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
                     cam = camera_info_to_model(first.msg, drone)
                 else:
                     raise WingInspectionError(f"missing camera_info for {topic} in {args.bag}: pass --camera-info")
-                for k, (stamp, rgb) in enumerate(reader.images(topic)):
+                for k, (_stamp, rgb) in enumerate(reader.images(topic)):
                     if k >= args.max_images:
                         break
                     name = f"{drone}/{k:06d}"

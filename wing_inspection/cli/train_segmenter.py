@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 
-
 def _cmd_train_segmenter(args: argparse.Namespace) -> int:
     from wing_inspection.config import from_mapping
     from wing_inspection.core.segmentation_train import TrainConfig, train_segmenter

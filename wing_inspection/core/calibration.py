@@ -40,7 +40,7 @@ class CalibrationError(WingInspectionError):
 class CalibrationQualityError(CalibrationError):
     """Calibration ran but fails the quality gate; ``result`` holds it for inspection."""
 
-    def __init__(self, message: str, result: "CalibrationResult") -> None:
+    def __init__(self, message: str, result: CalibrationResult) -> None:
         super().__init__(message)
         self.result = result
 

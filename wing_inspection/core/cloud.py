@@ -38,13 +38,13 @@ class LabelledCloud:
     def __len__(self) -> int:
         return len(self.points)
 
-    def select(self, keep: np.ndarray) -> "LabelledCloud":
+    def select(self, keep: np.ndarray) -> LabelledCloud:
         pick = (lambda a: None if a is None else a[keep])
         return LabelledCloud(self.points[keep], pick(self.colors), pick(self.normals), pick(self.parts),
                              pick(self.views), pick(self.confidence), dict(self.extra))
 
     @staticmethod
-    def concatenate(clouds: list["LabelledCloud"]) -> "LabelledCloud":
+    def concatenate(clouds: list[LabelledCloud]) -> LabelledCloud:
         clouds = [c for c in clouds if len(c)]
         if not clouds:
             return LabelledCloud(np.zeros((0, 3)))

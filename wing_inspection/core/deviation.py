@@ -503,7 +503,8 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     absd = np.abs(dev[np.isfinite(dev)]) * 1000
     if len(absd) == 0:
         raise DeviationError("no mesh vertex has enough dense points around it to measure a deviation")
-    stats = {"vertices": int(len(V)), "measured_vertices": int(len(absd)), "median_abs_mm": float(np.median(absd)), "p90_abs_mm": float(np.percentile(absd, 90)),
+    stats = {"vertices": int(len(V)), "measured_vertices": int(len(absd)), "median_abs_mm": float(np.median(absd)),
+             "p90_abs_mm": float(np.percentile(absd, 90)),
              "p99_abs_mm": float(np.percentile(absd, 99)), "beyond_tolerance": float(np.mean(absd > cfg.tolerance_mm)),
              "tolerance_mm": cfg.tolerance_mm, "noise_sigma_mm": sigma * 1000, "effective_tolerance_mm": tol * 1000,
              "elongated_regions": len(elongated), "min_compactness": cfg.min_compactness,

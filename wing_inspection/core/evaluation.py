@@ -10,11 +10,17 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from wing_inspection.core.geometry import (  # noqa: F401  (graders' geometry, named here too)
-    camera_center, closest_face, distance_to_mesh, pose_in_frame, robust_similarity, rotation_angle_deg,
-    sample_surface, umeyama)
+    camera_center,
+    closest_face,
+    distance_to_mesh,
+    pose_in_frame,
+    robust_similarity,
+    rotation_angle_deg,
+    sample_surface,
+    umeyama,
+)
 from wing_inspection.core.mesh import LabelledMesh
 from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
-
 
 
 @dataclass

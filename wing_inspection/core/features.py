@@ -21,7 +21,6 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 import cv2
 import numpy as np
 
@@ -103,11 +102,11 @@ class Features:
     def dim(self) -> int:
         return int(self.descriptors.shape[1]) if self.descriptors.ndim == 2 else 0
 
-    def subset(self, keep: np.ndarray) -> "Features":
+    def subset(self, keep: np.ndarray) -> Features:
         return Features(self.keypoints[keep], self.scores[keep], self.descriptors[keep], self.image_size, self.extractor)
 
     @classmethod
-    def empty(cls, image_size: tuple[int, int], dim: int, extractor: str) -> "Features":
+    def empty(cls, image_size: tuple[int, int], dim: int, extractor: str) -> Features:
         return cls(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, dim), np.float32),
                    image_size, extractor)
 
@@ -123,7 +122,7 @@ class Matches:
     def __len__(self) -> int:
         return len(self.indices)
 
-    def subset(self, keep: np.ndarray) -> "Matches":
+    def subset(self, keep: np.ndarray) -> Matches:
         """The matches selected by ``keep`` (a boolean mask or indices), with their scores and distances."""
         return Matches(self.indices[keep], self.scores[keep], None if self.distances is None else self.distances[keep])
 

@@ -16,8 +16,7 @@ import numpy as np
 from wing_inspection.core.cloud import LabelledCloud
 from wing_inspection.core.deviation import DeviationConfig, DeviationError, compare_to_reference
 from wing_inspection.core.mesh import LabelledMesh, MeshError, read_ply
-from wing_inspection.core.render_views import (
-    deviation_colors, part_colors, render_mesh, render_points, standard_views)
+from wing_inspection.core.render_views import deviation_colors, part_colors, render_mesh, render_points, standard_views
 from wing_inspection.core.report import Report
 from wing_inspection.core.surface import MeshConfig, SurfaceError, poisson_mesh, write_meshes
 

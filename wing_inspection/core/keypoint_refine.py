@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -59,7 +59,7 @@ class RefineConfig:
     max_prediction_gap_px: float = float("inf")
 
     @classmethod
-    def from_features(cls, fc) -> "RefineConfig":
+    def from_features(cls, fc) -> RefineConfig:
         """The refinement that ``FeatureConfig`` ``fc`` asks for."""
         return cls(enabled=fc.refine_keypoints, half_window=fc.refine_half_window, min_ncc=fc.refine_min_ncc)
 
@@ -84,7 +84,7 @@ class RefineImage:
         return g, 1.0
 
     @classmethod
-    def from_gray(cls, gray: np.ndarray, scale: float = 1.0, blur_sigma: float = 1.0) -> "RefineImage":
+    def from_gray(cls, gray: np.ndarray, scale: float = 1.0, blur_sigma: float = 1.0) -> RefineImage:
         g = gray.astype(np.float32)
         if blur_sigma > 0:
             g = cv2.GaussianBlur(g, (0, 0), blur_sigma)
@@ -92,7 +92,7 @@ class RefineImage:
                    scale)
 
     @classmethod
-    def from_image(cls, image: np.ndarray, working_long_edge: int = 0, blur_sigma: float = 1.0) -> "RefineImage":
+    def from_image(cls, image: np.ndarray, working_long_edge: int = 0, blur_sigma: float = 1.0) -> RefineImage:
         return cls.from_gray(*cls.working_gray(image, working_long_edge), blur_sigma)
 
     def _px(self, xy: np.ndarray) -> np.ndarray:
@@ -286,7 +286,7 @@ def refine_keypoints(new: Features, new_image: RefineImage, refs: Sequence[Refin
     return dataclasses.replace(new, keypoints=out.astype(np.float32)), stats
 
 
-def refine_stream(features: Mapping[str, Features], matches: Mapping[tuple[str, str], "object"],
+def refine_stream(features: Mapping[str, Features], matches: Mapping[tuple[str, str], object],
                   images: Mapping[str, RefineImage], order: Sequence[str],
                   cfg: RefineConfig = RefineConfig()) -> tuple[dict[str, Features], dict]:
     """Offline: :func:`refine_keypoints` for every image in ``order`` against its matched predecessors

@@ -68,7 +68,7 @@ class LabelledMesh:
             np.add.at(out, self.faces[:, k], n)
         return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
 
-    def select(self, face_mask: np.ndarray) -> "LabelledMesh":
+    def select(self, face_mask: np.ndarray) -> LabelledMesh:
         """Sub-mesh of the faces in ``face_mask`` (vertices re-indexed)."""
         faces = self.faces[face_mask]
         used, inverse = np.unique(faces, return_inverse=True)

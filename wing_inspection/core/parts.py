@@ -22,13 +22,13 @@ class Part(IntEnum):
         """Lower-case name used in JSON reports, e.g. ``"left_wing"``."""
         return self.name.lower()
 
-    def mirrored(self) -> "Part":
+    def mirrored(self) -> Part:
         """The part seen in a left-right mirrored image."""
         swap = {Part.LEFT_WING: Part.RIGHT_WING, Part.RIGHT_WING: Part.LEFT_WING}
         return swap.get(self, self)
 
     @classmethod
-    def from_label(cls, label: str | int) -> "Part":
+    def from_label(cls, label: str | int) -> Part:
         """Parse ``"left_wing"``, ``"LEFT_WING"`` or ``1``."""
         if isinstance(label, int):
             return cls(label)

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from wing_inspection.core.camera import CameraModel
-from wing_inspection.core.geometry import camera_center, pose_in_frame, umeyama
 from wing_inspection.core.features import Features, Matches
+from wing_inspection.core.geometry import camera_center, pose_in_frame, umeyama
 from wing_inspection.errors import WingInspectionError
 
 log = logging.getLogger(__name__)
@@ -69,7 +69,7 @@ class SparseModel:
     errors_px: np.ndarray
     stats: dict[str, ImageStats]
     model_dir: Path
-    scale: "ScaleEstimate | None" = None
+    scale: ScaleEstimate | None = None
     seconds: float = 0.0
     image_order: list[str] = field(default_factory=list)  # database order (kept stable by ``extend``)
 
@@ -81,7 +81,7 @@ class SparseModel:
     def mean_reproj_error_px(self) -> float:
         return float(np.mean(self.errors_px)) if len(self.errors_px) else float("nan")
 
-    def transformed(self, s: float, R: np.ndarray, t: np.ndarray) -> "SparseModel":
+    def transformed(self, s: float, R: np.ndarray, t: np.ndarray) -> SparseModel:
         """The model in another frame: ``x' = s R x + t`` (poses and points)."""
         poses = {k: pose_in_frame(T, s, R, t) for k, T in self.cam_from_world.items()}
         pts = (s * (R @ self.points.T)).T + t if len(self.points) else self.points

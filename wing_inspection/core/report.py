@@ -94,7 +94,7 @@ class Report:
 
         return _jsonable({
             "schema_version": SCHEMA_VERSION, "generator": f"wing_inspection {__version__}",
-            "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "aircraft_id": self.aircraft_id, "frame": "aircraft",
             "units": {"center_m": "m", "depth_mm": "mm (negative: into the skin)", "area_mm2": "mm^2",
                       "extent_mm": "mm", "confidence": "0..1"},

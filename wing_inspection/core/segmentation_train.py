@@ -20,11 +20,18 @@ from typing import Any
 import cv2
 import numpy as np
 
+from wing_inspection.core.device import resolve_device
 from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
 from wing_inspection.core.segmentation import (
-    ModelSpec, SegmentationError, build_model, label_from_output, load_model, local_pretrained_weights, save_model,
-    to_tensor)
-from wing_inspection.core.device import resolve_device
+    ModelSpec,
+    SegmentationError,
+    build_model,
+    label_from_output,
+    load_model,
+    local_pretrained_weights,
+    save_model,
+    to_tensor,
+)
 
 
 @dataclass(frozen=True)
@@ -437,7 +444,8 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
         opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         warm = min(100, max(1, total_steps // 10))
         sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda k: min(1.0, (k + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(k, total_steps) / total_steps)))
+            opt, lambda k, warm=warm: min(1.0, (k + 1) / warm) * 0.5
+            * (1 + math.cos(math.pi * min(k, total_steps) / total_steps)))
         if run not in {h["run"] for h in history}:
             history.append({"run": run, "steps": [], "loss": [], "val": []})
         hist = next(h for h in history if h["run"] == run)

@@ -14,11 +14,17 @@ import numpy as np
 
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.core.features import FeatureConfig, Features, make_extractor
+from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, consistent, refine_stream
 from wing_inspection.core.matching import match_features, verified
 from wing_inspection.core.pairs import (
-    StreamPairConfig, exhaustive_pairs, global_descriptors, image_signature, retrieval_pairs, sequential_pairs,
-    stream_pairs)
-from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, consistent, refine_stream
+    StreamPairConfig,
+    exhaustive_pairs,
+    global_descriptors,
+    image_signature,
+    retrieval_pairs,
+    sequential_pairs,
+    stream_pairs,
+)
 from wing_inspection.core.poses import PoseConfig, PoseError, SparseModel, plot_poses, reconstruct, to_metric
 
 log = logging.getLogger(__name__)
@@ -37,7 +43,7 @@ class PairConfig:
     cache_size: int = field(default=40, metadata={"help": "stream: earlier images a new one may be matched with"})
 
     @classmethod
-    def stream(cls, cfg: StreamPairConfig) -> "PairConfig":
+    def stream(cls, cfg: StreamPairConfig) -> PairConfig:
         """The stream rule with the feature node's sizes."""
         return cls(mode="stream", window=cfg.window, retrieval_k=cfg.retrieval_k, cache_size=cfg.cache_size)
 

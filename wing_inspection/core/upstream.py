@@ -4,7 +4,8 @@ Each node writes its results and figures into its own ``output_dir``: calibratio
 ``per_view_errors.png`` and ``board_poses.png`` (Fig. 10), feature_node ``feature_stats.json`` (keypoints per image,
 verified matches per pair: the live counterpart of Table 1; the threshold study needs the images again and stays
 offline), pose_node ``sparse_stats.json`` with ``poses.png``
-(Fig. 14), segmentation_node ``overlay_<stamp>.png`` (Fig. 15; ``max_overlays`` of them, evenly over the flight). :func:`add_upstream` reads whichever of those a
+(Fig. 14), segmentation_node ``overlay_<stamp>.png`` (Fig. 15; ``max_overlays`` of them, evenly over the flight).
+:func:`add_upstream` reads whichever of those a
 folder holds into the report's sections, as the offline pipeline does from its own stages, so the live report
 holds modules 1 to 4 beside 5 and 6. A folder with nothing yet (the node has not written) is listed as such;
 a file that cannot be read (truncated JSON, a PNG half written) is an error in the report, never a crash.

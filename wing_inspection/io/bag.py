@@ -92,7 +92,7 @@ class BagReader:
             raise BagError(f"bag not found: {self.path}")
 
     # -- opening ---------------------------------------------------------------------------
-    def __enter__(self) -> "BagReader":
+    def __enter__(self) -> BagReader:
         self.open()
         return self
 
@@ -337,12 +337,13 @@ class BagWriter:
             from rosbags.rosbag1 import Writer as Writer1
             self._writer = Writer1(self.path)
         else:
-            from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+            from rosbags.rosbag2 import StoragePlugin
+            from rosbags.rosbag2 import Writer as Writer2
             plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
             self._writer = Writer2(self.path, version=9, storage_plugin=plugin)
         self._writer.open()
 
-    def __enter__(self) -> "BagWriter":
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

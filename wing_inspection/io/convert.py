@@ -286,7 +286,8 @@ def unpack_rgb(rgb: np.ndarray) -> np.ndarray:
 
 
 def cloud_to_pointcloud2(cloud: Any, kit: MessageKit, *, stamp_ns: int = 0, frame_id: str = "") -> Any:
-    """PointCloud2 ``x y z [rgb] [normal_*] [part] [views] [confidence]`` of a :class:`~wing_inspection.core.cloud.LabelledCloud`."""
+    """PointCloud2 ``x y z [rgb] [normal_*] [part] [views] [confidence]`` of a
+    :class:`~wing_inspection.core.cloud.LabelledCloud`."""
     extra = {}
     if cloud.views is not None:
         extra["views"] = np.asarray(cloud.views, np.uint16)

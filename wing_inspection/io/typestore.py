@@ -43,7 +43,7 @@ def custom_types() -> dict:
     return types
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def typestore(ros1: bool = False) -> Typestore:
     """ROS 2 Jazzy typestore (or ROS 1 Noetic when ``ros1``) with our messages registered."""
     store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_JAZZY)

@@ -15,8 +15,8 @@ from rclpy.node import Node
 from rclpy.time import Duration
 
 from wing_inspection.io.bag import BagError, BagReader
-from wing_inspection.io.playback import PlayerConfig, cdr_messages, map_topic, playable_topics
 from wing_inspection.io.kit import RclpyKit
+from wing_inspection.io.playback import PlayerConfig, cdr_messages, map_topic, playable_topics
 from wing_inspection.nodes.common import best_effort_qos, declare_config, reliable_qos, run_node
 
 

@@ -25,8 +25,14 @@ from rclpy.node import Node
 from wing_inspection.core.cloud import write_cloud_ply
 from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, prepare_view
 from wing_inspection.io.convert import (
-    MessageConversionError, camera_info_to_model, cloud_to_pointcloud2, image_msg_to_rgb8, image_to_numpy,
-    pointcloud2_to_numpy, pose_to_cam_from_world)
+    MessageConversionError,
+    camera_info_to_model,
+    cloud_to_pointcloud2,
+    image_msg_to_rgb8,
+    image_to_numpy,
+    pointcloud2_to_numpy,
+    pose_to_cam_from_world,
+)
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
 

@@ -24,15 +24,13 @@ import numpy as np
 from rclpy.node import Node
 
 from wing_inspection.core.features import FeatureConfig, FeatureError, Features, make_extractor
-from wing_inspection.core.matching import match_features, verified
 from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, RefineRef, consistent, refine_keypoints
+from wing_inspection.core.matching import match_features, verified
 from wing_inspection.core.pairs import StreamPairConfig, image_signature, stream_partners
-from wing_inspection.io.convert import (
-    MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy)
+from wing_inspection.io.convert import MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
-
 
 STATS_EVERY_S = 5.0   # feature_stats.json: the longest its counts lag the stream
 

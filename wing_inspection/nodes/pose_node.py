@@ -22,10 +22,22 @@ import numpy as np
 from rclpy.node import Node
 
 from wing_inspection.core.poses import (
-    PoseConfig, PoseError, SparseModel, extend, read_pose_priors, reconstruct, to_metric)
+    PoseConfig,
+    PoseError,
+    SparseModel,
+    extend,
+    read_pose_priors,
+    reconstruct,
+    to_metric,
+)
 from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import (
-    MessageConversionError, cam_from_world_to_pose, camera_info_to_model, numpy_to_pointcloud2, points_to_fields)
+    MessageConversionError,
+    cam_from_world_to_pose,
+    camera_info_to_model,
+    numpy_to_pointcloud2,
+    points_to_fields,
+)
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node

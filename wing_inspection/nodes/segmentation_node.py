@@ -15,7 +15,13 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, SegmentationError, masked_image, overlay
+from wing_inspection.core.segmentation import (
+    PartSegmenter,
+    SegmentationConfig,
+    SegmentationError,
+    masked_image,
+    overlay,
+)
 from wing_inspection.core.upstream import OVERLAY_PREFIX, written_whole
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, numpy_to_image
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns

@@ -41,7 +41,7 @@ class AircraftParams:
     edge_length: float = field(default=1 / 220, metadata={"help": "target mesh edge length / span"})
 
     @classmethod
-    def airliner(cls) -> "AircraftParams":
+    def airliner(cls) -> AircraftParams:
         """A narrow-body airliner, ~35.8 m span, 37.6 m long."""
         return cls(span_m=35.8, fuselage_length=1.05, fuselage_radius=0.055, root_chord=0.17, taper=0.24,
                    sweep_deg=27.0, dihedral_deg=5.0, tip_upturn_deg=0.0, thickness=0.11, axis_height=0.13,

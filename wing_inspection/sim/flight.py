@@ -36,7 +36,14 @@ from wing_inspection.io.bag import BagWriter
 from wing_inspection.io.convert import model_to_camera_info, numpy_to_image
 from wing_inspection.io.kit import header_dict
 from wing_inspection.sim.aircraft import (
-    AircraftParams, DamageSpec, apply_geometric_damage, build_aircraft, default_damage, fuselage_shape, place_damage)
+    AircraftParams,
+    DamageSpec,
+    apply_geometric_damage,
+    build_aircraft,
+    default_damage,
+    fuselage_shape,
+    place_damage,
+)
 from wing_inspection.sim.chessboard import Board, board_poses, render_board
 from wing_inspection.sim.render import look_at, render
 from wing_inspection.sim.scene import Light, Scene, build_scene
@@ -91,7 +98,7 @@ class SimConfig:
     write_depth: bool = field(default=True, metadata={"help": "write per-image depth and part masks"})
 
     @classmethod
-    def from_preset(cls, name: str, **overrides: Any) -> "SimConfig":
+    def from_preset(cls, name: str, **overrides: Any) -> SimConfig:
         """``tiny`` (tests), ``demo`` (2 drones x 36), ``paper`` (1 drone x 201, 6x6 board), ``airliner`` (35.8 m)."""
         presets = {
             "tiny": dict(drones=2, images_per_drone=6, width=320, height=240, calib_views=12, seg_images=6, seg_width=256,

@@ -194,7 +194,8 @@ def skin_albedo(scene: Scene, part: np.ndarray, uv: np.ndarray, pos: np.ndarray,
             edge = dmg.radius_m * (1 + 0.22 * noise(np.cos(ang) * 6 + 11, np.sin(ang) * 6 + 3))
             inside = dist[near] < edge
             grain = 0.08 * _fade(0.003 * b, fp[idx[inside]])
-            primer = np.array([0.50, 0.52, 0.22]) * (1 + grain * noise(x1[inside] / (0.003 * b), x2[inside] / (0.003 * b)))[:, None]
+            speck = noise(x1[inside] / (0.003 * b), x2[inside] / (0.003 * b))
+            primer = np.array([0.50, 0.52, 0.22]) * (1 + grain * speck)[:, None]
             alb[idx[inside]] = primer
             spec[idx[inside]] = 0.08
         else:
@@ -235,7 +236,8 @@ def background_albedo(scene: Scene, material: np.ndarray, face: np.ndarray, pos:
     wd = material == M_WOOD
     if wd.any():
         amp = 0.18 * _fade(0.004 * b, fp[wd])
-        grain = 1 - amp + amp * np.sin(2 * np.pi * ((x[wd] + 0.5 * y[wd]) / (0.004 * b) + 3 * noise(x[wd] / (0.02 * b), z[wd] / (0.02 * b))))
+        wobble = 3 * noise(x[wd] / (0.02 * b), z[wd] / (0.02 * b))
+        grain = 1 - amp + amp * np.sin(2 * np.pi * ((x[wd] + 0.5 * y[wd]) / (0.004 * b) + wobble))
         alb[wd] *= grain[:, None]
     bk = material == M_BOOK
     if bk.any():
