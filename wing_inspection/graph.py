@@ -31,6 +31,7 @@ import yaml
 
 from wing_inspection.config import ConfigError, StageParams
 from wing_inspection.errors import WingInspectionError
+from wing_inspection.status import parse_status
 
 
 class GraphError(WingInspectionError):
@@ -392,15 +393,13 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
         state["last_dense_ns"] = stamp_to_ns(msg.header.stamp)
         state["last_dense_t"] = time.monotonic()
 
-    import re
-
     def on_status(topic):
         def cb(msg) -> None:
-            state["status"][topic] = msg.data
-            m = re.search(r"registered (\d+)/(\d+)", msg.data)
-            if topic == "/poses/status" and m and int(m.group(2)) >= total_images:
+            st = parse_status(msg.data)
+            state["status"][topic] = st["text"]
+            if topic == "/poses/status" and int(st.get("images", 0)) >= total_images:
                 state["pose_done_t"] = time.monotonic()
-            if topic == "/dense/status" and "(all fused)" in msg.data:
+            if topic == "/dense/status" and st.get("all_fused"):
                 state["dense_done_t"] = time.monotonic()
         return cb
 

@@ -21,6 +21,7 @@ from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import reliable_qos
 from wing_inspection.sim.aircraft import apply_geometric_damage
 from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
+from wing_inspection.status import parse_status
 
 
 def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
@@ -29,7 +30,8 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
     clouds, status = [], []
     node.create_subscription(kit.cls("sensor_msgs/msg/PointCloud2"), "/dense_points", clouds.append,
                              reliable_qos(1, True))
-    node.create_subscription(kit.cls("std_msgs/msg/String"), "/dense/status", lambda m: status.append(m.data),
+    node.create_subscription(kit.cls("std_msgs/msg/String"), "/dense/status",
+                             lambda m: status.append(parse_status(m.data)["text"]),
                              reliable_qos(20, True))
     img_pub = node.create_publisher(kit.cls("sensor_msgs/msg/Image"), f"/{ns}/image_raw", reliable_qos(50))
     mask_pub = node.create_publisher(kit.cls("sensor_msgs/msg/Image"), f"/{ns}/parts/mask", reliable_qos(50))

@@ -15,6 +15,7 @@ from wing_inspection.io.convert import model_to_camera_info
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit
 from wing_inspection.nodes.common import reliable_qos
+from wing_inspection.status import parse_status
 
 _spec = importlib.util.spec_from_file_location("poses_fixture", Path(__file__).parents[1] / "core" / "test_poses.py")
 _mod = importlib.util.module_from_spec(_spec)
@@ -27,7 +28,8 @@ def test_pose_node_builds_one_model_from_two_drones(node, tmp_path, venv_bin):
     kit = RclpyKit()
     got, status = [], []
     node.create_subscription(kit.cls("geometry_msgs/msg/PoseArray"), "/poses", got.append, reliable_qos(5, True))
-    node.create_subscription(kit.cls("std_msgs/msg/String"), "/poses/status", lambda m: status.append(m.data),
+    node.create_subscription(kit.cls("std_msgs/msg/String"), "/poses/status",
+                             lambda m: status.append(parse_status(m.data)["text"]),
                              reliable_qos(20, True))
     pubs = {}
     for ns in ("drone1/camera", "drone2/camera"):

@@ -421,3 +421,24 @@ def plot_poses(model: SparseModel, path: Path, max_points: int = 20000) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def in_frame_of(model: SparseModel, published: SparseModel | None) -> tuple[SparseModel, tuple | None]:
+    """``model`` in the frame of ``published`` (gauge fixing for a model that keeps being updated), and the
+    similarity ``(s, R, t)`` applied (None: none, with fewer than 3 common images or collinear centres).
+
+    COLMAP's global adjustment re-normalises the gauge (centre and extent of the cameras), so each update comes in
+    another similarity frame. The similarity from the new to the published camera centres (robust Umeyama over the
+    images both have, without the images the adjustment really moved) keeps poses and points in one frame for a
+    whole flight; what follows the poses then sees only true refinements."""
+    from wing_inspection.core.geometry import robust_similarity
+
+    common = sorted(set(model.cam_from_world) & set(published.cam_from_world)) if published is not None else []
+    if len(common) < 3:
+        return model, None
+    src = np.array([camera_center(model.cam_from_world[i]) for i in common])
+    dst = np.array([camera_center(published.cam_from_world[i]) for i in common])
+    if np.linalg.matrix_rank(src - src.mean(0), tol=1e-9) < 2:
+        return model, None
+    sim = robust_similarity(src, dst, min_inlier=1e-12)
+    return model.transformed(*sim), sim

@@ -24,6 +24,7 @@ from rclpy.node import Node
 
 from wing_inspection.core.cloud import write_cloud_ply
 from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, prepare_view
+from wing_inspection.core.keyframes import scene_size, select_keyframes
 from wing_inspection.io.convert import (
     MessageConversionError,
     camera_info_to_model,
@@ -35,6 +36,7 @@ from wing_inspection.io.convert import (
 )
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.status import status_data
 
 
 @dataclass(frozen=True)
@@ -106,9 +108,11 @@ class DenseNode(Node):
                      f"({'inside part masks' if self.cfg.use_masks else 'whole images'}) on {self.rec.device}")
 
     # -- callbacks (cheap: store and wake the worker) -------------------------------------------
-    def _status(self, text: str) -> None:
+    def _status(self, text: str, **fields) -> None:
+        """Log ``text`` and publish it with ``fields`` as structured status (:mod:`wing_inspection.status`)."""
         self.get_logger().info(text)
-        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": text}))
+        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": status_data(self.get_name(), text,
+                                                                                          **fields)}))
 
     def _touch(self) -> None:
         self._news = time.monotonic()
@@ -170,10 +174,7 @@ class DenseNode(Node):
 
     # -- worker -----------------------------------------------------------------------------------
     def _scene_size(self) -> float:
-        if self.points is not None and len(self.points) > 10:
-            lo, hi = np.percentile(self.points, [5, 95], axis=0)
-            return float(np.linalg.norm(hi - lo))
-        return 1.0
+        return scene_size(self.points)
 
     def _ready_keys(self) -> list:
         """Images that have everything a keyframe needs (pose, camera, mask) and are not keyframes yet; under lock."""
@@ -187,20 +188,11 @@ class DenseNode(Node):
             ready = self._ready_keys()
             size = self._scene_size()
             existing = [self.poses[key] if key in self.poses else None for key in self.keys]
-            for key in ready:
-                T = self.poses[key]
-                z, c = T[2, :3], -T[:3, :3].T @ T[:3, 3]
-                far = True
-                for E in existing + [o[4] for o in out]:
-                    if E is None:
-                        continue
-                    ang = np.degrees(np.arccos(np.clip(float(z @ E[2, :3]), -1, 1)))
-                    dist = np.linalg.norm(c - (-E[:3, :3].T @ E[:3, 3]))
-                    if ang < self.node_cfg.keyframe_angle_deg and dist < self.node_cfg.keyframe_distance * size:
-                        far = False
-                        break
-                if far:
-                    out.append((key, self.images[key], self.masks.get(key), self.cams[key[0]], T))
+            taken = set(select_keyframes([self.poses[key] for key in ready], existing,
+                                         self.node_cfg.keyframe_angle_deg, self.node_cfg.keyframe_distance * size))
+            for k, key in enumerate(ready):
+                if k in taken:
+                    out.append((key, self.images[key], self.masks.get(key), self.cams[key[0]], self.poses[key]))
                 self.images.pop(key, None)  # keyframe or not, the image is done with
                 self.masks.pop(key, None)
         return out
@@ -280,7 +272,8 @@ class DenseNode(Node):
         if self.node_cfg.output_dir:
             write_cloud_ply(Path(self.node_cfg.output_dir) / "dense_points.ply", cloud)
         self._status(f"dense cloud: {len(cloud)} points from {len(self.rec.fused)}/{len(self.rec.views)} keyframes"
-                     f"{' (all fused)' if final else ''}")
+                     f"{' (all fused)' if final else ''}", points=len(cloud), fused=len(self.rec.fused),
+                     keyframes=len(self.rec.views), all_fused=bool(final))
 
     def destroy_node(self) -> None:
         self._stop.set()

@@ -32,6 +32,7 @@ from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud
 from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.status import status_data
 
 
 @dataclass(frozen=True)
@@ -91,9 +92,11 @@ class InspectionNode(Node):
         self._status(f"waiting for dense_points; reference "
                      f"{self.cfg.reference_path or 'none'}{' (' + self.reference_error + ')' if self.reference_error else ''}")
 
-    def _status(self, text: str) -> None:
+    def _status(self, text: str, **fields) -> None:
+        """Log ``text`` and publish it with ``fields`` as structured status (:mod:`wing_inspection.status`)."""
         self.get_logger().info(text)
-        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": text}))
+        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": status_data(self.get_name(), text,
+                                                                                          **fields)}))
 
     def _on_cloud(self, msg) -> None:
         try:

@@ -26,6 +26,7 @@ from wing_inspection.core.poses import (
     PoseError,
     SparseModel,
     extend,
+    in_frame_of,
     read_pose_priors,
     reconstruct,
     to_metric,
@@ -41,6 +42,7 @@ from wing_inspection.io.convert import (
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.status import status_data
 
 
 @dataclass(frozen=True)
@@ -103,9 +105,11 @@ class PoseNode(Node):
         self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
 
     # -- callbacks -----------------------------------------------------------------------------
-    def _status(self, text: str) -> None:
+    def _status(self, text: str, **fields) -> None:
+        """Log ``text`` and publish it with ``fields`` as structured status (:mod:`wing_inspection.status`)."""
         self.get_logger().info(text)
-        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": text}))
+        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": status_data(self.get_name(), text,
+                                                                                          **fields)}))
 
     def _on_camera_info(self, ns: str, msg) -> None:
         try:
@@ -205,7 +209,8 @@ class PoseNode(Node):
 
             write_model(out, Path(self.node_cfg.output_dir), frame=sim)
         self._status(f"registered {len(model.registered)}/{len(feats)} images, {len(model.points)} points, "
-                     f"mean reprojection error {model.mean_reproj_error_px:.3f} px")
+                     f"mean reprojection error {model.mean_reproj_error_px:.3f} px", registered=len(model.registered),
+                     images=len(feats), points=int(len(model.points)))
 
     def _metric_frame(self, model: SparseModel):
         """``model`` in the pose priors' frame (metres, stable by construction); (None, None) until 3 registered
@@ -217,23 +222,8 @@ class PoseNode(Node):
             return None, None
 
     def _stable_frame(self, model: SparseModel):
-        """``model`` in the frame already published: COLMAP's global adjustment re-normalises the gauge (centre
-        and extent of the cameras), so each update comes in another similarity frame. The similarity from the new
-        to the published camera centres (robust Umeyama over the images both have) keeps ``poses``, the paths and
-        the points in one frame for the whole flight; the dense node then only follows true refinements."""
-
-        from wing_inspection.core.geometry import camera_center, robust_similarity
-
-        prev = self.published
-        common = sorted(set(model.cam_from_world) & set(prev.cam_from_world)) if prev is not None else []
-        if len(common) < 3:
-            return model, None
-        src = np.array([camera_center(model.cam_from_world[i]) for i in common])
-        dst = np.array([camera_center(prev.cam_from_world[i]) for i in common])
-        if np.linalg.matrix_rank(src - src.mean(0), tol=1e-9) < 2:
-            return model, None
-        sim = robust_similarity(src, dst, min_inlier=1e-12)  # without the images the adjustment really moved
-        return model.transformed(*sim), sim
+        """``model`` in the frame already published (:func:`~wing_inspection.core.poses.in_frame_of`)."""
+        return in_frame_of(model, self.published)
 
     def _publish(self, model: SparseModel) -> None:
         frame = self.node_cfg.frame_id
