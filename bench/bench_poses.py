@@ -1,7 +1,7 @@
 """Module 3: pose accuracy on the simulated two-drone flight, and wall time against the COLMAP CLI.
 
 1. Simulated demo flight (2 drones x 36 images at the demo's 960x720, matched as the demo does: one
-   time-ordered stream, window 2 + 2 retrieved): registered images, camera-centre and rotation errors after a
+   time-ordered stream, the feature node's pair rule): registered images, camera-centre and rotation errors after a
    similarity alignment, metric scale from noisy pose priors. (Until session 10 this ran at 640x480 with
    window 4 per drone, where the poses are ~3x worse than the demo's: 0.29 % of span against 0.09 %.)
 2. ../shared/data/sceaux_castle (11 x 2832x2128): wing-inspect's extract + match + map against the COLMAP
@@ -36,6 +36,7 @@ from wing_inspection.core import sparse_pipeline
 from wing_inspection.core.evaluation import camera_center, evaluate_poses, robust_similarity
 from wing_inspection.core.features import FeatureConfig
 from wing_inspection.core.keypoint_refine import consistent
+from wing_inspection.core.pairs import StreamPairConfig
 from wing_inspection.core.poses import PoseConfig, reconstruct, scale_from_pose_priors, to_metric
 from wing_inspection.core.sparse_pipeline import PairConfig, matched_features, run_sparse
 from wing_inspection.sim.flight import SimConfig, render_flight
@@ -44,8 +45,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sceaux_castle"
 
 
 FAST_KEYPOINTS = 1024
-DEMO_PAIRS = PairConfig(mode="sequential", window=2, retrieval_k=2)   # the demo's plan on its time-ordered stream
-FAST_PAIRS = DEMO_PAIRS
+DEMO_PAIRS = PairConfig.stream(StreamPairConfig())   # the demo's (and feature_node's) plan on its time-ordered stream
+FAST_PAIRS = PairConfig(mode="sequential", window=2, retrieval_k=2)
 
 
 def render_demo(seed: int = 0):

@@ -24,7 +24,7 @@ distance) alike; what measures more of the crest is a larger window in millimetr
 
 Session 21 found with it why the wings' false findings lie where they do: the views from behind read 7-30 mm
 behind the skin at y 0.295 because their pixels there lie within 5 px of the silhouette (mask_erode_px 5 removed
-them all), whose blurred edge they match (see DenseConfig.contour_band_px).
+them all), whose blurred edge they match (docs/experiments.md, contour_band_px).
 """
 
 from __future__ import annotations

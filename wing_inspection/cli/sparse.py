@@ -89,8 +89,9 @@ def add_parsers(sub) -> None:
     src.add_argument("--bag", help="bag: every non-calibration image topic, camera_info beside each")
     p.add_argument("--camera-info", help="camera_info YAML (or a 3x3 K matrix file) for all images")
     p.add_argument("--refine-intrinsics", action="store_true", help="refine focal, principal point, distortion")
-    p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential"],
-                   help="auto: exhaustive up to 30 images, else sequential")
+    p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential", "stream"],
+                   help="auto: exhaustive up to 30 images, else sequential (each camera's next images plus a "
+                        "retrieval over the whole set); stream: the feature node's rule over the images in order")
     p.add_argument("--window", type=int, default=4, help="sequential: next images of the same camera matched")
     p.add_argument("--retrieval-k", type=int, default=4,
                    help="sequential: plus the k most similar images (loops, other drones)")
