@@ -21,15 +21,8 @@ from wing_inspection.core.segmentation import (
     masked_image,
     save_model,
 )
-from wing_inspection.core.segmentation_train import (
-    TrainConfig,
-    augment,
-    load_coco,
-    mask_ap,
-    mirror,
-    mirror_label,
-    train_segmenter,
-)
+from wing_inspection.core.segmentation_metrics import mask_ap
+from wing_inspection.core.segmentation_train import TrainConfig, augment, load_coco, mirror, mirror_label, train_segmenter
 from wing_inspection.sim.aircraft import AircraftParams, build_aircraft
 from wing_inspection.sim.flight import SimConfig, render_flight, simulate_to_folder
 from wing_inspection.sim.render import look_at, render

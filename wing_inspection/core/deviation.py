@@ -1,11 +1,8 @@
 """Deviation of the reconstructed surface from a reference, and damage findings sized in mm.
 
-1. **Alignment** (:func:`align_to_reference`): the reconstruction (model frame, maybe up to scale) is
-   brought into the reference's aircraft frame by a similarity: a given 4x4 transform, or the part
-   centroids when both carry part labels (four labelled parts fix the mirror ambiguity that a symmetric
-   aircraft gives global feature registration), or else FPFH + RANSAC (Open3D); then point-to-point
-   ICP with scale and a point-to-plane ICP with a Tukey kernel (dents must not pull the fit). The
-   residual RMS and the inlier share are reported; an alignment that overlaps too little is an error.
+1. **Alignment** (:func:`~wing_inspection.core.alignment.align_to_reference`): the reconstruction is brought
+   into the reference's aircraft frame by a similarity (given, from the part centroids, or FPFH + RANSAC, then
+   ICP); an alignment that overlaps too little is an error.
 2. **Signed distance** of every reconstructed vertex to the reference surface (closest point, signed by
    the reference face normal: negative is into the skin).
 3. **Findings**: vertices beyond ``tolerance_mm`` form connected regions over the mesh; regions of at
@@ -28,14 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from wing_inspection.core.alignment import Alignment, DeviationError, align_to_reference, apply  # noqa: F401  (apply, signed_distance: the callers' names)
 from wing_inspection.core.cloud import LabelledCloud
+from wing_inspection.core.geometry import signed_distance  # noqa: F401
 from wing_inspection.core.mesh import LabelledMesh
-from wing_inspection.core.parts import AIRCRAFT_PARTS, Part
-from wing_inspection.errors import WingInspectionError
-
-
-class DeviationError(WingInspectionError):
-    """The reconstruction cannot be compared with the reference."""
+from wing_inspection.core.parts import Part
 
 
 @dataclass(frozen=True)
@@ -79,143 +73,6 @@ class DeviationConfig:
     alignment: str = field(default="auto", metadata={"help": "auto (parts, else FPFH), parts, fpfh, given, none"})
     with_scale: bool = field(default=True, metadata={"help": "estimate scale (the reconstruction is up to scale)"})
     color_tolerance: float = field(default=25.0, metadata={"help": "colour residual (RGB distance) of paint damage"})
-
-
-@dataclass
-class Alignment:
-    """``reference_from_model`` similarity (4x4, scale inside) and its quality."""
-
-    transform: np.ndarray
-    scale: float
-    method: str
-    rms_mm: float
-    overlap: float
-
-    def to_dict(self) -> dict:
-        return {"method": self.method, "scale": self.scale, "rms_mm": round(self.rms_mm, 3),
-                "overlap": round(self.overlap, 4), "reference_from_model": np.round(self.transform, 8).tolist()}
-
-
-def apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return pts @ T[:3, :3].T + T[:3, 3]
-
-
-def _similarity(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> np.ndarray:
-    from wing_inspection.core.geometry import umeyama
-
-    s, R, t = umeyama(src, dst, with_scale=with_scale)
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = t
-    return T
-
-
-def _part_centroids(points: np.ndarray, parts: np.ndarray) -> dict[int, np.ndarray]:
-    return {int(p): points[parts == int(p)].mean(0) for p in AIRCRAFT_PARTS if (parts == int(p)).sum() >= 20}
-
-
-def _fpfh_ransac(src: np.ndarray, dst: np.ndarray, voxel: float) -> np.ndarray:
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-
-    def prep(p):
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(voxel)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
-        return pc, f
-
-    ps, fs = prep(src)
-    pd, fd = prep(dst)
-    res = reg.registration_ransac_based_on_feature_matching(
-        ps, pd, fs, fd, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(True), 4,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-        reg.RANSACConvergenceCriteria(100000, 0.999))
-    return np.asarray(res.transformation)
-
-
-def align_to_reference(model_points: np.ndarray, reference: LabelledMesh, cfg: DeviationConfig = DeviationConfig(),
-                       model_parts: np.ndarray | None = None, given: np.ndarray | None = None,
-                       seed: int = 0) -> Alignment:
-    """Similarity ``reference_from_model`` (see the module doc); refuses a fit that overlaps too little."""
-    import open3d as o3d
-
-    from wing_inspection.core.geometry import sample_surface
-
-    reg = o3d.pipelines.registration
-    if len(model_points) < 10:
-        raise DeviationError(f"only {len(model_points)} reconstructed points to align")
-    ref_pts, ref_faces = sample_surface(reference, 60000, np.random.default_rng(seed))
-    ref_parts = reference.face_part[ref_faces]
-    method = cfg.alignment
-    if given is not None:
-        T0, method = np.asarray(given, float), "given"
-    elif method == "none":
-        T0 = np.eye(4)
-    else:
-        T0 = None
-        if method in ("auto", "parts") and model_parts is not None:
-            cm, cr = _part_centroids(model_points, model_parts), _part_centroids(ref_pts, ref_parts)
-            common = sorted(set(cm) & set(cr))
-            if len(common) >= 3:
-                T0, method = _similarity(np.array([cm[p] for p in common]), np.array([cr[p] for p in common]),
-                                         cfg.with_scale), "parts"
-            elif method == "parts":
-                raise DeviationError(f"alignment by parts needs 3 labelled parts in both, got {len(common)}")
-        if T0 is None:
-            ext = np.linalg.norm(ref_pts.max(0) - ref_pts.min(0))
-            # bring the model to the reference size first so one voxel size serves both
-            mext = np.linalg.norm(np.percentile(model_points, 99, 0) - np.percentile(model_points, 1, 0))
-            S = np.eye(4)
-            S[:3, :3] *= ext / max(mext, 1e-12)
-            T0 = _fpfh_ransac(apply(S, model_points), ref_pts, ext / 60) @ S
-            method = "fpfh"
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model_points))
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref_pts))
-    dst.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-    max_d = cfg.icp_max_mm / 1000.0
-    T = T0
-    if method != "none":
-        for dist in (4 * max_d, 2 * max_d, max_d):
-            T = np.asarray(reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(
-                cfg.with_scale), reg.ICPConvergenceCriteria(max_iteration=40)).transformation)
-        s = float(np.cbrt(np.linalg.det(T[:3, :3])))
-        # point-to-plane with a robust kernel for the last metre of accuracy (scale fixed)
-        scaled = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model_points * s))
-        Ts = T.copy()
-        Ts[:3, :3] /= s
-        Ts = np.asarray(reg.registration_icp(scaled, dst, max_d, Ts, reg.TransformationEstimationPointToPlane(
-            reg.TukeyLoss(k=max_d / 3)), reg.ICPConvergenceCriteria(max_iteration=40)).transformation)
-        T = Ts.copy()
-        T[:3, :3] *= s
-    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    d = np.abs(signed_distance(apply(T, model_points), reference)[0])   # to the surface, not to its samples
-    inl = d <= max_d
-    overlap = float(inl.mean())
-    rms = float(np.sqrt(np.mean(d[inl] ** 2)) * 1000) if inl.any() else float("inf")
-    if overlap < cfg.min_overlap:
-        raise DeviationError(f"the reconstruction does not overlap the reference: {100 * overlap:.0f} % of its "
-                             f"points lie within {cfg.icp_max_mm:g} mm after {method} alignment + ICP "
-                             f"(min_overlap {100 * cfg.min_overlap:.0f} %); wrong reference or wrong scale?")
-    return Alignment(T, scale, method, rms, overlap)
-
-
-def signed_distance(points: np.ndarray, reference: LabelledMesh) -> tuple[np.ndarray, np.ndarray]:
-    """``(signed distance [N] m, closest reference face [N])``; negative: inside (into the skin)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(reference.vertices.astype(np.float32)),
-                        o3d.core.Tensor(reference.faces.astype(np.uint32)))
-    res = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
-    q = res["points"].numpy().astype(np.float64)
-    face = res["primitive_ids"].numpy().astype(np.int64)
-    n = reference.face_normals()[face]
-    diff = np.asarray(points) - q
-    dist = np.linalg.norm(diff, axis=1)
-    sign = np.sign(np.sum(diff * n, axis=1))
-    sign[sign == 0] = 1
-    return dist * sign, face
 
 
 def _vertex_adjacency(mesh: LabelledMesh):
@@ -415,11 +272,86 @@ def _finding(mesh: LabelledMesh, region: np.ndarray, dev: np.ndarray, areas: np.
             "vertices": int(len(region))}
 
 
+def _vertex_deviation(V: np.ndarray, reference: LabelledMesh, cfg: DeviationConfig, al: Alignment,
+                      cloud: LabelledCloud | None):
+    """Per vertex of the aligned mesh ``V``: the signed deviation (m, NaN: not assessed), the dense points
+    around it (None without a cloud), the views of the nearest point, and whether stereo measured it (not only
+    hole fills). With a cloud the deviation is the median signed distance of its measured points around the
+    vertex, so Poisson's interpolation over holes and single outliers never make a finding."""
+    import warnings
+
+    from scipy.spatial import cKDTree
+
+    support = views = None
+    measured = np.ones(len(V), bool)
+    if cloud is not None and len(cloud) and cfg.measured_only and cloud.confidence is not None:
+        cloud = cloud.select(cloud.confidence >= cfg.measured_confidence)
+        if not len(cloud):
+            raise DeviationError("the dense cloud holds no measured point (only fills): nothing to assess")
+    if cloud is None or not len(cloud):
+        return signed_distance(V, reference)[0], support, views, measured
+    cp = apply(al.transform, cloud.points)
+    sd, _ = signed_distance(cp, reference)
+    dist, nn = cKDTree(cp).query(V, k=48, distance_upper_bound=cfg.support_radius_mm / 1000.0)
+    ok = np.isfinite(dist)
+    vals = np.where(ok, sd[np.minimum(nn, len(sd) - 1)], np.nan)
+    support = ok.sum(1).astype(float)
+    with warnings.catch_warnings():  # all-NaN rows: vertices without support
+        warnings.simplefilter("ignore", RuntimeWarning)
+        dev = np.nanmedian(vals, axis=1)
+        dev[support < cfg.min_support] = np.nan
+        if cloud.confidence is not None:
+            meas = ok & (cloud.confidence[np.minimum(nn, len(sd) - 1)] >= cfg.measured_confidence)
+            # min_support holds for every vertex: a few measured points at a trimmed border are no support
+            measured = (meas.sum(1) >= cfg.min_measured) & (support >= cfg.min_support)
+            dev[measured] = np.nanmedian(np.where(meas, vals, np.nan)[measured], axis=1)
+    if cloud.views is not None:
+        views = cloud.views[np.minimum(nn[:, 0], len(cp) - 1)].astype(float)
+    return dev, support, views, measured
+
+
+def _smooth_field(dev: np.ndarray, adj, iterations: int) -> np.ndarray:
+    """``iterations`` rounds of averaging each assessed vertex with its assessed neighbours."""
+    for _ in range(iterations):
+        fin = np.isfinite(dev)
+        num = adj @ np.where(fin, dev, 0) + np.where(fin, dev, 0)
+        cnt = adj @ fin.astype(float) + fin
+        dev = np.where(fin, num / np.maximum(cnt, 1), np.nan)
+    return dev
+
+
+def _departures(aligned: LabelledMesh, dev: np.ndarray, tol: float, cfg: DeviationConfig, areas, support, views,
+                measured, adj) -> tuple[list[dict], list[dict]]:
+    """Dents and bumps beyond ``tol``: (compact ones, the findings; elongated ones)."""
+    findings, elongated = [], []
+    for sign, kind in ((-1, "dent"), (1, "bump")):
+        signed = np.nan_to_num(sign * dev, nan=0.0)
+        # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
+        # (beyond the tolerance) is big enough; one damage stays one finding instead of fragments
+        for region in find_regions(aligned, signed > 0.5 * tol, adj):
+            core = region[signed[region] > tol]
+            if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
+                continue
+            f = _finding(aligned, region, dev, areas, kind, support, views, measured, adj)
+            (findings if f["compactness"] >= cfg.min_compactness else elongated).append(f)
+    return findings, elongated
+
+
+def _paint_findings(aligned: LabelledMesh, mesh: LabelledMesh, reference: LabelledMesh, cfg: DeviationConfig, areas,
+                    support, views, adj) -> list[dict]:
+    """Regions whose colour departs from the reference's by more than ``color_tolerance``."""
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(reference.vertices).query(aligned.vertices, k=1)
+    res = np.linalg.norm(mesh.vertex_colors.astype(float) - reference.vertex_colors[nn].astype(float), axis=1)
+    return [_finding(aligned, region, res / 1000.0, areas, "paint", support, views, adjacency=adj)
+            for region in find_regions(aligned, res > cfg.color_tolerance, adj)
+            if len(region) >= cfg.min_vertices and areas[region].sum() * 1e6 >= cfg.min_area_mm2]
+
+
 def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: DeviationConfig = DeviationConfig(),
                          cloud: LabelledCloud | None = None, given: np.ndarray | None = None) -> DeviationResult:
     """Align ``mesh`` (and ``cloud``) to ``reference``, signed deviation per vertex, findings (module doc)."""
-    from scipy.spatial import cKDTree
-
     if len(mesh.vertices) == 0:
         raise DeviationError("the reconstructed mesh is empty")
     if len(reference.faces) == 0:
@@ -429,45 +361,8 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     aligned = LabelledMesh(V, mesh.faces, mesh.face_part, mesh.vertex_colors)
     adj = _vertex_adjacency(aligned)
     areas = vertex_areas(aligned)
-    support = views = None
-    measured = np.ones(len(V), bool)   # vertices whose deviation stereo measured (not only hole fills)
-    if cloud is not None and len(cloud) and cfg.measured_only and cloud.confidence is not None:
-        cloud = cloud.select(cloud.confidence >= cfg.measured_confidence)
-        if not len(cloud):
-            raise DeviationError("the dense cloud holds no measured point (only fills): nothing to assess")
-    if cloud is not None and len(cloud):
-        # robust: the median signed distance of the measured points around each vertex, so Poisson's
-        # interpolation over holes and single outliers never make a finding
-        cp = apply(al.transform, cloud.points)
-        sd, _ = signed_distance(cp, reference)
-        tree = cKDTree(cp)
-        r = cfg.support_radius_mm / 1000.0
-        dist, nn = tree.query(V, k=48, distance_upper_bound=r)
-        ok = np.isfinite(dist)
-        vals = np.where(ok, sd[np.minimum(nn, len(sd) - 1)], np.nan)
-        support = ok.sum(1).astype(float)
-        import warnings
-
-        with warnings.catch_warnings():  # all-NaN rows: vertices without support
-            warnings.simplefilter("ignore", RuntimeWarning)
-            dev = np.nanmedian(vals, axis=1)
-            dev[support < cfg.min_support] = np.nan
-            if cloud.confidence is not None:
-                meas = ok & (cloud.confidence[np.minimum(nn, len(sd) - 1)] >= cfg.measured_confidence)
-                # min_support holds for every vertex: a few measured points at a trimmed border are no support
-                measured = (meas.sum(1) >= cfg.min_measured) & (support >= cfg.min_support)
-                dm = np.nanmedian(np.where(meas, vals, np.nan)[measured], axis=1)
-                dev[measured] = dm
-        if cloud.views is not None:
-            views = cloud.views[np.minimum(nn[:, 0], len(cp) - 1)].astype(float)
-    else:
-        dev, _ = signed_distance(V, reference)
-    if cfg.smooth_iterations > 0:
-        for _ in range(cfg.smooth_iterations):
-            fin = np.isfinite(dev)
-            num = adj @ np.where(fin, dev, 0) + np.where(fin, dev, 0)
-            cnt = adj @ fin.astype(float) + fin
-            dev = np.where(fin, num / np.maximum(cnt, 1), np.nan)
+    dev, support, views, measured = _vertex_deviation(V, reference, cfg, al, cloud)
+    dev = _smooth_field(dev, adj, cfg.smooth_iterations)
     edge_share = 0.0
     if cfg.edge_margin_mm > 0:
         near_edge = edge_zone(reference, V, cfg.edge_margin_mm / 1000.0)
@@ -480,25 +375,9 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         baseline_abs = np.abs(base[have & np.isfinite(dev)]) * 1000
         dev = np.where(have, dev - np.where(have, base, 0.0), dev)
     sigma, tol = _tolerance(dev, cfg)
-    findings, elongated = [], []
-    for sign, kind in ((-1, "dent"), (1, "bump")):
-        signed = np.nan_to_num(sign * dev, nan=0.0)
-        # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
-        # (beyond the tolerance) is big enough; one damage stays one finding instead of fragments
-        for region in find_regions(aligned, signed > 0.5 * tol, adj):
-            core = region[signed[region] > tol]
-            if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
-                continue
-            f = _finding(aligned, region, dev, areas, kind, support, views, measured, adj)
-            (findings if f["compactness"] >= cfg.min_compactness else elongated).append(f)
+    findings, elongated = _departures(aligned, dev, tol, cfg, areas, support, views, measured, adj)
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
-        rt = cKDTree(reference.vertices)
-        _, nn = rt.query(V, k=1)
-        res = np.linalg.norm(mesh.vertex_colors.astype(float) - reference.vertex_colors[nn].astype(float), axis=1)
-        for region in find_regions(aligned, res > cfg.color_tolerance, adj):
-            if len(region) >= cfg.min_vertices and areas[region].sum() * 1e6 >= cfg.min_area_mm2:
-                findings.append(_finding(aligned, region, res / 1000.0, areas, "paint", support, views,
-                                         adjacency=adj))
+        findings += _paint_findings(aligned, mesh, reference, cfg, areas, support, views, adj)
     findings.sort(key=lambda f: -abs(f["depth_mm"]))
     absd = np.abs(dev[np.isfinite(dev)]) * 1000
     if len(absd) == 0:

@@ -92,3 +92,21 @@ def closest_face(points: np.ndarray, mesh: LabelledMesh) -> np.ndarray:
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     out = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
     return out["primitive_ids"].numpy().astype(np.int64)
+
+
+def signed_distance(points: np.ndarray, reference: LabelledMesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(signed distance [N] m, closest reference face [N])``; negative: inside (into the skin)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(reference.vertices.astype(np.float32)),
+                        o3d.core.Tensor(reference.faces.astype(np.uint32)))
+    res = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    q = res["points"].numpy().astype(np.float64)
+    face = res["primitive_ids"].numpy().astype(np.int64)
+    n = reference.face_normals()[face]
+    diff = np.asarray(points) - q
+    dist = np.linalg.norm(diff, axis=1)
+    sign = np.sign(np.sum(diff * n, axis=1))
+    sign[sign == 0] = 1
+    return dist * sign, face

@@ -26,12 +26,11 @@ from wing_inspection.core.segmentation import (
     ModelSpec,
     SegmentationError,
     build_model,
-    label_from_output,
-    load_model,
     local_pretrained_weights,
     save_model,
     to_tensor,
 )
+from wing_inspection.core.segmentation_metrics import evaluate_model
 
 
 @dataclass(frozen=True)
@@ -230,92 +229,6 @@ def _target(masks: np.ndarray, parts: list[Part], device: str) -> dict:
 # ------------------------------------------------------------------------------------------ evaluation
 
 
-def _ap(tp: np.ndarray, scores: np.ndarray, n_gt: int) -> float:
-    """COCO 101-point interpolated average precision."""
-    if n_gt == 0:
-        return float("nan")
-    if len(tp) == 0:
-        return 0.0
-    order = np.argsort(-scores, kind="stable")
-    tp = tp[order].astype(np.float64)
-    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
-    recall = ctp / n_gt
-    precision = ctp / np.maximum(ctp + cfp, 1e-12)
-    precision = np.maximum.accumulate(precision[::-1])[::-1]
-    out = []
-    for r in np.linspace(0, 1, 101):
-        i = np.searchsorted(recall, r, side="left")
-        out.append(precision[i] if i < len(precision) else 0.0)
-    return float(np.mean(out))
-
-
-def mask_ap(detections: list[list[tuple[int, float, np.ndarray]]], truths: list[list[tuple[int, np.ndarray]]]
-            ) -> dict[str, float]:
-    """COCO-style mask AP per image list: ``detections[i] = [(label, score, mask)]``, ``truths[i] = [(label, mask)]``.
-
-    Returns ``ap`` (IoU 0.50:0.95), ``ap50``, ``ap75`` averaged over the parts, and ``ap50_<part>``.
-    """
-    thresholds = np.linspace(0.5, 0.95, 10)
-    per_part: dict[Part, np.ndarray] = {}
-    for part in AIRCRAFT_PARTS:
-        aps = []
-        for t in thresholds:
-            tps, scs, n_gt = [], [], 0
-            for dets, gts in zip(detections, truths, strict=True):
-                g = [m for lab, m in gts if lab == int(part)]
-                n_gt += len(g)
-                d = sorted([(s, m) for lab, s, m in dets if lab == int(part)], key=lambda x: -x[0])
-                used = [False] * len(g)
-                for s, m in d:
-                    best, bi = 0.0, -1
-                    for j, gm in enumerate(g):
-                        if used[j]:
-                            continue
-                        inter = np.count_nonzero(m & gm)
-                        iou = inter / max(np.count_nonzero(m | gm), 1)
-                        if iou > best:
-                            best, bi = iou, j
-                    ok = bi >= 0 and best >= t
-                    if ok:
-                        used[bi] = True
-                    tps.append(ok)
-                    scs.append(s)
-            aps.append(_ap(np.array(tps, bool), np.array(scs, float), n_gt))
-        per_part[part] = np.array(aps)
-    valid = [v for v in per_part.values() if not np.isnan(v[0])]
-    out = {"ap": float(np.mean([v.mean() for v in valid])) if valid else float("nan"),
-           "ap50": float(np.mean([v[0] for v in valid])) if valid else float("nan"),
-           "ap75": float(np.mean([v[5] for v in valid])) if valid else float("nan")}
-    for part, v in per_part.items():
-        out[f"ap50_{part.label}"] = float(v[0])
-    return out
-
-
-def evaluate_model(model: Any, samples: list[Sample], device: str = "cpu", score_threshold: float = 0.5
-                   ) -> dict[str, Any]:
-    """Per-part IoU of the label masks (over the whole set) and mask AP of the instances."""
-    import torch
-
-    from wing_inspection.core.evaluation import mask_iou
-
-    model.eval()
-    preds, truths, dets, gts = [], [], [], []
-    with torch.inference_mode():
-        for s in samples:
-            rgb = s.image()
-            out = model([to_tensor(rgb, device)])[0]
-            preds.append(label_from_output(out, rgb.shape[:2], score_threshold).label)
-            truths.append(s.label())
-            probs = out["masks"][:, 0].float().cpu().numpy() >= 0.5
-            dets.append([(int(lab), float(sc), m) for lab, sc, m in
-                         zip(out["labels"].cpu().numpy(), out["scores"].float().cpu().numpy(), probs, strict=True)])
-            gts.append([(int(p), m.astype(bool)) for p, m in zip(s.parts, s.masks(), strict=True)])
-    iou = mask_iou(preds, truths)
-    return {"iou": {k: float(v) for k, v in iou.items() if k != "mean"}, "mean_iou": float(iou["mean"]),
-            "min_part_iou": float(min(v for k, v in iou.items() if k != "mean")), **mask_ap(dets, gts),
-            "images": len(samples)}
-
-
 # -------------------------------------------------------------------------------------------- training
 
 
@@ -385,6 +298,53 @@ def _val_loss(model: Any, samples: list[Sample], device: str) -> float:
     return total / max(len(samples), 1)
 
 
+def _pretrained(cfg: TrainConfig) -> str | None:
+    """The pretrained backbone weights ``cfg.pretrained`` names (``auto``: the locally found ones; none)."""
+    if cfg.pretrained == "auto":
+        found = local_pretrained_weights(cfg.arch)
+        return str(found) if found else None
+    if cfg.pretrained in ("", "none"):
+        return None
+    if not Path(cfg.pretrained).is_file():
+        raise SegmentationError(f"pretrained weights {cfg.pretrained} not found (option --pretrained)")
+    return cfg.pretrained
+
+
+def _train_epoch(model, opt, sched, params, ordered: list, cfg: TrainConfig, rng, device, steps: tuple[int, int, int],
+                 hist: dict, done=None) -> int:
+    """One epoch over the samples ``ordered`` in batches of ``cfg.batch_size``, augmented, until the last of
+    ``steps`` (step, total steps, steps per epoch); appends each step's loss to ``hist``, calls ``done(hist)``
+    after each; returns the step reached."""
+    import torch
+
+    step, total_steps, steps_per_epoch = steps
+    for b in range(steps_per_epoch):
+        if step >= total_steps:
+            break
+        images, targets = [], []
+        for s in ordered[b * cfg.batch_size:(b + 1) * cfg.batch_size]:
+            img, masks, parts = augment(s.image(), s.masks(), list(s.parts), rng, cfg)
+            if not parts:
+                continue
+            images.append(to_tensor(img, device))
+            targets.append(_target(masks, parts, device))
+        if not images:
+            continue
+        losses = model(images, targets)
+        loss = sum(losses.values())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        opt.step()
+        sched.step()
+        step += 1
+        hist["steps"].append(step)
+        hist["loss"].append(loss.item())
+        if done is not None:
+            done(hist)
+    return step
+
+
 def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_dir: str | Path,
                     cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
                     log=print) -> dict[str, Any]:
@@ -403,16 +363,7 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
     samples = load_coco(coco_json, images_dir)
     train, val = split(samples, cfg.val_fraction, cfg.seed)
     spec = ModelSpec(arch=cfg.arch, min_size=cfg.min_size, max_size=cfg.max_size)
-    pretrained: str | None
-    if cfg.pretrained == "auto":
-        found = local_pretrained_weights(cfg.arch)
-        pretrained = str(found) if found else None
-    elif cfg.pretrained in ("", "none"):
-        pretrained = None
-    else:
-        if not Path(cfg.pretrained).is_file():
-            raise SegmentationError(f"pretrained weights {cfg.pretrained} not found (option --pretrained)")
-        pretrained = cfg.pretrained
+    pretrained = _pretrained(cfg)
     log(f"{len(train)} training / {len(val)} validation images; {cfg.arch} "
         f"{'from ' + pretrained if pretrained else 'from scratch'}; {cfg.runs} run(s) x {cfg.epochs} epochs on {device}")
     ckpt_path = out / "checkpoint.pt"
@@ -462,32 +413,12 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
             rng = np.random.default_rng([cfg.seed, run, epoch])
             order = rng.permutation(len(train))
             model.train()
-            for b in range(steps_per_epoch):
-                if step >= total_steps:
-                    break
-                images, targets = [], []
-                for i in order[b * cfg.batch_size:(b + 1) * cfg.batch_size]:
-                    s = train[i]
-                    img, masks, parts = augment(s.image(), s.masks(), list(s.parts), rng, cfg)
-                    if not parts:
-                        continue
-                    images.append(to_tensor(img, device))
-                    targets.append(_target(masks, parts, device))
-                if not images:
-                    continue
-                losses = model(images, targets)
-                loss = sum(losses.values())
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, 10.0)
-                opt.step()
-                sched.step()
-                step += 1
-                hist["steps"].append(step)
-                hist["loss"].append(loss.item())
-                if bar:
-                    bar.update(1)
-                    bar.set_postfix(run=run + 1, epoch=epoch + 1, loss=f"{hist['loss'][-1]:.3f}")
+            def shown(h, run=run, epoch=epoch):
+                bar.update(1)
+                bar.set_postfix(run=run + 1, epoch=epoch + 1, loss=f"{h['loss'][-1]:.3f}")
+
+            step = _train_epoch(model, opt, sched, params, [train[i] for i in order], cfg, rng, device,
+                                (step, total_steps, steps_per_epoch), hist, shown if bar else None)
             last = epoch == cfg.epochs - 1 or step >= total_steps
             if (epoch + 1) % cfg.eval_every == 0 or last:
                 metrics = evaluate_model(model, val, device)
@@ -521,16 +452,3 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
     return result
 
 
-def evaluate_on_folder(model_path: str | Path, images: list[np.ndarray], truths: list[np.ndarray],
-                       device: str = "cpu", score_threshold: float = 0.5) -> dict[str, float]:
-    """Per-part IoU of a saved model on images with truth label masks (e.g. simulated flight views)."""
-    import torch
-
-    from wing_inspection.core.evaluation import mask_iou
-
-    model, _, _ = load_model(model_path, device)
-    preds = []
-    with torch.inference_mode():
-        for rgb in images:
-            preds.append(label_from_output(model([to_tensor(rgb, device)])[0], rgb.shape[:2], score_threshold).label)
-    return mask_iou(preds, truths)
