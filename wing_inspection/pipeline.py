@@ -156,44 +156,38 @@ def _feature_study(report, images: dict, stamps: dict, feature_cfg, n: int, out:
                                       "(Fig. 11c)", paths["trace"])
 
 
-def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = PipelineConfig(),
-                 board: tuple[int, int, float] | None = None) -> dict[str, Any]:
-    """All stages on ``bag`` into ``out`` (see the module doc); returns the report paths and results."""
-    import cv2
-    import torch
+@dataclass
+class _Run:
+    """What the stages of one run share: the output folder, the stage parameters, the report, the flight read,
+    the cameras, and the wall time and peak memory of each stage."""
 
-    from wing_inspection.config import StageParams
-    from wing_inspection.core.report import Report
+    out: Path
+    params: Any
+    report: Any
+    meter: Any
+    flight: dict[str, Any] = field(default_factory=dict)
+    cams: dict[str, Any] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    memory: dict[str, float] = field(default_factory=dict)
 
-    params = StageParams(cfg.params_file or None, cfg.overrides)
-    params.check()
+    def done(self, stage: str, t0: float) -> None:
+        """Record ``stage``'s wall time since ``t0`` and the peak memory since the last stage."""
+        self.timings[stage] = time.perf_counter() - t0
+        self.memory[stage] = self.meter.take()
 
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    bag, out = Path(bag), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    report = Report(cfg.aircraft_id)
-    timings: dict[str, float] = {}
-    from wing_inspection.profiling import PeakMemory
 
-    meter = PeakMemory()
-    memory: dict[str, float] = {}
-    t_all = time.perf_counter()
-    print(f"[pipeline] reading {bag}")
-    flight = load_flight(bag, cfg.max_images)
-    timings["read"] = time.perf_counter() - t_all
-    memory["read"] = meter.take()
-    images, seqs = flight["images"], flight["sequences"]
-
-    # 1. calibration
+def _calibration(run: _Run, bag: Path, board: tuple[int, int, float] | None) -> None:
+    """Module 1: each drone's camera from its chessboard topic when ``board`` is given, else the bag's
+    camera_info; a drone with neither is an error."""
     t0 = time.perf_counter()
-    cams = dict(flight["cameras"])
+    flight, report, out = run.flight, run.report, run.out
+    run.cams = dict(flight["cameras"])
     if flight["calibration_topics"] and board is not None:
         print("[pipeline] module 1: chessboard calibration per drone")
         got = _stage(report, "calibration", calibrate_from_bag, bag, flight["calibration_topics"], out / "calibration",
                      board)
         if got:
-            cams.update(got)
+            run.cams.update(got)
             calib = {}
             for d in got:
                 cj = json.loads((out / "calibration" / d / "calibration.json").read_text())
@@ -202,58 +196,65 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
                     report.add_figure("calibration", f"{d}: {png[:-4].replace('_', ' ')} (Fig. 10)",
                                       out / "calibration" / d / png)
             report.add_section("calibration", calib)
-    missing = [d for d in seqs if d not in cams]
+    missing = [d for d in flight["sequences"] if d not in run.cams]
     if missing:
         raise WingInspectionError(f"no camera_info and no chessboard topic for {', '.join(missing)}: "
                                   "calibrate first (wing-inspect calibrate)")
-    timings["calibration"] = time.perf_counter() - t0
-    memory["calibration"] = meter.take()
+    run.done("calibration", t0)
 
-    # 2+3. features and poses
+
+def _poses(run: _Run, cfg: PipelineConfig):
+    """Modules 2 + 3 (and module 2's study for the report): the sparse model."""
     from wing_inspection.core.features import FeatureConfig
     from wing_inspection.core.pairs import StreamPairConfig
     from wing_inspection.core.poses import PoseConfig
     from wing_inspection.core.sparse_pipeline import PairConfig, run_sparse
 
+    images, stamps, params = run.flight["images"], run.flight["stamps"], run.params
     feature_cfg = params.config(FeatureConfig, "feature_node")
     if cfg.feature_study_images > 1:   # timed apart: the poses' time stays the mapping's own
         print("[pipeline] module 2: feature study (Table 1, Fig. 13)")
         t0 = time.perf_counter()
-        _feature_study(report, images, flight["stamps"], feature_cfg, cfg.feature_study_images, out / "features")
-        timings["features"] = time.perf_counter() - t0
+        _feature_study(run.report, images, stamps, feature_cfg, cfg.feature_study_images, run.out / "features")
+        run.timings["features"] = time.perf_counter() - t0
     print("[pipeline] modules 2+3: features, matches, poses")
     t0 = time.perf_counter()
-    per_image_cam = {i: cams[i.split("/")[0]] for i in images}
+    per_image_cam = {i: run.cams[i.split("/")[0]] for i in images}
     # one time-ordered stream, paired as the feature node pairs it: drones flying together interleave, so
     # neighbours in time are cross-drone pairs
-    stream = {"flight": sorted(images, key=lambda i: (flight["stamps"][i], i))}
-    model = run_sparse(images, per_image_cam, stream, out / "sparse", feature_cfg,
+    stream = {"flight": sorted(images, key=lambda i: (stamps[i], i))}
+    model = run_sparse(images, per_image_cam, stream, run.out / "sparse", feature_cfg,
                        params.config(PoseConfig, "pose_node"),
                        pair_cfg=PairConfig.stream(params.config(StreamPairConfig, "feature_node")))
-    timings["poses"] = time.perf_counter() - t0
-    memory["poses"] = meter.take()
-    report.add_section("poses", {"registered": len(model.registered), "images": len(images),
-                                 "points": int(len(model.points)),
-                                 "mean_reprojection_px": round(model.mean_reproj_error_px, 3),
-                                 "seconds": round(timings["poses"], 1)})
-    report.add_figure("poses", "camera poses around the sparse cloud (Fig. 14)", out / "sparse" / "poses.png")
+    run.done("poses", t0)
+    run.report.add_section("poses", {"registered": len(model.registered), "images": len(images),
+                                     "points": int(len(model.points)),
+                                     "mean_reprojection_px": round(model.mean_reproj_error_px, 3),
+                                     "seconds": round(run.timings["poses"], 1)})
+    run.report.add_figure("poses", "camera poses around the sparse cloud (Fig. 14)", run.out / "sparse" / "poses.png")
     print(f"  registered {len(model.registered)}/{len(images)}, {len(model.points)} points")
+    return model
 
-    # 4. segmentation
+
+def _segmentation(run: _Run, cfg: PipelineConfig) -> dict[str, np.ndarray]:
+    """Module 4: a part label mask per image (none with ``use_masks`` off), overlays in the report."""
+    import cv2
+
     print("[pipeline] module 4: part segmentation")
     t0 = time.perf_counter()
+    images, out, report = run.flight["images"], run.out, run.report
     masks = {}
     if not cfg.use_masks:
         print("  skipped (use_masks off): dense on whole images")
     else:
+        from tqdm import tqdm
+
         from wing_inspection.core.segmentation import PartSegmenter, SegmentationConfig, overlay
 
-        seg_cfg = params.config(SegmentationConfig, "segmentation_node")
+        seg_cfg = run.params.config(SegmentationConfig, "segmentation_node")
         if cfg.segmenter_path:
             seg_cfg = dataclasses.replace(seg_cfg, model_path=cfg.segmenter_path)
         seg = PartSegmenter(seg_cfg)
-        from tqdm import tqdm
-
         for i in tqdm(sorted(images), desc="segment", unit="img"):
             masks[i] = seg.segment(images[i]).label
         (out / "masks").mkdir(exist_ok=True)
@@ -261,35 +262,41 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
             report.add_figure("segmentation", f"{i}: parts (Fig. 15)", overlay(images[i], masks[i]))
         for i, m in masks.items():
             cv2.imwrite(str(out / "masks" / (i.replace("/", "_") + ".png")), m)
-    timings["segmentation"] = time.perf_counter() - t0
-    memory["segmentation"] = meter.take()
-    report.add_section("segmentation", {"images": len(masks), "seconds": round(timings["segmentation"], 1),
+    run.done("segmentation", t0)
+    report.add_section("segmentation", {"images": len(masks), "seconds": round(run.timings["segmentation"], 1),
                                         "source": "none (use_masks off)" if not cfg.use_masks else "Mask R-CNN"})
+    return masks
 
-    # 5. dense
+
+def _dense(run: _Run, cfg: PipelineConfig, model, masks: dict[str, np.ndarray]):
+    """Module 5 on the registered views (``dense_views`` of them), then the masked / unmasked comparison of
+    Fig. 17 on a few consecutive views."""
     from wing_inspection.core.cloud import write_cloud_ply
     from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
 
+    images, report = run.flight["images"], run.report
     print(f"[pipeline] module 5: dense MVS {'inside the part masks' if cfg.use_masks else 'on whole images'}")
     t0 = time.perf_counter()
+
+    def view(i: str):
+        return prepare_view(i, images[i], run.cams[i.split("/")[0]], model.cam_from_world[i], masks.get(i))
+
     ids = sorted(model.cam_from_world)
     if cfg.dense_views and len(ids) > cfg.dense_views:
         ids = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, cfg.dense_views).round()]
-    views = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in ids]
-    dense_cfg = params.config(DenseConfig, "dense_node", use_masks=cfg.use_masks)
+    views = [view(i) for i in ids]
+    dense_cfg = run.params.config(DenseConfig, "dense_node", use_masks=cfg.use_masks)
     dense = dense_reconstruct(views, model.points, dense_cfg, progress=True)
-    timings["dense"] = time.perf_counter() - t0
-    memory["dense"] = meter.take()
-    write_cloud_ply(out / "dense" / "dense_points.ply", dense.cloud)
+    run.done("dense", t0)
+    write_cloud_ply(run.out / "dense" / "dense_points.ply", dense.cloud)
     report.add_section("dense", {"points": len(dense.cloud), "views": len(views), "skipped": dense.skipped,
-                                 "voxel_m": dense.voxel_m, "seconds": round(timings["dense"], 1)})
+                                 "voxel_m": dense.voxel_m, "seconds": round(run.timings["dense"], 1)})
     print(f"  {len(dense.cloud)} points from {len(views)} views")
-    unmasked = None
     t0 = time.perf_counter()
     if cfg.fig17_views > 0 and cfg.use_masks:
         # consecutive images in time (neighbouring viewpoints), so each has sources for the sweep
-        near = sorted(model.cam_from_world, key=lambda i: (flight["stamps"][i], i))[: cfg.fig17_views]
-        sub = [prepare_view(i, images[i], per_image_cam[i], model.cam_from_world[i], masks.get(i)) for i in near]
+        near = sorted(model.cam_from_world, key=lambda i: (run.flight["stamps"][i], i))[: cfg.fig17_views]
+        sub = [view(i) for i in near]
         sub_masked = dense_reconstruct(sub, model.points, dataclasses.replace(dense_cfg, use_masks=True)).cloud
         unmasked = dense_reconstruct(sub, model.points, dataclasses.replace(dense_cfg, use_masks=False)).cloud
         report.add_section("dense", {"fig17_views": len(sub), "fig17_points_with_masks": len(sub_masked),
@@ -297,10 +304,12 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
         from wing_inspection.core.inspection import cloud_figures
 
         cloud_figures(sub_masked, unmasked, report)
-        timings["fig17"] = time.perf_counter() - t0
-        memory["fig17"] = meter.take()
+        run.done("fig17", t0)
+    return dense
 
-    # 6. inspection
+
+def _inspection(run: _Run, cfg: PipelineConfig, dense) -> dict[str, Any]:
+    """Module 6: mesh, alignment to the reference, deviation, findings."""
     from wing_inspection.core.deviation import DeviationConfig
     from wing_inspection.core.inspection import InspectionConfig, inspect_cloud, load_reference
     from wing_inspection.core.surface import MeshConfig
@@ -309,17 +318,45 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     t0 = time.perf_counter()
     reference = None
     if cfg.reference_path:
-        reference = _stage(report, "reference", load_reference, cfg.reference_path)
-    res = inspect_cloud(dense.cloud, out, report, reference, params.config(InspectionConfig, "inspection_node"),
-                        params.config(MeshConfig, "inspection_node"), params.config(DeviationConfig, "inspection_node"))
-    timings["inspection"] = time.perf_counter() - t0
-    memory["inspection"] = meter.take()
-    timings["total"] = time.perf_counter() - t_all
-    report.add_section("timings_s", {k: round(v, 1) for k, v in timings.items()})
-    memory["total"] = max(memory.values())
-    report.add_section("peak_rss_mib", memory)
-    meter.close()
-    paths = report.write(out)
-    print(f"[pipeline] {len(res['findings'])} findings; report {paths['html']} ({timings['total']:.0f} s)")
-    return {"paths": paths, "model": model, "dense": dense, "inspection": res, "report": report, "masks": masks,
-            "timings": timings, "memory": memory}
+        reference = _stage(run.report, "reference", load_reference, cfg.reference_path)
+    p = run.params
+    res = inspect_cloud(dense.cloud, run.out, run.report, reference, p.config(InspectionConfig, "inspection_node"),
+                        p.config(MeshConfig, "inspection_node"), p.config(DeviationConfig, "inspection_node"))
+    run.done("inspection", t0)
+    return res
+
+
+def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = PipelineConfig(),
+                 board: tuple[int, int, float] | None = None) -> dict[str, Any]:
+    """All stages on ``bag`` into ``out`` (see the module doc); returns the report paths and results."""
+    import torch
+
+    from wing_inspection.config import StageParams
+    from wing_inspection.core.report import Report
+    from wing_inspection.profiling import PeakMemory
+
+    params = StageParams(cfg.params_file or None, cfg.overrides)
+    params.check()
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    bag, out = Path(bag), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = _Run(out, params, Report(cfg.aircraft_id), PeakMemory())
+    t_all = time.perf_counter()
+    print(f"[pipeline] reading {bag}")
+    run.flight = load_flight(bag, cfg.max_images)
+    run.done("read", t_all)
+    _calibration(run, bag, board)
+    model = _poses(run, cfg)
+    masks = _segmentation(run, cfg)
+    dense = _dense(run, cfg, model, masks)
+    res = _inspection(run, cfg, dense)
+    run.timings["total"] = time.perf_counter() - t_all
+    run.report.add_section("timings_s", {k: round(v, 1) for k, v in run.timings.items()})
+    run.memory["total"] = max(run.memory.values())
+    run.report.add_section("peak_rss_mib", run.memory)
+    run.meter.close()
+    paths = run.report.write(out)
+    print(f"[pipeline] {len(res['findings'])} findings; report {paths['html']} ({run.timings['total']:.0f} s)")
+    return {"paths": paths, "model": model, "dense": dense, "inspection": res, "report": run.report, "masks": masks,
+            "timings": run.timings, "memory": run.memory}
