@@ -108,11 +108,12 @@ class NodeProc:
 def _drones_in(bag: Path) -> tuple[list[str], dict[str, int]]:
     """Drones with a ``/<drone>/camera/image_raw`` topic, and the message count of every topic."""
     from wing_inspection.io.bag import BagReader
+    from wing_inspection.io.info import drone_of
 
     with BagReader(bag) as reader:
         topics = reader.image_topics()
         counts = {t.name: t.count for t in reader.topics()}
-    drones = sorted({t.strip("/").split("/")[0] for t in topics if t.endswith("camera/image_raw")})
+    drones = sorted({drone_of(t) for t in topics if t.endswith("camera/image_raw")})
     return drones, counts
 
 

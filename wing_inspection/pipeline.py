@@ -71,14 +71,14 @@ def load_flight(bag: Path, max_images: int = 500) -> dict[str, Any]:
     """Images per drone (time order), camera_info per drone and chessboard topics of a flight bag."""
     from wing_inspection.io.bag import BagReader
     from wing_inspection.io.convert import camera_info_to_model
-    from wing_inspection.io.info import camera_info_topic_for
+    from wing_inspection.io.info import camera_info_topic_for, drone_of
 
     images, cams, seqs, stamps, calib = {}, {}, {}, {}, {}
     with BagReader(bag) as reader:
         topics = reader.image_topics()
         have = {t.name for t in reader.topics()}
         for topic in topics:
-            drone = topic.strip("/").split("/")[0]
+            drone = drone_of(topic)
             if "calibration" in topic:
                 calib[drone] = topic
                 continue

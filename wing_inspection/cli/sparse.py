@@ -37,13 +37,13 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
             sequences.setdefault("camera", []).append(name)
     else:
         from wing_inspection.io.bag import BagReader
-        from wing_inspection.io.info import camera_info_topic_for
+        from wing_inspection.io.info import camera_info_topic_for, drone_of
 
         with BagReader(args.bag) as reader:
             topics = [t for t in reader.image_topics() if "calibration" not in t]
             have = {t.name for t in reader.topics()}
             for topic in topics:
-                drone = topic.strip("/").split("/")[0]
+                drone = drone_of(topic)
                 if args.camera_info:
                     cam = None
                 elif camera_info_topic_for(topic) in have:

@@ -16,6 +16,11 @@ def camera_info_topic_for(image_topic: str) -> str:
     return f"{base}/camera_info"
 
 
+def drone_of(topic: str) -> str:
+    """The drone (first namespace) a topic belongs to: ``/drone1/camera/image_raw`` -> ``drone1``."""
+    return topic.strip("/").split("/")[0]
+
+
 def bag_summary(reader: BagReader) -> dict[str, Any]:
     """One JSON-ready dict: ``{"bag", "duration_s", "message_count", "damage", "topics": [...], "cameras": [...]}``.
 
