@@ -81,7 +81,7 @@ def main() -> None:
     print(f"completeness of the surface seen by >= 3 views at <= 70 deg incidence ({100 * len(vis70) / len(samples):.0f} "
           f"% of it): {100 * e70.completeness:.1f} %")
     e_d = evaluate_cloud(res.cloud.points, truth, 0.003 * span, truth_samples=samples[depth_only])
-    print(f"completeness counted as before session 19 (depth test alone, the hidden undersides of thin parts "
+    print(f"completeness by the depth test alone ( the hidden undersides of thin parts "
           f"included): {100 * e_d.completeness:.1f} %")
     completeness_breakdown(res.cloud.points, samples[seen >= 3], seen[seen >= 3], normals[seen >= 3], 0.003 * span)
     if not args.skip_unmasked:

@@ -126,7 +126,7 @@ def main() -> None:
                 rf = [refined[i] for i in ids]
                 share(name + " refined", orbit, views, rf, matches)
                 # a higher LightGlue confidence threshold is more precise but keeps fewer matches (0.25: 90.9 %
-                # of 60 %; the mapped poses 0.101 -> 0.156 % of span on flight seed 0, session 22)
+                # of 60 %; the mapped poses 0.101 -> 0.156 % of span on flight seed 0)
                 for th in (0.25, 0.4):
                     share(f"{name} refined, score > {th:g}", orbit, views, rf,
                           [m.subset(m.scores > th) for m in matches])

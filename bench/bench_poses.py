@@ -2,8 +2,7 @@
 
 1. Simulated demo flight (2 drones x 36 images at the demo's 960x720, matched as the demo does: one
    time-ordered stream, the feature node's pair rule): registered images, camera-centre and rotation errors after a
-   similarity alignment, metric scale from noisy pose priors. (Until session 10 this ran at 640x480 with
-   window 4 per drone, where the poses are ~3x worse than the demo's: 0.29 % of span against 0.09 %.)
+   similarity alignment, metric scale from noisy pose priors.
 2. ../shared/data/sceaux_castle (11 x 2832x2128): wing-inspect's extract + match + map against the COLMAP
    command-line pipeline (feature_extractor, exhaustive_matcher, mapper; Debian colmap, CPU) in the same run.
 Both run with the keypoint refinement (core/keypoint_refine.py) and without it, as its peer.
@@ -15,9 +14,9 @@ Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--ve
   --mapper-seeds the simulated flight's features and matches once, mapped N times with the mapper's and RANSAC's
                  seeds 0..N-1 (PoseConfig.seed), each seed's errors and their median and range; only this.
                  One mapping run cannot judge a change of the matches: dropping 1 % of them at random moved the
-                 centre error by up to 0.025 % of span (session 23); a change is real when it leaves this range
+                 centre error by up to 0.025 % of span; a change is real when it leaves this range
   --flight-seed  another flight over the same scene (the plan's jitter, the sensor noise): the centre error moves
-                 from flight to flight (session 20: 0.101 % of span on seed 0, 0.130 % on seed 1), so judge a
+                 from flight to flight (0.101 % of span on seed 0, 0.130 % on seed 1), so judge a
                  change of the matches on two flights or more
 """
 

@@ -18,11 +18,11 @@ Usage: .venv/bin/python bench/diag_site_views.py X,Y,Z [--undamaged] [--flight-s
   --width   render the flight at this width (the demo's 960; height 3/4 of it) and process it at full size
   --matte   render the skin without its specular term
 
-Session 32 asked it why the demo's 2.5 mm bump (fuselage, R 20 mm) is missed: its crest's depths scatter by
+It was used to ask why the demo's 2.5 mm bump (fuselage, R 20 mm) is missed: its crest's depths scatter by
 about the bump's height in every view, truth poses, matte, at 960 px and at 1920 px (half the ground sample
 distance) alike; what measures more of the crest is a larger window in millimetres, not more pixels.
 
-Session 21 found with it why the wings' false findings lie where they do: the views from behind read 7-30 mm
+It showed why the wings' false findings lie where they do: the views from behind read 7-30 mm
 behind the skin at y 0.295 because their pixels there lie within 5 px of the silhouette (mask_erode_px 5 removed
 them all), whose blurred edge they match (docs/experiments.md, contour_band_px).
 """

@@ -13,8 +13,8 @@ Usage: .venv/bin/python bench/diag_truth_pose_findings.py [--set dense_field=val
                'error:MM' drops those more than MM mm off the truth surface (what remains comes from the hole and hull
                fills, the mesh and the alignment), 'incidence:DEG' those whose ray meets the truth surface beyond DEG
   --flight-seed another flight over the same aircraft and scene (the plan's jitter, the sensor noise): the false
-               findings change by several from flight to flight (undamaged: 11 on seed 0 in session 15,
-               17 on seed 1 and 12 on seed 2 in session 16), so judge a change on two flights or more
+               findings change by several from flight to flight (undamaged: 11 on seed 0,
+               17 on seed 1 and 12 on seed 2), so judge a change on two flights or more
 
 Besides the findings it prints where the dense error lies: the fused points' signed distance to the truth split
 into measured points and hole fills per part, and the views' measured depths by the incidence of their rays.
