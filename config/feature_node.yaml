@@ -2,7 +2,7 @@
 feature_node:
   ros__parameters:
     window: 2
-    retrieval_k: 2
+    retrieval_k: 1
     cache_size: 40
     queue_size: 16
     use_mask: false

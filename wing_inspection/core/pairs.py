@@ -11,6 +11,7 @@ sequence's neighbours plus a retrieval over the whole set (VLAD, :func:`global_d
 from __future__ import annotations
 
 import collections
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -19,23 +20,43 @@ import numpy as np
 
 from wing_inspection.core.features import Features
 
+SIGNATURE_WORDS = 64   # codebook size of image_signature
+
 
 @dataclass(frozen=True)
 class StreamPairConfig:
     """The stream rule's sizes (ROS parameters of feature_node, ``config/feature_node.yaml``)."""
 
     window: int = field(default=2, metadata={"help": "match each image with this many previous images (>= 0)"})
-    retrieval_k: int = field(default=2, metadata={
+    retrieval_k: int = field(default=1, metadata={
         "help": "plus this many most similar older images in the cache (loops of the orbit; 0: none)"})
     cache_size: int = field(default=40, metadata={"help": "earlier images kept for matching (bounded memory)"})
 
 
-def image_signature(f: Features) -> np.ndarray:
-    """Mean of the unit descriptors, normalised: a cheap retrieval signature (zeros without keypoints)."""
-    if len(f) == 0:
-        return np.zeros(max(f.dim, 1), np.float32)
-    g = f.descriptors.mean(axis=0)
-    return g / max(float(np.linalg.norm(g)), 1e-12)
+def image_signature(f: Features, n_words: int = SIGNATURE_WORDS, seed: int = 0) -> np.ndarray:
+    """A retrieval signature of one image that needs no vocabulary of the flight: VLAD (Jegou et al. 2010) on a
+    fixed codebook of ``n_words`` random unit directions (seeded), power- and intra-normalised, as a unit vector
+    (zeros without keypoints). An image's signature never changes as the flight goes on, so a node can pair an
+    image the moment it arrives and the offline path pairs the recorded stream the same way."""
+    d = f.descriptors
+    if len(d) == 0:
+        return np.zeros(n_words * max(f.dim, 1), np.float32)
+    C = _codebook(n_words, d.shape[1], seed)
+    assign = np.argmax(d @ C.T, axis=1)
+    vlad = np.zeros_like(C)
+    np.add.at(vlad, assign, d - C[assign])
+    vlad = np.sign(vlad) * np.sqrt(np.abs(vlad))                                    # power normalisation
+    vlad /= np.maximum(np.linalg.norm(vlad, axis=1, keepdims=True), 1e-12)         # intra-normalisation
+    v = vlad.ravel()
+    return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _codebook(n_words: int, dim: int, seed: int) -> np.ndarray:
+    C = np.random.default_rng(seed).normal(size=(n_words, dim)).astype(np.float32)
+    C /= np.linalg.norm(C, axis=1, keepdims=True)
+    C.flags.writeable = False
+    return C
 
 
 def stream_partners(cache: Sequence[np.ndarray], signature: np.ndarray, cfg: StreamPairConfig) -> list[int]:
