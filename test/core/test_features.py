@@ -24,6 +24,7 @@ from wing_inspection.core.pairs import (
     covisibility_pairs,
     exhaustive_pairs,
     global_descriptors,
+    image_signature,
     retrieval_pairs,
     sequential_pairs,
     stream_pairs,
@@ -227,6 +228,30 @@ def test_pair_selection():
              for k, a in enumerate(np.linspace(0, 2 * np.pi, 12, endpoint=False))}
     cov = covisibility_pairs(poses, max_angle_deg=40, k=2)
     assert ("c0", "c1") in cov and ("c0", "c6") not in cov
+
+
+def test_image_signatures_tell_a_look_alike_from_another_view_and_never_change():
+    """The retrieval signature: the same place seen again (its descriptors with noise, a third of them gone)
+    scores higher than another place; it is a unit vector, the same for the same features whenever it is
+    computed, and zeros without keypoints."""
+    rng = np.random.default_rng(5)
+
+    def feats(d):
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d.astype(np.float32), (1, 1))
+
+    def place():   # a view's descriptors gather around the structures it holds (12 of them here)
+        c = rng.normal(size=(12, 128))
+        return c[rng.integers(0, 12, 400)] + 0.3 * rng.normal(size=(400, 128))
+
+    place_a, place_b = place(), place()
+    a = image_signature(feats(place_a))
+    again = image_signature(feats(place_a[rng.permutation(400)[:270]] + 0.3 * rng.normal(size=(270, 128))))
+    other = image_signature(feats(place_b))
+    # measured 0.84 against 0.22
+    assert float(a @ again) > 0.7 and float(a @ other) < 0.4 and abs(np.linalg.norm(a) - 1) < 1e-5
+    assert np.array_equal(a, image_signature(feats(place_a)))
+    assert not np.any(image_signature(Features.empty((1, 1), 128, "aliked")))
 
 
 def test_stream_pairs_match_each_image_with_its_predecessors_and_its_look_alikes_in_the_cache():
