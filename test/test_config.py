@@ -110,3 +110,44 @@ def test_graph_refuses_an_earlier_runs_folder_unless_told_to_replace_it(tmp_path
     (tmp_path / "file").write_text("x")
     with pytest.raises(GraphError, match="is a file"):
         prepare_output(tmp_path / "file", overwrite=True)
+
+
+def test_stage_params_are_one_truth_for_the_offline_path_and_the_graph(tmp_path):
+    """The shipped YAML, then a parameter file's node sections, then --set overrides: the offline path's
+    dataclasses and the graph's node parameter files get the same values; a parameter no node has is refused."""
+    import numpy as np
+    import yaml
+
+    from wing_inspection.config import StageParams
+    from wing_inspection.core.dense import DenseConfig
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.pairs import StreamPairConfig
+    from wing_inspection.graph import GraphConfig, GraphError, plan_graph
+    from wing_inspection.io.bag import BagWriter
+    from wing_inspection.io.convert import numpy_to_image
+
+    pfile = tmp_path / "params.yaml"
+    pfile.write_text(yaml.safe_dump({"feature_node": {"ros__parameters": {"max_keypoints": 700, "window": 4}},
+                                     "/dense_node": {"ros__parameters": {"max_image_size": 640}}}))
+    over = ("feature_node.window=5", "dense_node.min_ncc=0.6")
+    p = StageParams(pfile, over)
+    p.check()
+    fc, pc, dc = (p.config(FeatureConfig, "feature_node"), p.config(StreamPairConfig, "feature_node"),
+                  p.config(DenseConfig, "dense_node"))
+    assert (fc.max_keypoints, pc.window, pc.retrieval_k) == (700, 5, StreamPairConfig().retrieval_k)
+    assert (dc.max_image_size, dc.min_ncc, dc.window) == (640, 0.6, DenseConfig().window)
+    bag = tmp_path / "flight"
+    with BagWriter(bag) as w:
+        w.write("/drone1/camera/image_raw", "sensor_msgs/msg/Image",
+                numpy_to_image(np.zeros((8, 8, 3), np.uint8), "rgb8", w.kit, stamp_ns=1, frame_id="drone1"), 1)
+    plan_graph(bag, tmp_path / "run", GraphConfig(params_file=str(pfile), overrides=over))
+    node = {n: yaml.safe_load((tmp_path / "run" / "params" / f"{n}.yaml").read_text())["/**"]["ros__parameters"]
+            for n in ("feature_node", "dense_node")}
+    assert (node["feature_node"]["max_keypoints"], node["feature_node"]["window"]) == (700, 5)
+    assert (node["dense_node"]["max_image_size"], node["dense_node"]["min_ncc"]) == (640, 0.6)
+    with pytest.raises(ConfigError, match="unknown parameter.*dense_node.slanted_sweeps"):
+        StageParams(None, ("dense_node.slanted_sweeps=true",)).check()
+    with pytest.raises(GraphError, match="unknown parameter"):
+        plan_graph(bag, tmp_path / "run2", GraphConfig(overrides=("feature_node.max_keypont=5",)))
+    with pytest.raises(ConfigError, match="node.param=value"):
+        StageParams(None, ("max_keypoints=5",))
