@@ -41,14 +41,19 @@ def image_signature(f: Features, n_words: int = SIGNATURE_WORDS, seed: int = 0) 
     d = f.descriptors
     if len(d) == 0:
         return np.zeros(n_words * max(f.dim, 1), np.float32)
-    C = _codebook(n_words, d.shape[1], seed)
-    assign = np.argmax(d @ C.T, axis=1)
-    vlad = np.zeros_like(C)
-    np.add.at(vlad, assign, d - C[assign])
-    vlad = np.sign(vlad) * np.sqrt(np.abs(vlad))                                    # power normalisation
-    vlad /= np.maximum(np.linalg.norm(vlad, axis=1, keepdims=True), 1e-12)         # intra-normalisation
-    v = vlad.ravel()
-    return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
+    return vlad(d, _codebook(n_words, d.shape[1], seed)).astype(np.float32)
+
+
+def vlad(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """VLAD of one image's descriptors over ``centers``: residuals summed per nearest centre, power- and
+    intra-normalised, as one unit vector."""
+    assign = np.argmax(descriptors @ centers.T, axis=1)
+    v = np.zeros_like(centers)
+    np.add.at(v, assign, descriptors - centers[assign])
+    v = np.sign(v) * np.sqrt(np.abs(v))                                    # power normalisation
+    v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)       # intra-normalisation
+    v = v.ravel()
+    return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 @functools.lru_cache(maxsize=8)
@@ -111,17 +116,7 @@ def global_descriptors(features: dict[str, Features], n_words: int = 32, seed: i
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-4)
     cv2.setRNGSeed(seed)
     _, _, centers = cv2.kmeans(pool.astype(np.float32), k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
-    out = {}
-    for i in ids:
-        d = features[i].descriptors
-        assign = np.argmax(d @ centers.T, axis=1)
-        vlad = np.zeros_like(centers)
-        np.add.at(vlad, assign, d - centers[assign])
-        vlad = np.sign(vlad) * np.sqrt(np.abs(vlad))  # power normalisation
-        vlad /= np.maximum(np.linalg.norm(vlad, axis=1, keepdims=True), 1e-12)  # intra-normalisation
-        v = vlad.ravel()
-        out[i] = v / max(np.linalg.norm(v), 1e-12)
-    return out
+    return {i: vlad(features[i].descriptors, centers) for i in ids}
 
 
 def retrieval_pairs(global_desc: dict[str, np.ndarray], k: int = 5,
