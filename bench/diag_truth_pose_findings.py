@@ -146,7 +146,7 @@ def _oracle_dense(views, sparse, dc: DenseConfig, truth, oracle: str):
 def _measured_against_truth(v, dm, truth):
     """View ``v``'s measured depths in ``dm``: their pixels ``ys, xs``, the signed distance (m) of their points to the
     truth surface and the incidence (deg) of the view's ray on the truth face nearest each."""
-    from wing_inspection.core.deviation import signed_distance
+    from wing_inspection.core.geometry import signed_distance
 
     ys, xs = np.nonzero(np.isfinite(dm.depth) & (dm.measured if dm.measured is not None else True))
     rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(v.K).T
@@ -161,7 +161,7 @@ def _measured_against_truth(v, dm, truth):
 def error_breakdown(dense, views, truth) -> None:
     """Signed distance (mm, negative: into the skin) of the fused points, measured against filled, per part; and of
     every third view's measured depths by the incidence of the view's ray on the truth surface."""
-    from wing_inspection.core.deviation import signed_distance
+    from wing_inspection.core.geometry import signed_distance
     from wing_inspection.core.parts import Part
 
     c = dense.cloud

@@ -105,16 +105,14 @@ class StageParams:
         doc = yaml.safe_load(path.read_text()) or {}
         return dict((doc.get(node) or {}).get("ros__parameters") or {})
 
-    def values(self, node: str, instance: str | None = None) -> dict[str, Any]:
-        """The merged parameters of ``node`` (overrides of ``instance``, e.g. ``segmentation_node_drone1``, last)."""
+    def values(self, node: str) -> dict[str, Any]:
+        """The merged parameters of ``node``."""
         out = self.shipped(node)
         for key in ("/**", node, f"/{node}"):
             section = self._file.get(key)
             if isinstance(section, dict):
                 out.update(section.get("ros__parameters", {}) or {})
         out.update(self.overrides.get(node, {}))
-        if instance and instance != node:
-            out.update(self.overrides.get(instance, {}))
         return out
 
     def config(self, cls: type[C], node: str, **fixed: Any) -> C:

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 def grade(result: dict, sim_dir: Path, cfg: SimConfig) -> dict:
     """The run against the simulator's truth: poses, masks, dense cloud, findings."""
-    from wing_inspection.core.deviation import apply
+    from wing_inspection.core.alignment import apply
     from wing_inspection.core.evaluation import (
         distance_to_mesh,
         evaluate_findings,

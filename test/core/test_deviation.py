@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wing_inspection.core.deviation import edge_zone, find_regions, local_baseline, signed_distance, vertex_areas
+from wing_inspection.core.deviation import edge_zone, find_regions, local_baseline, vertex_areas
+from wing_inspection.core.geometry import signed_distance
 from wing_inspection.core.mesh import LabelledMesh
 
 

@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from wing_inspection.core.alignment import Alignment, DeviationError, align_to_reference, apply  # noqa: F401  (apply, signed_distance: the callers' names)
+from wing_inspection.core.alignment import Alignment, DeviationError, align_to_reference, apply
 from wing_inspection.core.cloud import LabelledCloud
-from wing_inspection.core.geometry import signed_distance  # noqa: F401
+from wing_inspection.core.geometry import signed_distance
 from wing_inspection.core.mesh import LabelledMesh
 from wing_inspection.core.parts import Part
 

@@ -113,3 +113,12 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return code
+
+
+def publish_status(node: Any, pub: Any, kit: Any, text: str, **fields: Any) -> None:
+    """Log ``text`` on ``node`` and publish it with ``fields`` on ``pub`` as structured status
+    (:mod:`wing_inspection.status`)."""
+    from wing_inspection.status import status_data
+
+    node.get_logger().info(text)
+    pub.publish(kit.new("std_msgs/msg/String", {"data": status_data(node.get_name(), text, **fields)}))

@@ -35,8 +35,7 @@ from wing_inspection.io.convert import (
     pose_to_cam_from_world,
 )
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
-from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
-from wing_inspection.status import status_data
+from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
 
 
 @dataclass(frozen=True)
@@ -109,10 +108,7 @@ class DenseNode(Node):
 
     # -- callbacks (cheap: store and wake the worker) -------------------------------------------
     def _status(self, text: str, **fields) -> None:
-        """Log ``text`` and publish it with ``fields`` as structured status (:mod:`wing_inspection.status`)."""
-        self.get_logger().info(text)
-        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": status_data(self.get_name(), text,
-                                                                                          **fields)}))
+        publish_status(self, self.pub_status, self.kit, text, **fields)
 
     def _touch(self) -> None:
         self._news = time.monotonic()

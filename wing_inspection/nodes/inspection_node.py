@@ -31,8 +31,7 @@ from wing_inspection.core.upstream import add_upstream
 from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud
 from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
-from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
-from wing_inspection.status import status_data
+from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
 
 
 @dataclass(frozen=True)
@@ -93,10 +92,7 @@ class InspectionNode(Node):
                      f"{self.cfg.reference_path or 'none'}{' (' + self.reference_error + ')' if self.reference_error else ''}")
 
     def _status(self, text: str, **fields) -> None:
-        """Log ``text`` and publish it with ``fields`` as structured status (:mod:`wing_inspection.status`)."""
-        self.get_logger().info(text)
-        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": status_data(self.get_name(), text,
-                                                                                          **fields)}))
+        publish_status(self, self.pub_status, self.kit, text, **fields)
 
     def _on_cloud(self, msg) -> None:
         try:

@@ -41,8 +41,7 @@ from wing_inspection.io.convert import (
 )
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
-from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
-from wing_inspection.status import status_data
+from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
 
 
 @dataclass(frozen=True)
@@ -106,10 +105,7 @@ class PoseNode(Node):
 
     # -- callbacks -----------------------------------------------------------------------------
     def _status(self, text: str, **fields) -> None:
-        """Log ``text`` and publish it with ``fields`` as structured status (:mod:`wing_inspection.status`)."""
-        self.get_logger().info(text)
-        self.pub_status.publish(self.kit.new("std_msgs/msg/String", {"data": status_data(self.get_name(), text,
-                                                                                          **fields)}))
+        publish_status(self, self.pub_status, self.kit, text, **fields)
 
     def _on_camera_info(self, ns: str, msg) -> None:
         try:
@@ -201,7 +197,7 @@ class PoseNode(Node):
         self.model = model
         out, sim = self._metric_frame(model) if self.priors else (None, None)
         if out is None:
-            out, sim = self._stable_frame(model)
+            out, sim = in_frame_of(model, self.published)  # in the frame already published
         self.published = out
         self._publish(out)
         if self.node_cfg.output_dir:
@@ -220,10 +216,6 @@ class PoseNode(Node):
         except PoseError as err:
             self._status(f"metric frame not yet: {err}")
             return None, None
-
-    def _stable_frame(self, model: SparseModel):
-        """``model`` in the frame already published (:func:`~wing_inspection.core.poses.in_frame_of`)."""
-        return in_frame_of(model, self.published)
 
     def _publish(self, model: SparseModel) -> None:
         frame = self.node_cfg.frame_id
