@@ -61,3 +61,14 @@ dense_node:
     depth_margin: 0.15
     device: auto
     threads: 0
+    # photometric stage (flights with a drone light): shape of plain skin from its shading under the lamp
+    photometric: false
+    lamp_offset: [0.0, 0.0, 0.0]
+    photometric_gamma: 2.2
+    photometric_spacing: 2.0
+    photometric_min_views: 8
+    photometric_highlight_deg: 15.0
+    photometric_max_residual: 0.08
+    photometric_stereo_weight: 0.1
+    photometric_fill_weight: 0.01
+    photometric_confidence: 0.6

@@ -37,3 +37,11 @@ inspection_node:
     alignment: auto
     with_scale: true
     color_tolerance: 25.0
+    # detectability map (core/detectability.py)
+    cell_mm: 40.0
+    radii_mm: [20.0, 35.0]
+    reach_mm: 4.0
+    min_assessed_share: 0.6
+    noise_margin: 2.0
+    depth_recovery: 0.8
+    levels_mm: [2.0, 3.0, 5.0]

@@ -41,7 +41,7 @@ def test_topic_mapping():
     ("segmentation_node", "wing_inspection.nodes.segmentation_node", ["SegmentationNodeConfig", "SegmentationConfig"]),
     ("dense_node", "wing_inspection.nodes.dense_node", ["DenseNodeConfig", "DenseConfig"]),
     ("inspection_node", "wing_inspection.nodes.inspection_node",
-     ["InspectionNodeConfig", "InspectionConfig", "MeshConfig", "DeviationConfig"]),
+     ["InspectionNodeConfig", "InspectionConfig", "MeshConfig", "DeviationConfig", "DetectabilityConfig"]),
 ])
 def test_node_yaml_holds_every_parameter_with_its_default(node_name, module, classes):
     import importlib

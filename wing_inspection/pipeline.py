@@ -310,6 +310,7 @@ def _dense(run: _Run, cfg: PipelineConfig, model, masks: dict[str, np.ndarray]):
 
 def _inspection(run: _Run, cfg: PipelineConfig, dense) -> dict[str, Any]:
     """Module 6: mesh, alignment to the reference, deviation, findings."""
+    from wing_inspection.core.detectability import DetectabilityConfig
     from wing_inspection.core.deviation import DeviationConfig
     from wing_inspection.core.inspection import InspectionConfig, inspect_cloud, load_reference
     from wing_inspection.core.surface import MeshConfig
@@ -321,7 +322,8 @@ def _inspection(run: _Run, cfg: PipelineConfig, dense) -> dict[str, Any]:
         reference = _stage(run.report, "reference", load_reference, cfg.reference_path)
     p = run.params
     res = inspect_cloud(dense.cloud, run.out, run.report, reference, p.config(InspectionConfig, "inspection_node"),
-                        p.config(MeshConfig, "inspection_node"), p.config(DeviationConfig, "inspection_node"))
+                        p.config(MeshConfig, "inspection_node"), p.config(DeviationConfig, "inspection_node"),
+                        p.config(DetectabilityConfig, "inspection_node"))
     run.done("inspection", t0)
     return res
 

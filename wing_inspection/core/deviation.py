@@ -103,6 +103,7 @@ class DeviationResult:
     alignment: Alignment
     stats: dict[str, Any]
     elongated: list[dict] = field(default_factory=list)   # regions beyond tolerance too long for a finding
+    flagged: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # vertices of every region
 
 
 def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[np.ndarray]:
@@ -321,9 +322,9 @@ def _smooth_field(dev: np.ndarray, adj, iterations: int) -> np.ndarray:
 
 
 def _departures(aligned: LabelledMesh, dev: np.ndarray, tol: float, cfg: DeviationConfig, areas, support, views,
-                measured, adj) -> tuple[list[dict], list[dict]]:
-    """Dents and bumps beyond ``tol``: (compact ones, the findings; elongated ones)."""
-    findings, elongated = [], []
+                measured, adj) -> tuple[list[dict], list[dict], np.ndarray]:
+    """Dents and bumps beyond ``tol``: (compact ones, the findings; elongated ones; the vertices of both)."""
+    findings, elongated, flagged = [], [], []
     for sign, kind in ((-1, "dent"), (1, "bump")):
         signed = np.nan_to_num(sign * dev, nan=0.0)
         # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
@@ -334,7 +335,8 @@ def _departures(aligned: LabelledMesh, dev: np.ndarray, tol: float, cfg: Deviati
                 continue
             f = _finding(aligned, region, dev, areas, kind, support, views, measured, adj)
             (findings if f["compactness"] >= cfg.min_compactness else elongated).append(f)
-    return findings, elongated
+            flagged.append(region)
+    return findings, elongated, (np.concatenate(flagged) if flagged else np.zeros(0, np.int64))
 
 
 def _paint_findings(aligned: LabelledMesh, mesh: LabelledMesh, reference: LabelledMesh, cfg: DeviationConfig, areas,
@@ -375,7 +377,7 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         baseline_abs = np.abs(base[have & np.isfinite(dev)]) * 1000
         dev = np.where(have, dev - np.where(have, base, 0.0), dev)
     sigma, tol = _tolerance(dev, cfg)
-    findings, elongated = _departures(aligned, dev, tol, cfg, areas, support, views, measured, adj)
+    findings, elongated, flagged = _departures(aligned, dev, tol, cfg, areas, support, views, measured, adj)
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
         findings += _paint_findings(aligned, mesh, reference, cfg, areas, support, views, adj)
     findings.sort(key=lambda f: -abs(f["depth_mm"]))
@@ -393,4 +395,4 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
                       "baseline_median_abs_mm": float(np.median(baseline_abs)),
                       "baseline_p90_abs_mm": float(np.percentile(baseline_abs, 90))})
     elongated.sort(key=lambda f: -abs(f["depth_mm"]))
-    return DeviationResult(aligned, dev, findings, al, stats, elongated)
+    return DeviationResult(aligned, dev, findings, al, stats, elongated, flagged)

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from wing_inspection.core.cloud import LabelledCloud
+from wing_inspection.core.detectability import DetectabilityConfig
 from wing_inspection.core.deviation import DeviationConfig, DeviationError, compare_to_reference
 from wing_inspection.core.mesh import LabelledMesh, MeshError, read_ply
 from wing_inspection.core.render_views import deviation_colors, part_colors, render_mesh, render_points, standard_views
@@ -64,7 +65,8 @@ def _mark_findings(img: np.ndarray, findings: list[dict], T: np.ndarray, size: t
 
 def inspect_cloud(cloud: LabelledCloud, out_dir: str | Path, report: Report, reference: LabelledMesh | None = None,
                   cfg: InspectionConfig = InspectionConfig(), mesh_cfg: MeshConfig = MeshConfig(),
-                  dev_cfg: DeviationConfig = DeviationConfig()) -> dict[str, Any]:
+                  dev_cfg: DeviationConfig = DeviationConfig(),
+                  det_cfg: DetectabilityConfig = DetectabilityConfig()) -> dict[str, Any]:
     """Mesh, deviation and findings of ``cloud`` into ``report`` (and ``out_dir/mesh``); returns the results."""
     out = Path(out_dir)
     size = (cfg.render_width, cfg.render_width * 3 // 4)
@@ -121,6 +123,7 @@ def inspect_cloud(cloud: LabelledCloud, out_dir: str | Path, report: Report, ref
                     "stripes; a crease would too, so look at them",
             "regions": [{k: f[k] for k in ("kind", "part", "center_m", "depth_mm", "area_mm2", "extent_mm",
                                            "compactness", "confidence")} for f in dev.elongated]})
+    result["detectability"] = _detectability(dev, reference, dev_cfg, det_cfg, report, out, size)
     cols = deviation_colors(dev.deviation_m * 1000, cfg.heatmap_limit_mm)
     aviews = standard_views(dev.mesh.vertices)
     for name, T in aviews.items():
@@ -129,6 +132,34 @@ def inspect_cloud(cloud: LabelledCloud, out_dir: str | Path, report: Report, ref
                                        f"+-{cfg.heatmap_limit_mm:g} mm; circles: findings",
                           _mark_findings(img, dev.findings, T, size))
     return result
+
+
+def _detectability(dev, reference: LabelledMesh, dev_cfg: DeviationConfig, det_cfg: DetectabilityConfig,
+                   report: Report, out: Path, size: tuple[int, int]):
+    """The detectability map of ``dev`` (core/detectability.py) into the report, a figure and a per-vertex PLY."""
+    from wing_inspection.core.detectability import detectability_map, mdd_colors
+    from wing_inspection.core.mesh import write_ply
+
+    dmap = detectability_map(reference, dev.mesh, dev.deviation_m, dev.stats["effective_tolerance_mm"] / 1000.0,
+                             dev.stats["noise_sigma_mm"] / 1000.0, dev_cfg.min_area_mm2, dev.flagged, det_cfg)
+    r0 = float(det_cfg.radii_mm[0])
+    cols = mdd_colors(dmap.mdd_mm[r0])
+    folder = out / "mesh"
+    folder.mkdir(parents=True, exist_ok=True)
+    ply = folder / "detectability.ply"
+    write_ply(ply, LabelledMesh(reference.vertices, reference.faces, reference.face_part, cols))
+    report.add_section("detectability", {
+        "note": "per cell of the reference skin, the shallowest dent of each radius that the findings would show "
+                "there (mm; null: not assessed); per part, the area share assessed to each depth",
+        "cell_mm": det_cfg.cell_mm, "radii_mm": list(det_cfg.radii_mm), "depth_recovery": det_cfg.depth_recovery,
+        "parts": dmap.summary, "cells": dmap.cells, "file": str(ply.relative_to(out))})
+    views = standard_views(reference.vertices)
+    for name in ("top", "front_left"):
+        report.add_figure("detectability", f"minimum detectable depth, dents of radius {r0:g} mm ({name.replace('_', ' ')}): "
+                                           "green 0, yellow 3, red 6 mm or more; grey: not assessed",
+                          render_mesh(LabelledMesh(reference.vertices, reference.faces, reference.face_part, cols),
+                                      views[name], cols, size=size))
+    return dmap
 
 
 def cloud_figures(with_masks: LabelledCloud, without_masks: LabelledCloud | None, report: Report,

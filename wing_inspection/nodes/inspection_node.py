@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 
+from wing_inspection.core.detectability import DetectabilityConfig
 from wing_inspection.core.deviation import DeviationConfig
 from wing_inspection.core.inspection import InspectionConfig, inspect_cloud, load_reference
 from wing_inspection.core.mesh import LabelledMesh
@@ -58,6 +59,7 @@ class InspectionNode(Node):
         self.cfg = declare_config(self, InspectionConfig)
         self.mesh_cfg = declare_config(self, MeshConfig)
         self.dev_cfg = declare_config(self, DeviationConfig)
+        self.det_cfg = declare_config(self, DetectabilityConfig)
         self.kit = RclpyKit()
         k = self.kit
         self.reference = None
@@ -141,7 +143,8 @@ class InspectionNode(Node):
             report.add_error("reference", self.reference_error)
         t0 = time.perf_counter()
         try:
-            res = inspect_cloud(cloud, out, report, self.reference, self.cfg, self.mesh_cfg, self.dev_cfg)
+            res = inspect_cloud(cloud, out, report, self.reference, self.cfg, self.mesh_cfg, self.dev_cfg,
+                                self.det_cfg)
         except Exception as err:  # a failing stage must not take the node down; the report says what happened
             report.add_error("inspection", f"{type(err).__name__}: {err}")
             res = {"mesh": None, "deviation": None, "findings": []}

@@ -279,6 +279,23 @@ def apply_geometric_damage(mesh: LabelledMesh, damages: list[Damage]) -> Labelle
     return out
 
 
+def random_damage(rng: np.random.Generator, p: AircraftParams, n: int, depth_m: tuple[float, float] = (0.001, 0.008),
+                  radius_m: tuple[float, float] = (0.015, 0.05), parts=None) -> list[DamageSpec]:
+    """``n`` dents and bumps at random places (any part, either side of a wing, any angle of the fuselage),
+    depth and radius uniform in the given ranges (scaled with the span of ``p`` against a 1 m aircraft)."""
+    parts = list(parts or (Part.LEFT_WING, Part.RIGHT_WING, Part.FUSELAGE, Part.TAIL))
+    b = p.span_m
+    out = []
+    for _ in range(n):
+        part = parts[int(rng.integers(len(parts)))]
+        kind = "dent" if rng.random() < 0.6 else "bump"
+        span = rng.uniform(0.12, 0.85) if part != Part.FUSELAGE else rng.uniform(0.15, 0.8)
+        chord = rng.uniform(0.2, 0.75) if part != Part.FUSELAGE else rng.uniform(0.0, 1.0)
+        out.append(DamageSpec(kind, part, float(span), float(chord), radius_m=float(rng.uniform(*radius_m)) * b,
+                              depth_m=float(rng.uniform(*depth_m)) * b, upper=bool(rng.random() < 0.7)))
+    return out
+
+
 def default_damage(p: AircraftParams) -> list[DamageSpec]:
     """The demo's damage: geometry-only on the right wing and fuselage, texture-only on the left wing."""
     b = p.span_m

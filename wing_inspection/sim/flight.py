@@ -46,7 +46,7 @@ from wing_inspection.sim.aircraft import (
 )
 from wing_inspection.sim.chessboard import Board, board_poses, render_board
 from wing_inspection.sim.render import look_at, render
-from wing_inspection.sim.scene import Light, Scene, build_scene
+from wing_inspection.sim.scene import DroneLight, Light, Scene, build_scene
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +96,12 @@ class SimConfig:
         "help": "write CompressedImage JPEG on image_raw/compressed instead of Image rgb8 on image_raw"})
     bag_format: str = field(default="mcap", metadata={"help": "mcap, db3 or bag (ROS 1)"})
     write_depth: bool = field(default=True, metadata={"help": "write per-image depth and part masks"})
+    drone_light: bool = field(default=False, metadata={
+        "help": "each drone carries a ring light at its lens (sim.scene.DroneLight); the hangar lamp dims"})
+
+    def lamp(self) -> DroneLight | None:
+        """The drones' lamp when ``drone_light`` is on (at the lens, normalised at the orbit distance)."""
+        return DroneLight(reference_distance_m=self.aircraft.span_m) if self.drone_light else None
 
     @classmethod
     def from_preset(cls, name: str, **overrides: Any) -> SimConfig:
@@ -220,7 +226,7 @@ def _render_segmentation_set(cfg: SimConfig, aircraft: LabelledMesh, damages, ou
         eye = aim + dist * np.array([math.cos(dep) * math.cos(az), math.cos(dep) * math.sin(az), math.sin(dep)])
         T = look_at(eye, aim, roll_rad=math.radians(rng.normal(0, 6)))
         r = render(scene, cam, T, rng, fuselage_radius_m=radius, jpeg_quality=None,
-                   exposure=float(rng.uniform(0.8, 1.2)))
+                   exposure=float(rng.uniform(0.8, 1.2)), drone_light=cfg.lamp() if k % 2 else None)
         name = f"seg_{k:05d}"
         cv2.imwrite(str(out / "images" / f"{name}.jpg"), cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR),
                     [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
@@ -298,7 +304,7 @@ def render_flight(cfg: SimConfig, scene: Scene | None = None, keep=lambda f: Tru
         cam = drone_camera(cfg, int(f.drone[5:]) - 1)
         rng = np.random.default_rng([cfg.seed, 4, int(f.drone[5:]), f.index])
         out.append((f, cam, render(scene, cam, f.cam_from_world, rng, fuselage_radius_m=radius,
-                                   jpeg_quality=cfg.jpeg_quality)))
+                                   jpeg_quality=cfg.jpeg_quality, drone_light=cfg.lamp())))
     return out
 
 
@@ -353,7 +359,7 @@ def simulate_to_folder(cfg: SimConfig, out: Path, progress: bool = True) -> dict
         for f in plan:
             cam = cams[f.drone]
             r = render(scene, cam, f.cam_from_world, np.random.default_rng([cfg.seed, 4, int(f.drone[5:]), f.index]),
-                       fuselage_radius_m=radius, jpeg_quality=cfg.jpeg_quality)
+                       fuselage_radius_m=radius, jpeg_quality=cfg.jpeg_quality, drone_light=cfg.lamp())
             frame = f"{f.drone}/camera"
             if cfg.compressed_images:
                 ok, buf = cv2.imencode(".jpg", cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR),
@@ -402,6 +408,7 @@ def simulate_to_folder(cfg: SimConfig, out: Path, progress: bool = True) -> dict
     _write_json(truth / "scene.json", {
         "preset": cfg.preset, "seed": cfg.seed, "aircraft": cfg.aircraft.to_dict(),
         "light": {"position_m": scene.light.position.round(6).tolist(), "ambient": scene.light.ambient},
+        "drone_light": asdict(cfg.lamp()) if cfg.drone_light else None,
         "aircraft_center_m": scene.aircraft_center.round(6).tolist(), "span_m": cfg.aircraft.span_m,
         "bag": bag_path.name, "topics": sorted({f"/{d}/camera/{'image_raw/compressed' if cfg.compressed_images else 'image_raw'}"
                                                 for d in cams} | {f"/{d}/camera/camera_info" for d in cams}

@@ -19,7 +19,7 @@ import open3d as o3d
 
 from wing_inspection.core.camera import CameraModel, look_at  # noqa: F401 - look_at is part of sim.render
 from wing_inspection.core.parts import Part
-from wing_inspection.sim.scene import M_BOOK, M_COIN, M_FLOOR, M_SKIN, M_STAND, M_WOOD, Scene, part_of_faces
+from wing_inspection.sim.scene import M_BOOK, M_COIN, M_FLOOR, M_SKIN, M_STAND, M_WOOD, DroneLight, Scene, part_of_faces
 
 
 @dataclass
@@ -251,10 +251,28 @@ def background_albedo(scene: Scene, material: np.ndarray, face: np.ndarray, pos:
     return np.clip(alb, 0, 1), spec
 
 
+def _drone_lamp(scene: Scene, lamp: DroneLight, R: np.ndarray, t: np.ndarray, pos: np.ndarray, normal: np.ndarray,
+               view: np.ndarray, albedo: np.ndarray, spec_w: np.ndarray, eps: float) -> np.ndarray:
+    """Linear radiance that the camera's own lamp adds (Blinn-Phong, inverse-square falloff, hard shadows)."""
+    lamp_w = R.T @ (np.asarray(lamp.offset_m, float) - t)
+    to_l = lamp_w - pos
+    dist_l = np.linalg.norm(to_l, axis=1)
+    ldir = to_l / dist_l[:, None]
+    rays = np.concatenate([pos + normal * eps, ldir], 1).astype(np.float32)
+    lit = scene.raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() >= dist_l - eps
+    irr = lit * lamp.intensity * (lamp.reference_distance_m / dist_l) ** 2
+    ndl = np.clip(np.einsum("nd,nd->n", normal, ldir), 0, None)
+    half = ldir - view
+    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
+    ndh = np.clip(np.einsum("nd,nd->n", normal, half), 0, None)
+    return albedo * (0.85 * ndl * irr)[:, None] + (spec_w * ndh**60 * irr * 0.9)[:, None]
+
+
 def render(scene: Scene, cam: CameraModel, cam_from_world: np.ndarray, rng: np.random.Generator, *,
            fuselage_radius_m: float, sensor_noise: bool = True, jpeg_quality: int | None = 92,
-           blur_sigma_px: float = 0.6, exposure: float = 1.0) -> Render:
-    """Render ``scene`` seen by ``cam`` at ``cam_from_world`` (4x4)."""
+           blur_sigma_px: float = 0.6, exposure: float = 1.0, drone_light: DroneLight | None = None) -> Render:
+    """Render ``scene`` seen by ``cam`` at ``cam_from_world`` (4x4), lit by the hangar lamp and, when given, the
+    ``drone_light`` that the camera carries."""
     H, W = cam.height, cam.width
     dirs_cam = pixel_rays(cam)
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
@@ -317,8 +335,10 @@ def render(scene: Scene, cam: CameraModel, cam_from_world: np.ndarray, rng: np.r
     half = ldir - view
     half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
     ndh = np.clip(np.einsum("nd,nd->n", normal, half), 0, None)
-    direct = vis * atten
+    direct = vis * atten * (drone_light.hangar_share if drone_light is not None else 1.0)
     color = albedo * (light.ambient + 0.85 * ndl * direct)[:, None] + (spec_w * ndh**60 * direct * 0.9)[:, None]
+    if drone_light is not None:
+        color += _drone_lamp(scene, drone_light, R, t, pos, normal, view, albedo, spec_w, eps)
     img = np.zeros((H * W, 3))
     img[:] = [0.05, 0.055, 0.06]  # hangar walls far away
     wall = np.flatnonzero(~ok)

@@ -30,6 +30,19 @@ class Light:
     radius_m: float = 0.0  # soft-shadow radius (0: hard shadows)
 
 
+@dataclass(frozen=True)
+class DroneLight:
+    """A lamp carried by the drone, fixed in its camera's optical frame (an inspection drone's ring light or
+    floodlight). ``intensity`` is the irradiance factor at ``reference_distance_m`` from the lamp; it falls off
+    with the inverse square of the distance. While it is on, the hangar lamp shines at ``hangar_share`` of its
+    intensity (the ambient fill stays as it is)."""
+
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # lamp position in the optical frame (m)
+    intensity: float = 0.75
+    reference_distance_m: float = 1.0
+    hangar_share: float = 0.3
+
+
 @dataclass
 class Scene:
     """Everything the renderer needs; ``mesh`` holds all faces (aircraft first)."""
@@ -157,4 +170,4 @@ def part_of_faces(scene: Scene, face_ids: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["Light", "Scene", "build_scene", "part_of_faces", "Part"]
+__all__ = ["DroneLight", "Light", "Scene", "build_scene", "part_of_faces", "Part"]
