@@ -1,8 +1,9 @@
 """``wing-inspect demo``: the main job with no arguments.
 
-Simulates the demo flight (2 drones, dents on the right wing, a bump on the fuselage, paint damage on
-the left wing), runs every module on the bag and writes the inspection report, then grades each stage
-against the simulator's ground truth. The simulation is reused when it is already there.
+Simulates the demo flight (2 drones, each with a ring light at its lens; dents on the right wing, a bump on the
+fuselage, paint damage on the left wing), runs every module on the bag (the dense stage's photometric step on)
+and writes the inspection report, then grades each stage against the simulator's ground truth, and each damage
+against the report's detectability map. The simulation is reused when it is already there.
 """
 
 from __future__ import annotations
@@ -65,10 +66,24 @@ def grade(result: dict, sim_dir: Path, cfg: SimConfig) -> dict:
         out["findings"] = {"found": len(result["inspection"]["findings"]), "matched": fm.matched, "missed": fm.missed,
                            "false": len(fm.false), "center_errors_mm": [1000 * e for e in fm.position_errors_m],
                            "depth_errors_mm": fm.depth_errors_mm}
+        if result["inspection"].get("detectability") is not None:
+            from wing_inspection.core.evaluation import grade_against_map
+
+            reference = read_ply(sim_dir / "truth" / "aircraft_reference.ply")
+            out["detectability"] = grade_against_map(result["inspection"]["findings"], truth["damage"]["damages"],
+                                                     result["inspection"]["detectability"], reference, 0.01 * span)
     return out
 
 
-def _demo_graph(bag: Path, sim_dir: Path, out: Path, board: dict) -> int:
+def lamp_overrides(cfg: SimConfig) -> tuple[str, ...]:
+    """The dense stage's photometric parameters for a flight flown with the drones' lamp (none without)."""
+    lamp = cfg.lamp()
+    if lamp is None:
+        return ()
+    return ("dense_node.photometric=true", f"dense_node.lamp_offset=[{', '.join(f'{v:g}' for v in lamp.offset_m)}]")
+
+
+def _demo_graph(bag: Path, sim_dir: Path, out: Path, board: dict, sim_cfg: SimConfig) -> int:
     """The same flight through the ROS 2 graph (one process per node); findings graded from report.json."""
     from wing_inspection.core.evaluation import evaluate_findings
     from wing_inspection.graph import GraphConfig, GraphError, run_graph
@@ -76,7 +91,7 @@ def _demo_graph(bag: Path, sim_dir: Path, out: Path, board: dict) -> int:
 
     cfg = GraphConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), board=(board["cols"], board["rows"]),
                       square_m=board["square_m"], aircraft_id="sim-demo",
-                      overwrite=True)
+                      overwrite=True, overrides=lamp_overrides(sim_cfg))
     try:
         res = run_graph(bag, out / "graph", cfg)
     except GraphError as err:
@@ -97,7 +112,7 @@ def run_demo(out: Path, seed: int = 0, graph: bool = False) -> int:
 
     out = Path(out)
     sim_dir = out / "sim"
-    cfg = SimConfig.from_preset("demo", seed=seed)
+    cfg = SimConfig.from_preset("demo", seed=seed, drone_light=True)
     bag = bag_path_for(sim_dir, cfg.bag_format)
     if not bag.exists():
         print(f"[1/4] simulating a {cfg.drones}-drone flight ({cfg.drones * cfg.images_per_drone} images) -> {sim_dir}")
@@ -112,10 +127,10 @@ def run_demo(out: Path, seed: int = 0, graph: bool = False) -> int:
     board = load_truth(sim_dir)["calibration"]["board"]
     if graph:
         print("[3/3] the six modules as ROS 2 nodes, one process each, fed by the bag player")
-        return _demo_graph(bag, sim_dir, out, board)
+        return _demo_graph(bag, sim_dir, out, board, cfg)
     print("[3/4] the six modules on the bag (reference: the undamaged aircraft's surface)")
     pcfg = PipelineConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), aircraft_id="sim-demo",
-                          dense_views=36)
+                          dense_views=36, overrides=lamp_overrides(cfg))
     result = run_pipeline(bag, out / "report", pcfg, board=(board["cols"], board["rows"], board["square_m"]))
     print("[4/4] grading against the simulator's ground truth")
     g = grade(result, sim_dir, cfg)
@@ -131,5 +146,16 @@ def run_demo(out: Path, seed: int = 0, graph: bool = False) -> int:
         f = g["findings"]
         print(f"  findings: {f['found']} reported, truth dents/bumps matched {len(f['matched'])}, missed {f['missed']}, "
               f"false {f['false']}; depth errors (mm) {[round(e, 2) for e in f['depth_errors_mm']]}")
+        for row in g.get("detectability", []):
+            verdict = ("found" if row["found"] else "MISSED") if row["expected"] else (
+                "found (below the map's value)" if row["found"] else "below detectability")
+            where = "not assessed" if row["map_mm"] is None else f"map {row['map_mm']:.1f} mm"
+            print(f"    {row['kind']} {row['depth_mm']:.1f} mm r {row['radius_mm']:.0f} mm on the {row['part']}: "
+                  f"{where}: {verdict}")
+        rows = g.get("detectability", [])
+        if rows:
+            exp = [r for r in rows if r["expected"]]
+            print(f"  against the detectability map: {sum(r['found'] for r in exp)} of {len(exp)} damages deeper than "
+                  f"their place's value found; {len(rows) - len(exp)} below detectability or not assessed")
     print(f"report: {result['paths']['html']}")
     return 0

@@ -261,3 +261,25 @@ def test_drone_cameras_differ_and_are_4_3():
     cams = [drone_camera(cfg, k) for k in range(2)]
     assert all(c.width * 3 == c.height * 4 for c in cams)
     assert cams[0].fx != cams[1].fx and not np.allclose(cams[0].dist, cams[1].dist)
+
+
+def test_drone_light_moves_with_the_camera_and_falls_off_with_the_square_of_the_distance(scene):
+    from wing_inspection.sim.scene import DroneLight
+
+    _, radius, _ = fuselage_shape(PARAMS)
+    lamp = DroneLight(reference_distance_m=1.0)
+    kw = dict(fuselage_radius_m=radius, sensor_noise=False, jpeg_quality=None, blur_sigma_px=0)
+    lin = (lambda img: (img.astype(float) / 255.0) ** 2.2)
+    added = {}
+    for dist in (0.9, 1.35):
+        T = _view(scene, CAM, 35, 30, dist)
+        off = render(scene, CAM, T, np.random.default_rng(0), **kw)
+        on = render(scene, CAM, T, np.random.default_rng(0), drone_light=lamp, **kw)
+        ys, xs = np.nonzero(on.part > 0)
+        a, b = lin(on.rgb[ys, xs]).mean(1), lin(off.rgb[ys, xs]).mean(1)
+        dark = render(scene, CAM, T, np.random.default_rng(0), drone_light=DroneLight(intensity=0.0), **kw)
+        dim = lin(dark.rgb[ys, xs]).mean(1)
+        assert np.median(dim) == pytest.approx(np.median(b) * 0.55, rel=0.35)   # the hangar lamp dims, ambient stays
+        added[dist] = float(np.median(a - dim))
+    # the lamp's share of the skin's light scales with 1 / distance^2 (the camera carries it)
+    assert added[0.9] / added[1.35] == pytest.approx((1.35 / 0.9) ** 2, rel=0.2)

@@ -11,7 +11,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     config = SimConfig.from_preset(args.preset, seed=args.seed, drones=args.drones, images_per_drone=args.images,
                                    bag_format=args.format, calib_views=args.calib_views,
-                                   seg_images=args.seg_images, drone_light=args.drone_light or None)
+                                   seg_images=args.seg_images, drone_light=args.drone_light)
     result = simulate_to_folder(config, Path(args.out), progress=not args.quiet)
     print(f"bag:   {result['bag']}")
     print(f"truth: {result['truth']}")
@@ -36,8 +36,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--calib-views", type=int, default=None, help="chessboard views per drone (default of the preset)")
     p.add_argument("--seg-images", type=int, default=None,
                    help="images of the COCO segmentation set in OUT/segmentation (default of the preset)")
-    p.add_argument("--drone-light", action="store_true",
-                   help="each drone carries a ring light at its lens (the hangar lamp dims): shading that "
-                        "dense's photometric stage measures plain skin from")
+    p.add_argument("--drone-light", action=argparse.BooleanOptionalAction, default=None,
+                   help="each drone carries a ring light at its lens and the hangar lamp dims: the shading that "
+                        "the dense stage's photometric step measures plain skin from")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_simulate)

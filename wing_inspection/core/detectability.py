@@ -72,10 +72,11 @@ class DetectabilityMap:
 
 
 def _cells(reference: LabelledMesh, cell_m: float) -> np.ndarray:
-    """Cell index per reference vertex: part x facing (the dominant normal axis and sign) x grid cell."""
+    """Cell index per reference vertex: part x facing (the dominant normal axis and sign, and up or down) x grid
+    cell."""
     n = reference.vertex_normals()
     axis = np.argmax(np.abs(n), axis=1)
-    facing = axis * 2 + (n[np.arange(len(n)), axis] > 0)
+    facing = (axis * 2 + (n[np.arange(len(n)), axis] > 0)) * 2 + (n[:, 2] > 0)   # upper and lower skin apart
     grid = np.floor(reference.vertices / cell_m).astype(np.int64)
     key = np.concatenate([reference.vertex_part[:, None].astype(np.int64), facing[:, None], grid], 1)
     _, inv = np.unique(key, axis=0, return_inverse=True)
@@ -109,10 +110,17 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
     ref_quiet = np.zeros(len(Vr), bool)
     if have.any():
         idx = np.flatnonzero(have)
-        d, nn = cKDTree(aligned.vertices[idx]).query(Vr, k=1, distance_upper_bound=cfg.reach_mm / 1000.0)
-        hit = np.isfinite(d)
-        ref_dev[hit] = deviation_m[idx[nn[hit]]]
-        ref_quiet[hit] = quiet[idx[nn[hit]]]
+        k = min(8, len(idx))
+        d, nn = cKDTree(aligned.vertices[idx]).query(Vr, k=k, distance_upper_bound=cfg.reach_mm / 1000.0)
+        d, nn = d.reshape(len(Vr), k), nn.reshape(len(Vr), k)
+        # the nearest mesh vertex facing the same way: a thin wing's upper skin says nothing of its lower one
+        an = aligned.vertex_normals()[idx[np.minimum(nn, len(idx) - 1)]]
+        same = np.isfinite(d) & (np.einsum("nkd,nd->nk", an, reference.vertex_normals()) > 0.5)
+        first = np.argmax(same, axis=1)
+        hit = same[np.arange(len(Vr)), first]
+        pick = idx[nn[np.arange(len(Vr)), first][hit]]
+        ref_dev[hit] = deviation_m[pick]
+        ref_quiet[hit] = quiet[pick]
     cell = _cells(reference, cfg.cell_mm / 1000.0)
     areas = vertex_areas(reference)
     n_cells = int(cell.max()) + 1 if len(cell) else 0

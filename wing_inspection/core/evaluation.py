@@ -248,3 +248,23 @@ def views_seeing(points: np.ndarray, cameras: Iterable, cam_from_world: Iterable
             vis &= (cos > 0) & (cos >= min_cos - 1e-12)
         count += vis
     return count
+
+
+def grade_against_map(findings: list[Mapping], damages: list[Mapping], dmap, reference, match_radius_m: float) -> list[dict]:
+    """Per geometric damage of the truth: its depth and radius, the detectability map's value at its place (for
+    the nearest stated radius, the skin facing its way; None: not assessed), whether a finding matched it, and
+    whether the map said it should (``expected``: deeper than the map's value)."""
+    fm = evaluate_findings(findings, damages, match_radius_m)
+    found = {did for _, did in fm.matched}
+    rows = []
+    for d in damages:
+        if d["kind"] not in ("dent", "bump"):
+            continue
+        depth_mm = abs(1000.0 * float(d["depth_m"]))
+        value = dmap.at(np.asarray(d["center_m"], float), reference, 1000.0 * float(d["radius_m"]),
+                        np.asarray(d["normal"], float))
+        rows.append({"id": d["id"], "kind": d["kind"], "part": d["part"], "depth_mm": round(depth_mm, 2),
+                     "radius_mm": round(1000.0 * float(d["radius_m"]), 1),
+                     "map_mm": None if value is None else round(value, 2), "found": d["id"] in found,
+                     "expected": value is not None and depth_mm > value})
+    return rows
