@@ -12,6 +12,7 @@ setup(
     version="0.1.0",
     description="Drone images of an aircraft -> measured 3D surface and damage report (ROS 2 Jazzy)",
     packages=find_packages(include=[package, f"{package}.*"]),
+    package_data={package: ["schema/*.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{package}"]),
         (f"share/{package}", ["package.xml"]),

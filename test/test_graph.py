@@ -67,7 +67,7 @@ def test_graph_end_to_end(small_flight, graph_run):
     assert result["registered"] == cfg.drones * cfg.images_per_drone
     assert all(c in (0, -signal.SIGINT, 130) for c in result["exit_codes"].values()), result["exit_codes"]
     report = json.loads((out / "report" / "report.json").read_text())
-    assert report["schema_version"] == "1.0" and (out / "report" / "report.html").stat().st_size > 50_000
+    assert report["schema_version"] == "1.1" and (out / "report" / "report.html").stat().st_size > 50_000
     assert (out / "dense" / "dense_points.ply").stat().st_size > 10_000
     # the live report holds the upstream modules too, from what their nodes wrote: calibration (Fig. 10), feature
     # counts, poses (Fig. 14), part overlays (Fig. 15)

@@ -195,7 +195,18 @@ def test_report_json_schema_and_self_contained_html(aircraft, tmp_path):
     res = inspect_cloud(cloud, tmp_path, report, ref)
     paths = report.write(tmp_path)
     doc = json.loads(paths["json"].read_text())
-    assert doc["schema_version"] == "1.0" and doc["aircraft_id"] == "sim-1" and doc["frame"] == "aircraft"
+    import jsonschema
+
+    from wing_inspection.core.report import SCHEMA_PATH
+
+    jsonschema.validate(doc, json.loads(SCHEMA_PATH.read_text()))
+    assert doc["schema_version"] == "1.1" and doc["aircraft_id"] == "sim-1" and doc["frame"] == "aircraft"
+    # the detectability map: every part assessed where the cloud covers it, the dents of 20 mm to a few mm
+    det = doc["sections"]["detectability"]
+    for part in ("left_wing", "right_wing", "fuselage", "tail"):
+        s = det["parts"][part]["r20mm"]
+        assert s["not_assessed"] < 0.5 and 1.0 < s["median_mm"] < 4.0, (part, s)
+    assert (tmp_path / det["file"]).is_file() and len(det["cells"]) > 50
     assert len(doc["findings"]) == len(res["findings"]) >= 3
     for f in doc["findings"]:
         assert {"part", "center_m", "depth_mm", "area_mm2", "extent_mm", "confidence", "kind"} <= set(f)

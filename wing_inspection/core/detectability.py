@@ -7,7 +7,8 @@ different cells). Each reference vertex takes the deviation of the nearest asses
 removed, edges and junctions left out). Per cell:
 
 - ``assessed_share``: area share of the cell with a deviation; under ``min_assessed_share`` the cell is not
-  assessed (``None``): holes, skin no camera saw, fills without a measurement, edge zones.
+  assessed (``None``): holes, skin no camera saw, fills without a measurement, edge zones. Within an assessed
+  cell, the vertices without a deviation are not assessed either (the per-vertex map and the part summaries).
 - ``noise_mm``: 1.4826 MAD of the cell's deviation, the vertices of findings and elongated regions left out
   (they are what is being looked for, not noise); never less than the whole field's.
 - the minimum detectable depth for radius ``r``: the finder flags a region when its core beyond the effective
@@ -160,6 +161,8 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
             row["mdd_mm"][f"{r:g}"] = round(need, 2) if need is not None and np.isfinite(need) else None
         out_rows.append(row)
     rows = out_rows
+    for r in mdd:   # within an assessed cell, a vertex without a measurement is still not assessed
+        mdd[r][~np.isfinite(ref_dev)] = np.nan
     summary = {}
     for part in AIRCRAFT_PARTS:
         sel = reference.vertex_part == int(part)

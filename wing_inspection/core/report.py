@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"   # 1.1: the detectability section
+SCHEMA_PATH = Path(__file__).resolve().parents[1] / "schema" / "report.schema.json"
 SECTION_TITLES = {
     "calibration": "Module 1 — camera calibration (paper Fig. 10)",
     "features": "Module 2 — features and matching (paper Table 1, Fig. 13)",
