@@ -39,7 +39,7 @@ def test_topic_mapping():
     ("feature_node", "wing_inspection.nodes.feature_node", ["FeatureNodeConfig", "FeatureConfig", "StreamPairConfig"]),
     ("pose_node", "wing_inspection.nodes.pose_node", ["PoseNodeConfig", "PoseConfig"]),
     ("segmentation_node", "wing_inspection.nodes.segmentation_node", ["SegmentationNodeConfig", "SegmentationConfig"]),
-    ("dense_node", "wing_inspection.nodes.dense_node", ["DenseNodeConfig", "DenseConfig"]),
+    ("dense_node", "wing_inspection.nodes.dense_node", ["DenseNodeConfig", "DenseConfig", "PhotometricConfig"]),
     ("inspection_node", "wing_inspection.nodes.inspection_node",
      ["InspectionNodeConfig", "InspectionConfig", "MeshConfig", "DeviationConfig", "DetectabilityConfig"]),
 ])

@@ -272,7 +272,7 @@ def _dense(run: _Run, cfg: PipelineConfig, model, masks: dict[str, np.ndarray]):
     """Module 5 on the registered views (``dense_views`` of them), then the masked / unmasked comparison of
     Fig. 17 on a few consecutive views."""
     from wing_inspection.core.cloud import write_cloud_ply
-    from wing_inspection.core.dense import DenseConfig, dense_reconstruct, prepare_view
+    from wing_inspection.core.dense import DenseConfig, PhotometricConfig, dense_reconstruct, prepare_view
 
     images, report = run.flight["images"], run.report
     print(f"[pipeline] module 5: dense MVS {'inside the part masks' if cfg.use_masks else 'on whole images'}")
@@ -286,11 +286,14 @@ def _dense(run: _Run, cfg: PipelineConfig, model, masks: dict[str, np.ndarray]):
         ids = [ids[int(k)] for k in np.linspace(0, len(ids) - 1, cfg.dense_views).round()]
     views = [view(i) for i in ids]
     dense_cfg = run.params.config(DenseConfig, "dense_node", use_masks=cfg.use_masks)
-    dense = dense_reconstruct(views, model.points, dense_cfg, progress=True)
+    photometric = run.params.config(PhotometricConfig, "dense_node")
+    dense = dense_reconstruct(views, model.points, dense_cfg, progress=True, photometric=photometric)
     run.done("dense", t0)
     write_cloud_ply(run.out / "dense" / "dense_points.ply", dense.cloud)
     report.add_section("dense", {"points": len(dense.cloud), "views": len(views), "skipped": dense.skipped,
                                  "voxel_m": dense.voxel_m, "seconds": round(run.timings["dense"], 1)})
+    if photometric.photometric:
+        report.add_section("dense", {"photometric": dense.photometric})
     print(f"  {len(dense.cloud)} points from {len(views)} views")
     t0 = time.perf_counter()
     if cfg.fig17_views > 0 and cfg.use_masks:

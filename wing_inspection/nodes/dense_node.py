@@ -23,7 +23,7 @@ import numpy as np
 from rclpy.node import Node
 
 from wing_inspection.core.cloud import write_cloud_ply
-from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, prepare_view
+from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, PhotometricConfig, prepare_view
 from wing_inspection.core.keyframes import scene_size, select_keyframes
 from wing_inspection.io.convert import (
     MessageConversionError,
@@ -69,9 +69,10 @@ class DenseNode(Node):
         super().__init__("dense_node", **node_kwargs)
         self.node_cfg = declare_config(self, DenseNodeConfig)
         self.cfg = declare_config(self, DenseConfig)
+        self.photometric_cfg = declare_config(self, PhotometricConfig)
         self.kit = RclpyKit()
         k = self.kit
-        self.rec = DenseReconstructor(self.cfg, log=lambda m: self.get_logger().info(m))
+        self.rec = DenseReconstructor(self.cfg, log=lambda m: self.get_logger().info(m), photometric=self.photometric_cfg)
         self.images: collections.OrderedDict = collections.OrderedDict()   # (ns, stamp) -> rgb
         self.masks: collections.OrderedDict = collections.OrderedDict()
         self.poses: dict = {}                                              # (ns, stamp) -> 4x4

@@ -16,14 +16,17 @@ MVS of its own, written for a laptop CPU. One module per concern:
   ``geo_depth_gsd``); its point is the mean of the agreeing back-projections (measured ones first).
 - :mod:`.fusion`: one point per voxel (auto: the ground sample distance) with mean colour and normal, the
   majority part label and the number of views; measured points before fills.
+- :mod:`.photometric`: where the drones carry a lamp, the shape of plain skin from its shading (normals per
+  surface sample, integrated into the fused surface); ``PhotometricConfig``, off by default.
 - :mod:`.reframe`: following a pose solver that keeps refining (a live flight).
 - :mod:`.reconstructor`: :class:`DenseReconstructor` (incremental) and :func:`dense_reconstruct` (a batch).
 """
 
 from wing_inspection.core.dense.config import DenseConfig, DenseError
 from wing_inspection.core.dense.holes import fill_depth_holes
+from wing_inspection.core.dense.photometric import PhotometricConfig
 from wing_inspection.core.dense.reconstructor import DenseReconstructor, dense_reconstruct
 from wing_inspection.core.dense.views import DenseResult, DenseView, DepthMap, prepare_view
 
 __all__ = ["DenseConfig", "DenseError", "DenseReconstructor", "DenseResult", "DenseView", "DepthMap",
-           "dense_reconstruct", "fill_depth_holes", "prepare_view"]
+           "PhotometricConfig", "dense_reconstruct", "fill_depth_holes", "prepare_view"]

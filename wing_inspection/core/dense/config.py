@@ -89,25 +89,6 @@ class DenseConfig:
         "help": "drop fused points with fewer neighbours within 3 voxels (0: off)"})
     min_mask_pixels: int = field(default=400, metadata={"help": "skip a view whose mask has fewer pixels"})
     depth_margin: float = field(default=0.15, metadata={"help": "widen the sparse points' depth range by this share"})
-    photometric: bool = field(default=False, metadata={
-        "help": "refine the skin's shape from its shading under the drones' own lamp (flights with a drone light; "
-                "see core/dense/photometric.py)"})
-    lamp_offset: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={
-        "help": "the lamp's position in the camera optical frame, in the poses' units (0 0 0: a ring light at the lens)"})
-    photometric_gamma: float = field(default=2.2, metadata={"help": "camera response: linear = (value / 255)^gamma"})
-    photometric_spacing: float = field(default=2.0, metadata={"help": "photometric samples: one per this many fusion voxels"})
-    photometric_min_views: int = field(default=8, metadata={"help": "fewest views a photometric sample is fitted from"})
-    photometric_highlight_deg: float = field(default=15.0, metadata={
-        "help": "views whose lamp-camera half vector lies within this angle of the normal see the lamp's highlight "
-                "and are left out (deg)"})
-    photometric_max_residual: float = field(default=0.08, metadata={
-        "help": "largest RMS shading residual of a good fit, relative to the albedo"})
-    photometric_stereo_weight: float = field(default=0.1, metadata={
-        "help": "how strongly the refined surface keeps to stereo where stereo measured texture (per neighbour step)"})
-    photometric_fill_weight: float = field(default=0.01, metadata={
-        "help": "the same on stereo's fills of textureless skin: lower lets the shading shape wider dents"})
-    photometric_confidence: float = field(default=0.6, metadata={
-        "help": "confidence given to the points the shading measured (0..1)"})
     device: str = field(default="auto", metadata={"help": "cpu, cuda or auto"})
     threads: int = field(default=0, metadata={
         "help": "torch CPU threads (0: torch's default); on CPU that many views are worked on at a time"})

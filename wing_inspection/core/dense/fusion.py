@@ -37,11 +37,12 @@ class Fusion:
             tree = cKDTree(cloud.points)
             counts = tree.query_ball_point(cloud.points, 3 * voxel, return_length=True, workers=-1)
             cloud = cloud.select(counts > self.cfg.outlier_neighbors)
-        if self.cfg.photometric and len(cloud):
+        if self.photometric.photometric and len(cloud):
             from wing_inspection.core.dense.photometric import refine_with_lamp
 
             maps = {self.views[i].name: dm for i, dm in self.depth_maps.items()}
-            cloud, self.photometric_stats = refine_with_lamp(cloud, self.views, maps, self.cfg, voxel, self.log)
+            cloud, self.photometric_stats = refine_with_lamp(cloud, self.views, maps, self.photometric, voxel,
+                                                             self.cfg.min_ncc, self.log)
         return cloud
 
     def auto_voxel(self) -> float:

@@ -21,12 +21,38 @@ model does not bend the part. Samples that the fit measured count as measured po
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from wing_inspection.core.cloud import LabelledCloud
+
+
+@dataclass(frozen=True)
+class PhotometricConfig:
+    """Options of the photometric step (ROS parameters of dense_node, ``config/dense_node.yaml``)."""
+
+    photometric: bool = field(default=False, metadata={
+        "help": "refine the skin's shape from its shading under the drones' own lamp (flights with a drone light; "
+                "see core/dense/photometric.py)"})
+    lamp_offset: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={
+        "help": "the lamp's position in the camera optical frame, in the poses' units (0 0 0: a ring light at the lens)"})
+    photometric_gamma: float = field(default=2.2, metadata={"help": "camera response: linear = (value / 255)^gamma"})
+    photometric_spacing: float = field(default=2.0, metadata={"help": "photometric samples: one per this many fusion voxels"})
+    photometric_min_views: int = field(default=8, metadata={"help": "fewest views a photometric sample is fitted from"})
+    photometric_highlight_deg: float = field(default=15.0, metadata={
+        "help": "views whose lamp-camera half vector lies within this angle of the normal see the lamp's highlight "
+                "and are left out (deg)"})
+    photometric_max_residual: float = field(default=0.08, metadata={
+        "help": "largest RMS shading residual of a good fit, relative to the albedo"})
+    photometric_stereo_weight: float = field(default=0.1, metadata={
+        "help": "how strongly the refined surface keeps to stereo where stereo measured texture (per neighbour step)"})
+    photometric_fill_weight: float = field(default=0.01, metadata={
+        "help": "the same on stereo's fills of textureless skin: lower lets the shading shape wider dents"})
+    photometric_confidence: float = field(default=0.6, metadata={
+        "help": "confidence given to the points the shading measured (0..1)"})
+
 
 _CHUNK = 20000   # samples fitted at a time (memory ~ views x chunk x 40 bytes)
 
@@ -194,8 +220,10 @@ def integrate_normals(points: np.ndarray, stereo_normals: np.ndarray, photo_norm
     return np.asarray(spsolve(M, A.T @ rhs))
 
 
-def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg, voxel: float, log=print) -> tuple[LabelledCloud, dict]:
-    """The photometric stage on a fused ``cloud`` (see the module doc); returns the refined cloud and its figures."""
+def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: PhotometricConfig, voxel: float,
+                     min_ncc: float = 0.5, log=print) -> tuple[LabelledCloud, dict]:
+    """The photometric step on a fused ``cloud`` (see the module doc); points of confidence ``min_ncc`` or more
+    are stereo's measurements. Returns the refined cloud and its figures."""
     stats = {"samples": 0, "measured": 0}
     if not len(cloud) or cloud.parts is None or voxel <= 0:
         return cloud, stats
@@ -220,7 +248,7 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg, voxel: 
         fits.append(fit_shading(I, Ldir, E, Vdir, m[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
                                 cfg.photometric_max_residual))
     fit = PhotometricFit(*[np.concatenate([getattr(f, k) for f in fits]) for k in PhotometricFit.__dataclass_fields__])
-    measured = conf >= cfg.min_ncc
+    measured = conf >= min_ncc
     h = np.zeros(len(centres))
     # the anchor: strong where stereo measured texture, weak on fills; in units of one edge's weight
     anchor = np.where(measured, cfg.photometric_stereo_weight, cfg.photometric_fill_weight)

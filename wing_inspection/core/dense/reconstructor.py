@@ -15,6 +15,7 @@ from wing_inspection.core.dense.consistency import Consistency
 from wing_inspection.core.dense.fusion import Fusion
 from wing_inspection.core.dense.holes import HoleFilling, fill_depth_holes
 from wing_inspection.core.dense.hull import HullFilling
+from wing_inspection.core.dense.photometric import PhotometricConfig
 from wing_inspection.core.dense.reframe import Reframing
 from wing_inspection.core.dense.sources import SourceSelection
 from wing_inspection.core.dense.sweep import sweep_by_part
@@ -27,7 +28,7 @@ _TORCH_THREADS = threading.Lock()   # one parallel section at a time sets torch'
 class DenseReconstructor(SourceSelection, HoleFilling, HullFilling, Consistency, Fusion, Reframing):
     """Holds views and their depth maps; incremental: add views, compute depths, fuse what is ready."""
 
-    def __init__(self, cfg: DenseConfig = DenseConfig(), log=None) -> None:
+    def __init__(self, cfg: DenseConfig = DenseConfig(), log=None, photometric: PhotometricConfig | None = None) -> None:
         import torch
 
         if cfg.window % 2 == 0 or cfg.window < 3:
@@ -35,6 +36,8 @@ class DenseReconstructor(SourceSelection, HoleFilling, HullFilling, Consistency,
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.cfg = cfg
+        self.photometric = photometric if photometric is not None else PhotometricConfig()
+        self.photometric_stats: dict = {}
         self.device = resolve_device(cfg.device, DenseError)
         self.views: list[DenseView] = []
         self.depth_maps: dict[int, DepthMap] = {}
@@ -202,15 +205,15 @@ class DenseReconstructor(SourceSelection, HoleFilling, HullFilling, Consistency,
                                          [self.views[j].name for j in dm.sources], "seconds": round(dm.seconds, 2)}
                     for i, dm in sorted(self.depth_maps.items())}
         return DenseResult(cloud, {self.views[i].name: dm for i, dm in sorted(self.depth_maps.items())}, dict(self.skipped),
-                           per_view, time.perf_counter() - t0, voxel)
+                           per_view, time.perf_counter() - t0, voxel, dict(self.photometric_stats))
 
 
 def dense_reconstruct(views: list[DenseView], points: np.ndarray | None, cfg: DenseConfig = DenseConfig(),
-                      progress: bool = False, log=None) -> DenseResult:
+                      progress: bool = False, log=None, photometric: PhotometricConfig | None = None) -> DenseResult:
     """Depth maps for ``views`` (sources among them), consistency check, voxel fusion (see the package doc)."""
     if not views:
         raise DenseError("no views to reconstruct")
-    rec = DenseReconstructor(cfg, log)
+    rec = DenseReconstructor(cfg, log, photometric)
     for v in views:
         rec.add_view(v)
     if points is not None:

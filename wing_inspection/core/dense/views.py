@@ -4,7 +4,7 @@ normals from a depth map."""
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -116,6 +116,7 @@ class DenseResult:
     per_view: dict[str, dict]
     seconds: float
     voxel_m: float
+    photometric: dict = field(default_factory=dict)   # the photometric step's figures (empty: it did not run)
 
 
 def normals_from_depth(depth: np.ndarray, v: DenseView) -> np.ndarray:
