@@ -120,3 +120,42 @@ def test_detectability_map_follows_the_measured_noise_and_says_where_nothing_was
     p = reference.vertices[np.flatnonzero(left)[0]]
     assert dmap.at(p, reference, 20.0, np.array([0, 0, 1.0])) is not None
     assert dmap.at(p, reference, 20.0, np.array([0, 0, -1.0])) is None
+
+
+def test_the_lamp_brings_back_a_dent_on_plain_skin_in_a_rendered_flight():
+    """Module 5 on a simulated flight with the drones' lamp (truth poses): stereo carries the skin over a dent
+    in a plain panel; the photometric step measures it."""
+    from wing_inspection.core.dense import DenseConfig, PhotometricConfig, dense_reconstruct, prepare_view
+    from wing_inspection.core.dense.photometric import refine_with_lamp
+    from wing_inspection.core.geometry import sample_surface, signed_distance
+    from wing_inspection.sim.aircraft import DamageSpec, apply_geometric_damage
+    from wing_inspection.sim.flight import SimConfig, build_flight_scene, render_flight
+
+    dent = DamageSpec("dent", Part.LEFT_WING, 0.62, 0.5, radius_m=0.032, depth_m=0.004)
+    cfg = SimConfig.from_preset("demo", seed=6, drones=1, images_per_drone=24, width=480, height=360,
+                                damage=(dent,), drone_light=True)
+    scene, ref, damages = build_flight_scene(cfg)
+    fl = render_flight(cfg, scene)
+    views = [prepare_view(f.image_id, r.rgb, cam, f.cam_from_world, r.part) for f, cam, r in fl]
+    sparse, _ = sample_surface(apply_geometric_damage(ref, damages), 2000, np.random.default_rng(0))
+    res = dense_reconstruct(views, sparse, DenseConfig(threads=2))
+    lit, stats = refine_with_lamp(res.cloud, views, res.depth_maps, PhotometricConfig(photometric=True), res.voxel_m)
+    d = damages[0]
+    for cloud in (res.cloud, lit):
+        assert len(cloud) == len(res.cloud)
+    rel = lit.points - d.center_m
+    r = np.linalg.norm(rel - np.outer(rel @ d.normal, d.normal), axis=1)
+    near_top = (lit.parts == int(Part.LEFT_WING)) & (np.abs(rel @ d.normal) < 0.015)
+    core = near_top & (r < 0.3 * d.radius_m)
+    ring = (lit.parts == int(Part.LEFT_WING)) & (r > 1.6 * d.radius_m) & (r < 3 * d.radius_m) & (np.abs(rel @ d.normal) < 0.02)
+    before = signed_distance(res.cloud.points, ref)[0]
+    after = signed_distance(lit.points, ref)[0]
+    measured_before = res.cloud.confidence >= 0.3
+    print(f"stats {stats}; dent core: before {1000 * np.median(before[core]):.2f} mm "
+          f"({measured_before[core].mean():.2f} measured), after {1000 * np.median(after[core]):.2f} mm; "
+          f"skin around it: {1000 * np.median(np.abs(before[ring])):.2f} -> {1000 * np.median(np.abs(after[ring])):.2f} mm")
+    assert stats["measured_share"] > 0.6
+    assert core.sum() > 30 and np.median(after[core]) < -0.55 * d.depth_m             # the dent, measured
+    assert np.median(after[core]) < np.median(before[core]) - 0.2 * d.depth_m         # deeper than stereo had it
+    assert (lit.confidence[core] >= 0.3).mean() > 0.8                                   # and counted as measured
+    assert np.median(np.abs(after[ring])) < np.median(np.abs(before[ring])) + 0.0002    # the skin around stays put
