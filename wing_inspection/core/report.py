@@ -40,6 +40,7 @@ SECTION_TITLES = {
     "mesh": "Module 6 — Poisson mesh",
     "alignment": "Alignment to the reference",
     "deviation": "Deviation from the reference",
+    "detectability": "Detectability — the shallowest dent each patch of skin could have shown",
 }
 FINDING_KEYS = ("part", "center_m", "depth_mm", "area_mm2", "extent_mm", "confidence", "kind")
 
@@ -160,6 +161,20 @@ def _kv(data: dict, depth: int = 0) -> str:
     return f"<table class='kv'>{rows}</table>"
 
 
+def _detectability_html(data: dict) -> str:
+    """The map's per-part summary as one table (the cells stay in report.json)."""
+    rows = []
+    for part, entry in data.get("parts", {}).items():
+        for key, v in entry.items():
+            if not key.startswith("r") or not isinstance(v, dict):
+                continue
+            rows.append({"part": part, "dent radius": key[1:], "area m2": entry.get("area_m2"),
+                         **{k.replace("le_", "<= ").replace("_", " "): v[k] for k in v}})
+    head = {k: v for k, v in data.items() if k not in ("parts", "cells")}
+    head["cells"] = f"{len(data.get('cells', []))} (in report.json: per cell its centre, assessed share, noise, depths)"
+    return _kv(head) + (_table(rows, list(rows[0])) if rows else "")
+
+
 def _html(doc: dict, blobs: dict[str, list[tuple[str, bytes]]]) -> str:
     css = ("body{font-family:sans-serif;margin:24px;color:#222;max-width:1400px}h1{margin-bottom:0}"
            "table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;"
@@ -191,7 +206,7 @@ def _html(doc: dict, blobs: dict[str, list[tuple[str, bytes]]]) -> str:
             continue
         parts.append(f"<h2>{html.escape(SECTION_TITLES.get(name, name))}</h2>")
         if data:
-            parts.append(_kv(data))
+            parts.append(_detectability_html(data) if name == "detectability" else _kv(data))
         for caption, png in figs:
             b64 = base64.b64encode(png).decode("ascii")
             parts.append(f"<div class='fig'><img src='data:image/png;base64,{b64}' alt='{html.escape(caption)}'>"
