@@ -85,10 +85,20 @@ def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, over
     t0 = time.perf_counter()
     result = run_pipeline(bag, run_dir, pcfg, board=(board["cols"], board["rows"], board["square_m"]))
     t_run = time.perf_counter() - t0
+    return grade_flight(sim_dir, cfg, result["inspection"], name, light) | {"sim_s": round(t_sim, 1),
+                                                                           "run_s": round(t_run, 1)}
+
+
+def grade_flight(sim_dir: Path, cfg: SimConfig, inspection: dict, name: str, light: bool) -> dict:
+    """One flight's damages against its report's findings and detectability map."""
     truth = load_truth(sim_dir)
     reference = read_ply(sim_dir / "truth" / "aircraft_reference.ply")
-    findings = result["inspection"]["findings"]
-    dmap = result["inspection"].get("detectability")
+    built = build_aircraft(cfg.aircraft)   # the same mesh with its surface coordinates (the panel layout)
+    if len(built.vertices) != len(reference.vertices):
+        raise RuntimeError("the reference PLY does not match the simulator's aircraft")
+    reference.surface_uv = built.surface_uv
+    findings = inspection["findings"]
+    dmap = inspection.get("detectability")
     damages = truth["damage"]["damages"]
     rows = grade_against_map(findings, damages, dmap, reference, 0.01) if dmap is not None else []
     for row, d in zip(rows, [d for d in damages if d["kind"] in ("dent", "bump")], strict=True):
@@ -97,8 +107,8 @@ def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, over
     plain = plain_panel(reference)
     mdd = dmap.mdd_mm[min(dmap.mdd_mm)] if dmap is not None else np.full(len(reference.vertices), np.nan)
     skin_plain = plain & np.isfinite(mdd)
-    return {"name": name, "seed": seed, "light": light, "damages": len(rows), "rows": rows,
-            "false": [findings[i] for i in fm.false], "sim_s": round(t_sim, 1), "run_s": round(t_run, 1),
+    return {"name": name, "seed": cfg.seed, "light": light, "damages": len(rows), "rows": rows,
+            "false": [findings[i] for i in fm.false],
             "plain_median_mm": float(np.median(mdd[skin_plain])) if skin_plain.any() else None,
             "plain_assessed_share": float(skin_plain.sum() / max(plain.sum(), 1)),
             "summary": dmap.summary if dmap is not None else None}

@@ -2,8 +2,8 @@
 findings would have shown there, from what was measured there; ``None`` where the skin was not assessed.
 
 The reference surface is cut into cells of ``cell_mm`` per part and facing (a wing's upper and lower skin are
-different cells). Each reference vertex takes the deviation of the nearest assessed vertex of the aligned mesh
-(within ``reach_mm``): the same field that the findings are cut from (measured points only, local baseline
+different cells). Each reference vertex takes the deviation of the assessed vertex of the aligned mesh nearest along
+the skin (within ``reach_mm``, facing the same way): the same field that the findings are cut from (measured points only, local baseline
 removed, edges and junctions left out). Per cell:
 
 - ``assessed_share``: area share of the cell with a deviation; under ``min_assessed_share`` the cell is not
@@ -38,7 +38,8 @@ class DetectabilityConfig:
     radii_mm: tuple[float, ...] = field(default=(20.0, 35.0), metadata={
         "help": "dent radii the minimum detectable depth is given for (mm)"})
     reach_mm: float = field(default=4.0, metadata={
-        "help": "a reference vertex takes the deviation of the nearest mesh vertex within this distance (mm)"})
+        "help": "a reference vertex takes the deviation of the mesh vertex nearest along the skin within this "
+                "distance (mm; at any depth up to 12 mm below or above it)"})
     min_assessed_share: float = field(default=0.6, metadata={
         "help": "cells with a smaller assessed area share are not assessed (0..1)"})
     noise_margin: float = field(default=2.0, metadata={"help": "local noise sigmas added to the needed depth"})
@@ -111,15 +112,21 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
     ref_quiet = np.zeros(len(Vr), bool)
     if have.any():
         idx = np.flatnonzero(have)
-        k = min(8, len(idx))
-        d, nn = cKDTree(aligned.vertices[idx]).query(Vr, k=k, distance_upper_bound=cfg.reach_mm / 1000.0)
+        k = min(16, len(idx))
+        reach = cfg.reach_mm / 1000.0
+        # candidates within the reach along the skin plus the depth of a deep dent (the mesh lies in it)
+        d, nn = cKDTree(aligned.vertices[idx]).query(Vr, k=k, distance_upper_bound=reach + 0.012)
         d, nn = d.reshape(len(Vr), k), nn.reshape(len(Vr), k)
-        # the nearest mesh vertex facing the same way: a thin wing's upper skin says nothing of its lower one
-        an = aligned.vertex_normals()[idx[np.minimum(nn, len(idx) - 1)]]
-        same = np.isfinite(d) & (np.einsum("nkd,nd->nk", an, reference.vertex_normals()) > 0.5)
-        first = np.argmax(same, axis=1)
-        hit = same[np.arange(len(Vr)), first]
-        pick = idx[nn[np.arange(len(Vr)), first][hit]]
+        cand = idx[np.minimum(nn, len(idx) - 1)]
+        rn = reference.vertex_normals()
+        off = aligned.vertices[cand] - Vr[:, None]
+        tangential = np.linalg.norm(off - np.einsum("nkd,nd->nk", off, rn)[..., None] * rn[:, None], axis=2)
+        # facing the same way (a thin wing's upper skin says nothing of its lower one), near along the skin
+        ok = np.isfinite(d) & (np.einsum("nkd,nd->nk", aligned.vertex_normals()[cand], rn) > 0.5) & (tangential <= reach)
+        tangential = np.where(ok, tangential, np.inf)
+        first = np.argmin(tangential, axis=1)
+        hit = ok[np.arange(len(Vr)), first]
+        pick = cand[np.arange(len(Vr)), first][hit]
         ref_dev[hit] = deviation_m[pick]
         ref_quiet[hit] = quiet[pick]
     cell = _cells(reference, cfg.cell_mm / 1000.0)
