@@ -2,9 +2,9 @@
 findings would have shown there, from what was measured there; ``None`` where the skin was not assessed.
 
 The reference surface is cut into cells of ``cell_mm`` per part and facing (a wing's upper and lower skin are
-different cells). Each reference vertex takes the deviation of the assessed vertex of the aligned mesh nearest along
-the skin (within ``reach_mm``, facing the same way): the same field that the findings are cut from (measured points only, local baseline
-removed, edges and junctions left out). Per cell:
+different cells). Each reference vertex takes the deviation of the assessed vertex of the aligned mesh nearest
+along the skin (within ``reach_mm``, facing the same way): the same field that the findings are cut from
+(measured points only, local baseline removed, edges and junctions left out). Per cell:
 
 - ``assessed_share``: area share of the cell with a deviation; under ``min_assessed_share`` the cell is not
   assessed (``None``): holes, skin no camera saw, fills without a measurement, edge zones. Within an assessed
