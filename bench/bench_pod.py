@@ -1,12 +1,12 @@
 """Probability of detection: simulated flights with dents and bumps at random places, end to end.
 
 Each flight is the demo's (2 drones x 36 images, board calibration, estimated poses, the shipped segmenter)
-with damage drawn at random over every part (depth and radius uniform in --depth-mm and --radius-mm, on plain
-panels and across panel lines alike), flown with the drones' lamp (the dense stage's photometric step on) or
-without it; undamaged flights of other seeds count the false findings. Per damage: its depth, radius, whether
-a panel line crosses it, the report's detectability map at its place and whether a finding matched it. Prints
-the table, the POD curve against depth and against depth / map value, the map's median on plain panels, and
-writes OUT/pod.json and OUT/pod.png.
+with damage drawn at random over every part's skin that the drones see (depth and radius uniform in --depth-mm
+and --radius-mm, on plain panels and across panel lines alike; not on skin facing the floor), flown with the
+drones' lamp (the dense stage's photometric step on) or without it; undamaged flights of other seeds count the
+false findings. Per damage: its depth, radius, whether a panel line crosses it, the report's detectability map
+at its place and whether a finding matched it. Prints the table, the POD curve against depth and against
+depth / map value, the map's median on plain panels, and writes OUT/pod.json and OUT/pod.png.
 
     python bench/bench_pod.py --out /tmp/pod --lit 301,302,303 --unlit 301 --undamaged 401,402,403,404,405
 
@@ -35,7 +35,8 @@ LINE_CLEAR_M = 0.004               # a vertex this far from every panel line lie
 
 
 def draw_damage(seed: int, n: int, depth_mm: tuple[float, float], radius_mm: tuple[float, float]):
-    """``n`` non-overlapping damages at random places (at least 20 mm between their rims)."""
+    """``n`` non-overlapping damages at random places of the skin the flight sees (at least 20 mm between their
+    rims; none on skin facing the floor, which drones flying above never image)."""
     params = AircraftParams()
     reference = build_aircraft(params)
     rng = np.random.default_rng([seed, 77])
@@ -46,6 +47,8 @@ def draw_damage(seed: int, n: int, depth_mm: tuple[float, float], radius_mm: tup
         depth, radius = (depth_mm[0] / 1000, depth_mm[1] / 1000), (radius_mm[0] / 1000, radius_mm[1] / 1000)
         spec = random_damage(rng, params, 1, depth, radius)[0]
         d = place_damage(reference, [spec])[0]
+        if d.normal[2] < -0.2:   # skin facing the floor: the drones fly above it and never see it
+            continue
         if all(np.linalg.norm(d.center_m - o.center_m) > d.radius_m + o.radius_m + 0.02 for o in placed):
             specs.append(spec)
             placed.append(d)

@@ -55,6 +55,10 @@ class DeviationConfig:
     baseline_passes: int = field(default=1, metadata={
         "help": "passes of the local baseline (>= 1): later passes leave candidate damage out of the median, for "
                 "damage wider than half the baseline radius"})
+    local_noise_radius_mm: float = field(default=80.0, metadata={
+        "help": "a vertex is a candidate only beyond noise_factor robust standard deviations of the deviation "
+                "within this radius (mm) of it, as well as beyond the whole field's: skin measured worse than the "
+                "rest (a nose cone, a marking) needs a deeper departure (0: the whole field's only)"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -104,6 +108,7 @@ class DeviationResult:
     stats: dict[str, Any]
     elongated: list[dict] = field(default_factory=list)   # regions beyond tolerance too long for a finding
     flagged: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))   # vertices of every region
+    tolerance_m: np.ndarray | None = None   # per vertex: the departure a candidate needs (whole field and local noise)
 
 
 def find_regions(mesh: LabelledMesh, flag: np.ndarray, adjacency=None) -> list[np.ndarray]:
@@ -151,11 +156,13 @@ def edge_zone(reference: LabelledMesh, points: np.ndarray, margin: float, radius
     return np.isfinite(d)
 
 
-def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_vertices: int = 30) -> np.ndarray:
+def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_vertices: int = 30,
+                   spread: bool = False) -> np.ndarray:
     """The slowly varying part of the deviation field ``dev`` (NaN: unassessed) at every vertex: on anchors a
     third of ``radius`` apart, the median of the assessed deviations of the same part within ``radius`` whose
     normals face within 60 degrees of the anchor's (a wing's other skin, the fin beside the fuselage stay apart);
-    at each vertex the inverse-distance mean of the nearest such anchors (NaN where none reaches)."""
+    at each vertex the inverse-distance mean of the nearest such anchors (NaN where none reaches). With
+    ``spread``, the robust standard deviation (1.4826 MAD) there instead of the median: the local noise."""
     from scipy.spatial import cKDTree
 
     V = mesh.vertices
@@ -175,7 +182,8 @@ def local_baseline(mesh: LabelledMesh, dev: np.ndarray, radius: float, min_verti
         j = idx_ok[np.asarray(nb, int)]
         j = j[(part[j] == part[a]) & (N[j] @ N[a] > 0.5)]
         if len(j) >= min_vertices:
-            aval[k] = np.median(dev[j])
+            med = np.median(dev[j])
+            aval[k] = 1.4826 * np.median(np.abs(dev[j] - med)) if spread else med
     good = np.isfinite(aval)
     anchors, aval = anchors[good], aval[good]
     if not len(anchors):
@@ -321,16 +329,17 @@ def _smooth_field(dev: np.ndarray, adj, iterations: int) -> np.ndarray:
     return dev
 
 
-def _departures(aligned: LabelledMesh, dev: np.ndarray, tol: float, cfg: DeviationConfig, areas, support, views,
+def _departures(aligned: LabelledMesh, dev: np.ndarray, tol: np.ndarray, cfg: DeviationConfig, areas, support, views,
                 measured, adj) -> tuple[list[dict], list[dict], np.ndarray]:
-    """Dents and bumps beyond ``tol``: (compact ones, the findings; elongated ones; the vertices of both)."""
+    """Dents and bumps beyond ``tol`` (per vertex): (compact ones, the findings; elongated ones; the vertices of
+    both)."""
     findings, elongated, flagged = [], [], []
     for sign, kind in ((-1, "dent"), (1, "bump")):
         signed = np.nan_to_num(sign * dev, nan=0.0)
         # hysteresis: regions grow over everything beyond half the tolerance, and count when their core
         # (beyond the tolerance) is big enough; one damage stays one finding instead of fragments
         for region in find_regions(aligned, signed > 0.5 * tol, adj):
-            core = region[signed[region] > tol]
+            core = region[signed[region] > tol[region]]
             if len(core) < cfg.min_vertices or areas[core].sum() * 1e6 < cfg.min_area_mm2:
                 continue
             f = _finding(aligned, region, dev, areas, kind, support, views, measured, adj)
@@ -377,7 +386,11 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         baseline_abs = np.abs(base[have & np.isfinite(dev)]) * 1000
         dev = np.where(have, dev - np.where(have, base, 0.0), dev)
     sigma, tol = _tolerance(dev, cfg)
-    findings, elongated, flagged = _departures(aligned, dev, tol, cfg, areas, support, views, measured, adj)
+    tol_v = np.full(len(V), tol)
+    if cfg.local_noise_radius_mm > 0:
+        local = local_baseline(aligned, dev, cfg.local_noise_radius_mm / 1000.0, spread=True)
+        tol_v = np.maximum(tol_v, cfg.noise_factor * np.nan_to_num(local, nan=0.0))
+    findings, elongated, flagged = _departures(aligned, dev, tol_v, cfg, areas, support, views, measured, adj)
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
         findings += _paint_findings(aligned, mesh, reference, cfg, areas, support, views, adj)
     findings.sort(key=lambda f: -abs(f["depth_mm"]))
@@ -395,4 +408,5 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
                       "baseline_median_abs_mm": float(np.median(baseline_abs)),
                       "baseline_p90_abs_mm": float(np.percentile(baseline_abs, 90))})
     elongated.sort(key=lambda f: -abs(f["depth_mm"]))
-    return DeviationResult(aligned, dev, findings, al, stats, elongated, flagged)
+    stats["local_tolerance_median_mm"] = float(np.median(tol_v[np.isfinite(dev)]) * 1000) if np.isfinite(dev).any() else None
+    return DeviationResult(aligned, dev, findings, al, stats, elongated, flagged, tol_v)
