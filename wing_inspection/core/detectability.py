@@ -11,10 +11,10 @@ along the skin (within ``reach_mm``, facing the same way): the same field that t
   cell, the vertices without a deviation are not assessed either (the per-vertex map and the part summaries).
 - ``noise_mm``: 1.4826 MAD of the cell's deviation, the vertices of findings and elongated regions left out
   (they are what is being looked for, not noise); never less than the whole field's.
-- the minimum detectable depth for radius ``r``: the finder flags a region when its core beyond the effective
-  tolerance ``tol`` covers ``min_area_mm2``; for the dent profile ``(1 - (d/r)^2)^2`` that needs a depth of
-  ``tol / (1 - A_min / (pi r^2))^2``, plus ``noise_margin`` local noise sigmas so that noise does not break the
-  core, divided by the share of the true depth the surface reproduces (``depth_recovery``, measured by
+- the minimum detectable depth for radius ``r``: the finder flags a region when its core beyond the tolerance
+  ``tol`` there (the whole field's, or the local noise's where that is larger) covers ``min_area_mm2``; for the
+  dent profile ``(1 - (d/r)^2)^2`` that needs a depth of ``tol / (1 - A_min / (pi r^2))^2``, plus
+  ``noise_margin`` local noise sigmas so that noise does not break the core, divided by the share of the true depth the surface reproduces (``depth_recovery``, measured by
   ``bench/bench_pod.py``).
 
 Per part, the report gives the area share assessed to 2, 3 and 5 mm and the share not assessed.
@@ -93,10 +93,11 @@ def required_depth_mm(tol_mm: float, noise_mm: float, radius_mm: float, min_area
     return (tol_mm / (1 - share) ** 2 + cfg.noise_margin * noise_mm) / max(cfg.depth_recovery, 1e-6)
 
 
-def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_m: np.ndarray, tol_m: float,
+def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_m: np.ndarray, tol_m,
                       sigma_m: float, min_area_mm2: float, damage_vertices: np.ndarray | None = None,
                       cfg: DetectabilityConfig = DetectabilityConfig()) -> DetectabilityMap:
-    """The map (module doc) of ``deviation_m`` on the ``aligned`` mesh (reference frame)."""
+    """The map (module doc) of ``deviation_m`` on the ``aligned`` mesh (reference frame); ``tol_m`` the finder's
+    tolerance, one value or one per aligned vertex."""
     from scipy.spatial import cKDTree
 
     from wing_inspection.core.deviation import vertex_areas
@@ -110,6 +111,8 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
     Vr = reference.vertices
     ref_dev = np.full(len(Vr), np.nan)
     ref_quiet = np.zeros(len(Vr), bool)
+    tol_all = np.broadcast_to(np.asarray(tol_m, float), (len(aligned.vertices),))
+    ref_tol = np.full(len(Vr), float(np.median(tol_all)) if len(tol_all) else 0.0)
     if have.any():
         idx = np.flatnonzero(have)
         k = min(16, len(idx))
@@ -129,13 +132,14 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
         pick = cand[np.arange(len(Vr)), first][hit]
         ref_dev[hit] = deviation_m[pick]
         ref_quiet[hit] = quiet[pick]
+        ref_tol[hit] = tol_all[pick]
     cell = _cells(reference, cfg.cell_mm / 1000.0)
     areas = vertex_areas(reference)
     n_cells = int(cell.max()) + 1 if len(cell) else 0
     area_c = np.bincount(cell, areas, n_cells)
     assessed_c = np.bincount(cell, areas * np.isfinite(ref_dev), n_cells)
     share_c = assessed_c / np.maximum(area_c, 1e-18)
-    tol_mm, floor_mm = tol_m * 1000.0, sigma_m * 1000.0
+    floor_mm = sigma_m * 1000.0
     mdd = {float(r): np.full(len(Vr), np.nan) for r in cfg.radii_mm}
     order = np.argsort(cell, kind="stable")
     bounds = np.searchsorted(cell[order], np.arange(n_cells + 1))
@@ -146,6 +150,8 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
         row = {"cell": c, "part": part.label, "center_m": [round(float(x), 4) for x in Vr[members].mean(0)],
                "area_mm2": round(float(area_c[c]) * 1e6, 1), "assessed_share": round(float(share_c[c]), 3)}
         vals = ref_dev[members][ref_quiet[members]] * 1000.0
+        seen = np.isfinite(ref_dev[members])
+        row["tolerance_mm"] = round(float(np.median(ref_tol[members][seen])) * 1000.0, 3) if seen.any() else None
         row["noise_mm"] = None
         if part != Part.BACKGROUND and share_c[c] >= cfg.min_assessed_share and len(vals) >= 5:
             row["noise_mm"] = round(max(1.4826 * float(np.median(np.abs(vals - np.median(vals)))), floor_mm), 3)
@@ -162,8 +168,8 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
         row["mdd_mm"] = {}
         for r in cfg.radii_mm:
             need = None
-            if row["noise_mm"] is not None:
-                need = required_depth_mm(tol_mm, row["noise_mm"], r, min_area_mm2, cfg)
+            if row["noise_mm"] is not None and row["tolerance_mm"] is not None:
+                need = required_depth_mm(row["tolerance_mm"], row["noise_mm"], r, min_area_mm2, cfg)
                 mdd[float(r)][members] = need
             row["mdd_mm"][f"{r:g}"] = round(need, 2) if need is not None and np.isfinite(need) else None
         out_rows.append(row)

@@ -140,7 +140,8 @@ def _detectability(dev, reference: LabelledMesh, dev_cfg: DeviationConfig, det_c
     from wing_inspection.core.detectability import detectability_map, mdd_colors
     from wing_inspection.core.mesh import write_ply
 
-    dmap = detectability_map(reference, dev.mesh, dev.deviation_m, dev.stats["effective_tolerance_mm"] / 1000.0,
+    tol = dev.tolerance_m if dev.tolerance_m is not None else dev.stats["effective_tolerance_mm"] / 1000.0
+    dmap = detectability_map(reference, dev.mesh, dev.deviation_m, tol,
                              dev.stats["noise_sigma_mm"] / 1000.0, dev_cfg.min_area_mm2, dev.flagged, det_cfg)
     r0 = float(det_cfg.radii_mm[0])
     cols = mdd_colors(dmap.mdd_mm[r0])
