@@ -14,8 +14,8 @@ along the skin (within ``reach_mm``, facing the same way): the same field that t
 - the minimum detectable depth for radius ``r``: the finder flags a region when its core beyond the tolerance
   ``tol`` there (the whole field's, or the local noise's where that is larger) covers ``min_area_mm2``; for the
   dent profile ``(1 - (d/r)^2)^2`` that needs a depth of ``tol / (1 - A_min / (pi r^2))^2``, plus
-  ``noise_margin`` local noise sigmas so that noise does not break the core, divided by the share of the true depth the surface reproduces (``depth_recovery``, measured by
-  ``bench/bench_pod.py``).
+  ``noise_margin`` local noise sigmas so that noise does not break the core, divided by the share of the true
+  depth the surface reproduces (``depth_recovery``, measured by ``bench/bench_pod.py``).
 
 Per part, the report gives the area share assessed to 2, 3 and 5 mm and the share not assessed.
 """
