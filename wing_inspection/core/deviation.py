@@ -57,8 +57,9 @@ class DeviationConfig:
                 "damage wider than half the baseline radius"})
     local_noise_radius_mm: float = field(default=80.0, metadata={
         "help": "a vertex is a candidate only beyond noise_factor robust standard deviations of the deviation "
-                "within this radius (mm) of it, as well as beyond the whole field's: skin measured worse than the "
-                "rest (a nose cone, a marking) needs a deeper departure (0: the whole field's only)"})
+                "within this radius (mm) of it (departures beyond twice the tolerance left out), as well as beyond "
+                "the whole field's: skin measured worse than the rest (a nose cone, a marking) needs a deeper "
+                "departure (0: the whole field's only)"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -388,7 +389,9 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
     sigma, tol = _tolerance(dev, cfg)
     tol_v = np.full(len(V), tol)
     if cfg.local_noise_radius_mm > 0:
-        local = local_baseline(aligned, dev, cfg.local_noise_radius_mm / 1000.0, spread=True)
+        # the noise around a vertex, departures beyond twice the tolerance left out (damage is not noise)
+        quiet = np.where(np.abs(np.nan_to_num(dev, nan=np.inf)) <= 2 * tol, dev, np.nan)
+        local = local_baseline(aligned, quiet, cfg.local_noise_radius_mm / 1000.0, spread=True)
         tol_v = np.maximum(tol_v, cfg.noise_factor * np.nan_to_num(local, nan=0.0))
     findings, elongated, flagged = _departures(aligned, dev, tol_v, cfg, areas, support, views, measured, adj)
     if reference.vertex_colors is not None and mesh.vertex_colors is not None:
