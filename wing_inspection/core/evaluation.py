@@ -255,7 +255,7 @@ def grade_against_map(findings: list[Mapping], damages: list[Mapping], dmap, ref
     the nearest stated radius, the skin facing its way; None: not assessed), whether a finding matched it, and
     whether the map said it should (``expected``: deeper than the map's value)."""
     fm = evaluate_findings(findings, damages, match_radius_m)
-    found = {did for _, did in fm.matched}
+    found = {did: findings[fi] for fi, did in fm.matched}
     rows = []
     for d in damages:
         if d["kind"] not in ("dent", "bump"):
@@ -266,5 +266,6 @@ def grade_against_map(findings: list[Mapping], damages: list[Mapping], dmap, ref
         rows.append({"id": d["id"], "kind": d["kind"], "part": d["part"], "depth_mm": round(depth_mm, 2),
                      "radius_mm": round(1000.0 * float(d["radius_m"]), 1),
                      "map_mm": None if value is None else round(value, 2), "found": d["id"] in found,
+                     "finding_depth_mm": abs(float(found[d["id"]]["depth_mm"])) if d["id"] in found else None,
                      "expected": value is not None and depth_mm > value})
     return rows
