@@ -303,3 +303,34 @@ def test_a_wide_dent_is_sized_against_the_skin_beside_it(aircraft):
     assert abs(found[0]["depth_mm"] + 6.0) < 0.6, found
     one_pass = near(DeviationConfig(baseline_passes=1))
     assert len(one_pass) == 1 and one_pass[0]["depth_mm"] > found[0]["depth_mm"] + 0.4, one_pass
+
+
+def test_skin_measured_worse_than_the_rest_needs_a_deeper_departure(aircraft):
+    """Where the surface is rough (a nose cone or a marking that stereo and shading measure worse: here an egg
+    crate of +-2 mm, 60 mm period, over a 180 mm patch of the right wing), the whole field's tolerance makes findings of the
+    roughness (11 when written); the local noise (``local_noise_radius_mm``) raises the tolerance there (2 left,
+    at the patch's rim where the 80 mm ball is half quiet skin), and a 3 mm dent on quiet skin is still found."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 200_000, 0.0003, 21)
+    centre = _press_dent(cloud, 0.15, 0.03, 0.003)
+    p, n = cloud.points, cloud.normals
+    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
+    rough_c = p[top[np.argmin(np.abs(p[top, 1] + 0.36) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
+    patch = (cloud.parts == 2) & (n[:, 2] > 0.5) & (np.linalg.norm(p - rough_c, axis=1) < 0.09)
+    q = p[patch] - rough_c
+    crate = 0.002 * np.sin(2 * np.pi * q[:, 0] / 0.06) * np.sin(2 * np.pi * q[:, 1] / 0.06)
+    p[patch] += crate[:, None] * n[patch]
+    mesh, _ = poisson_mesh(cloud)
+
+    def split(cfg):
+        res = compare_to_reference(mesh, ref, cfg, cloud)
+        rough = [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - rough_c) < 0.1]
+        dent = [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - centre) < 0.02]
+        return rough, dent, res
+
+    rough_whole, dent, _ = split(DeviationConfig(local_noise_radius_mm=0))
+    rough, dent_local, res = split(DeviationConfig())
+    assert len(rough_whole) >= 3 and len(dent) == 1, rough_whole      # the roughness reads as damage
+    assert len(rough) <= len(rough_whole) // 3, rough                   # most of it no longer does
+    assert len(dent_local) == 1 and abs(dent_local[0]["depth_mm"] + 3.0) < 0.6, dent_local
+    assert res.tolerance_m is not None and res.stats["local_tolerance_median_mm"] == pytest.approx(1.2, abs=0.05)
