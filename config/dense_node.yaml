@@ -67,7 +67,10 @@ dense_node:
     photometric_gamma: 2.2
     photometric_spacing: 2.0
     photometric_min_views: 8
+    photometric_max_incidence_deg: 75.0
     photometric_highlight_deg: 15.0
+    photometric_min_spread: 0.08
+    photometric_max_tilt_deg: 45.0
     photometric_max_residual: 0.08
     photometric_stereo_weight: 0.1
     photometric_fill_weight: 0.01

@@ -41,9 +41,15 @@ class PhotometricConfig:
     photometric_gamma: float = field(default=2.2, metadata={"help": "camera response: linear = (value / 255)^gamma"})
     photometric_spacing: float = field(default=2.0, metadata={"help": "photometric samples: one per this many fusion voxels"})
     photometric_min_views: int = field(default=8, metadata={"help": "fewest views a photometric sample is fitted from"})
+    photometric_max_incidence_deg: float = field(default=75.0, metadata={
+        "help": "views that see the skin more obliquely than this are left out (deg from the normal)"})
     photometric_highlight_deg: float = field(default=15.0, metadata={
         "help": "views whose lamp-camera half vector lies within this angle of the normal see the lamp's highlight "
                 "and are left out (deg)"})
+    photometric_min_spread: float = field(default=0.08, metadata={
+        "help": "least spread of a sample's lamp directions (standard deviation of the unit vectors, second axis)"})
+    photometric_max_tilt_deg: float = field(default=45.0, metadata={
+        "help": "a fitted normal further than this from the stereo surface's is refused (deg)"})
     photometric_max_residual: float = field(default=0.08, metadata={
         "help": "largest RMS shading residual of a good fit, relative to the albedo"})
     photometric_stereo_weight: float = field(default=0.1, metadata={
@@ -141,10 +147,12 @@ def sample_shading(points: np.ndarray, normals: np.ndarray, views, depth_maps: d
 
 
 def fit_shading(I: np.ndarray, Ldir: np.ndarray, E: np.ndarray, Vdir: np.ndarray, prior_normals: np.ndarray,
-                min_views: int, highlight_deg: float, max_residual: float, iterations: int = 5) -> PhotometricFit:
+                min_views: int, highlight_deg: float, max_residual: float, iterations: int = 5,
+                min_spread: float = 0.08, max_tilt_deg: float = 45.0) -> PhotometricFit:
     """Per sample, ``I = b + E (g . l)`` by IRLS (Huber at 1.5 robust sigma), highlights left out (see the module
-    doc). ``ok``: at least ``min_views`` samples kept, a well-spread set of lamp directions, a normal within 45 deg
-    of the prior, and an RMS residual below ``max_residual`` of the albedo."""
+    doc). ``ok``: at least ``min_views`` samples kept, lamp directions spread by at least ``min_spread`` (the
+    standard deviation of their unit vectors across the second axis), a normal within ``max_tilt_deg`` of the
+    prior, and an RMS residual below ``max_residual`` of the albedo."""
     V, N = I.shape
     seen = np.isfinite(I)
     scale = np.nanmedian(np.where(seen, E, np.nan)) if seen.any() else 1.0
@@ -180,8 +188,8 @@ def fit_shading(I: np.ndarray, Ldir: np.ndarray, E: np.ndarray, Vdir: np.ndarray
     mean = Lw.sum(0) / np.maximum(used, 1)[:, None]
     cov -= np.einsum("ni,nj->nij", mean, mean)
     spread = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, 1], 0, None))   # second-smallest: two tilt axes
-    ok = ((used >= min_views) & (albedo > 0) & (rel < max_residual) & (spread > 0.08)
-          & (np.einsum("nd,nd->n", n_est, prior_normals) > np.cos(np.radians(45))))
+    ok = ((used >= min_views) & (albedo > 0) & (rel < max_residual) & (spread > min_spread)
+          & (np.einsum("nd,nd->n", n_est, prior_normals) > np.cos(np.radians(max_tilt_deg))))
     n_out = np.where(ok[:, None], n_est, np.nan)
     return PhotometricFit(n_out, albedo, x[:, 0], used, rel, ok)
 
@@ -244,9 +252,10 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: Photome
     for c0 in range(0, len(centres), _CHUNK):
         sl = slice(c0, c0 + _CHUNK)
         I, Ldir, E, Vdir = sample_shading(centres[sl], m[sl], views, depth_maps, np.asarray(cfg.lamp_offset, float),
-                                          cfg.photometric_gamma, 3.0 * spacing)
+                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg)
         fits.append(fit_shading(I, Ldir, E, Vdir, m[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
-                                cfg.photometric_max_residual))
+                                cfg.photometric_max_residual, min_spread=cfg.photometric_min_spread,
+                                max_tilt_deg=cfg.photometric_max_tilt_deg))
     fit = PhotometricFit(*[np.concatenate([getattr(f, k) for f in fits]) for k in PhotometricFit.__dataclass_fields__])
     measured = conf >= min_ncc
     h = np.zeros(len(centres))
