@@ -9,6 +9,7 @@ at its place and whether a finding matched it. Prints the table, the POD curve a
 depth / map value, the map's median on plain panels, and writes OUT/pod.json and OUT/pod.png.
 
     python bench/bench_pod.py --out /tmp/pod --lit 301,302,303 --unlit 301 --undamaged 401,402,403,404,405
+    (add e.g. --set inspection_node.local_noise_radius_mm=80 to measure an option)
 
 Flights and runs are cached under OUT (delete a folder to run it again).
 """

@@ -328,8 +328,8 @@ def test_skin_measured_worse_than_the_rest_needs_a_deeper_departure(aircraft):
         dent = [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - centre) < 0.02]
         return rough, dent, res
 
-    rough_whole, dent, _ = split(DeviationConfig(local_noise_radius_mm=0))
-    rough, dent_local, res = split(DeviationConfig())
+    rough_whole, dent, _ = split(DeviationConfig())
+    rough, dent_local, res = split(DeviationConfig(local_noise_radius_mm=80))
     assert len(rough_whole) >= 3 and len(dent) == 1, rough_whole      # the roughness reads as damage
     assert len(rough) <= len(rough_whole) // 3, rough                   # most of it no longer does
     assert len(dent_local) == 1 and abs(dent_local[0]["depth_mm"] + 3.0) < 0.6, dent_local

@@ -55,7 +55,7 @@ class DeviationConfig:
     baseline_passes: int = field(default=1, metadata={
         "help": "passes of the local baseline (>= 1): later passes leave candidate damage out of the median, for "
                 "damage wider than half the baseline radius"})
-    local_noise_radius_mm: float = field(default=80.0, metadata={
+    local_noise_radius_mm: float = field(default=0.0, metadata={
         "help": "a vertex is a candidate only beyond noise_factor robust standard deviations of the deviation "
                 "within this radius (mm) of it (departures beyond twice the tolerance left out), as well as beyond "
                 "the whole field's: skin measured worse than the rest (a nose cone, a marking) needs a deeper "
