@@ -100,18 +100,29 @@ def _pca_normals(points: np.ndarray, orient: np.ndarray, k: int = 16) -> np.ndar
     return n
 
 
+def linear_greys(views, gamma: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per view name: its grey image (uint8) and the same linearised by the camera response (float32)."""
+    lut = ((np.arange(256) / 255.0) ** gamma).astype(np.float32)
+    out = {}
+    for v in views:
+        grey = cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY)
+        out[v.name] = (grey, lut[grey])
+    return out
+
+
 def sample_shading(points: np.ndarray, normals: np.ndarray, views, depth_maps: dict, lamp_offset: np.ndarray,
-                   gamma: float, depth_tol: float, max_incidence_deg: float = 75.0):
+                   gamma: float, depth_tol: float, max_incidence_deg: float = 75.0, greys: dict | None = None):
     """Linearised grey value ``I [V x N]`` (NaN: not seen), lamp direction ``l [V x N x 3]``, inverse-square
     irradiance ``E [V x N]`` and view direction ``v [V x N x 3]`` of every sample in every view whose depth map
-    (the stereo surface, fills included) puts the sample in front."""
+    (the stereo surface, fills included) puts the sample in front. ``greys``: :func:`linear_greys` of the views
+    (computed here when not given)."""
     V, N = len(views), len(points)
     I = np.full((V, N), np.nan, np.float32)
     Ldir = np.zeros((V, N, 3), np.float32)
     Vdir = np.zeros((V, N, 3), np.float32)
     E = np.zeros((V, N), np.float32)
     cos_max = np.cos(np.radians(max_incidence_deg))
-    lut = ((np.arange(256) / 255.0) ** gamma).astype(np.float32)
+    greys = greys if greys is not None else linear_greys(views, gamma)
     for k, v in enumerate(views):
         dm = depth_maps.get(v.name)
         if dm is None:
@@ -130,10 +141,8 @@ def sample_shading(points: np.ndarray, normals: np.ndarray, views, depth_maps: d
         lamp = v.R.T @ (lamp_offset - v.t)
         to_l = lamp - points
         dist_l = np.linalg.norm(to_l, axis=1)
-        grey = cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY)
-        raw = grey[ui[:, 1], ui[:, 0]]
-        ok &= raw < 250
-        lin = lut[grey]
+        grey, lin = greys[v.name]
+        ok &= grey[ui[:, 1], ui[:, 0]] < 250
         m = np.flatnonzero(ok)
         if not len(m):
             continue
@@ -249,10 +258,12 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: Photome
         np.maximum.at(conf, inv, cloud.confidence[skin].astype(float))
     m = _pca_normals(centres, orient)
     fits = []
+    greys = linear_greys(views, cfg.photometric_gamma)   # once, not once per chunk
     for c0 in range(0, len(centres), _CHUNK):
         sl = slice(c0, c0 + _CHUNK)
         I, Ldir, E, Vdir = sample_shading(centres[sl], m[sl], views, depth_maps, np.asarray(cfg.lamp_offset, float),
-                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg)
+                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg,
+                                          greys)
         fits.append(fit_shading(I, Ldir, E, Vdir, m[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
                                 cfg.photometric_max_residual, min_spread=cfg.photometric_min_spread,
                                 max_tilt_deg=cfg.photometric_max_tilt_deg))
