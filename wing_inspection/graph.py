@@ -222,7 +222,7 @@ class _Processes:
         self.env = dict(os.environ)
         self.env.setdefault("ROS_LOG_DIR", str(out / "logs" / "ros"))
         self.env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
-        self.out, self.procs, self.player = out, [], None
+        self.out, self.procs, self.player, self.log = out, [], None, log
         self.client = None
 
     def attach(self, client) -> None:
@@ -270,7 +270,7 @@ class _Processes:
         return out
 
     def stop(self) -> dict[str, int | None]:
-        return _stop_all(self.procs)
+        return _stop_all(self.procs, log=self.log)
 
 
 class _InProcess:
@@ -504,7 +504,11 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
         rclpy.try_shutdown()
     bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
     if bad:
-        raise GraphError("nodes failed at shutdown: " + ", ".join(f"{n} (exit code {c})" for n, c in bad.items()))
+        logs = {p.name: p.log for p in getattr(backend, "procs", [])}
+        tails = "".join(f"\n--- {n}: last lines of {logs[n]}\n" + logs[n].read_text(errors="replace")[-2500:]
+                        for n in bad if n in logs and logs[n].exists())
+        raise GraphError("nodes failed at shutdown: " + ", ".join(f"{n} (exit code {c})" for n, c in bad.items())
+                         + tails)
     result["report"] = str(out / "report" / "report.html")
     try:  # the last report's own errors (no reference overlap, empty cloud...): the caller exits non-zero on them
         result["report_errors"] = json.loads((out / "report" / "report.json").read_text()).get("errors", [])
@@ -518,12 +522,15 @@ def _exe_name(p: NodeProc) -> str:
     return Path(p.argv[0]).name
 
 
-def _stop_all(procs: list[NodeProc], timeout_s: float = 90.0) -> dict[str, int | None]:
-    """SIGINT to every running node (clean rclpy shutdown), SIGKILL after ``timeout_s``."""
+def _stop_all(procs: list[NodeProc], timeout_s: float = 90.0, log=None) -> dict[str, int | None]:
+    """SIGINT to every running node (clean rclpy shutdown); one still running after ``timeout_s`` gets SIGUSR1
+    (every thread's stack into its log, see :func:`wing_inspection.nodes.common.run_node`) and then SIGKILL.
+    Each node's time to exit goes to ``log`` when it took longer than 10 s."""
+    t0 = time.monotonic()
     for p in procs:
         if p.proc and p.proc.poll() is None:
             p.proc.send_signal(signal.SIGINT)
-    end = time.monotonic() + timeout_s
+    end = t0 + timeout_s
     codes: dict[str, int | None] = {}
     for p in procs:
         if not p.proc:
@@ -531,6 +538,16 @@ def _stop_all(procs: list[NodeProc], timeout_s: float = 90.0) -> dict[str, int |
         try:
             codes[p.name] = p.proc.wait(timeout=max(0.1, end - time.monotonic()))
         except subprocess.TimeoutExpired:
+            if hasattr(signal, "SIGUSR1"):
+                p.proc.send_signal(signal.SIGUSR1)
+                try:
+                    codes[p.name] = p.proc.wait(timeout=3.0)
+                    continue
+                except subprocess.TimeoutExpired:
+                    pass
             p.proc.kill()
             codes[p.name] = p.proc.wait()
+        took = time.monotonic() - t0
+        if log is not None and took > 10:
+            log(f"[graph] {p.name} took {took:.0f} s to exit after SIGINT (code {codes[p.name]})")
     return codes

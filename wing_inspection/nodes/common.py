@@ -61,14 +61,27 @@ def best_effort_qos(depth: int = 5) -> Any:
     return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
+SHUTDOWN_WATCHDOG_S = 30.0
+
+
 def run_node(factory: Callable[[], Any], args: list[str] | None = None,
              after_spin: Callable[[Any], int] | None = None) -> int:
     """Standard node main: init, spin until shutdown or Ctrl-C, destroy, shutdown. Returns an exit code.
 
     ``factory`` builds the node; a :class:`~wing_inspection.errors.WingInspectionError` raised there
-    (bad bag, bad parameter) is reported in one line and gives exit code 2.
+    (bad bag, bad parameter) is reported in one line and gives exit code 2. ``after_spin`` (the node's last
+    work, e.g. a final report) runs before the node is destroyed.
+
+    Shutdown is bounded. Once ``after_spin`` is done the node's work is complete; if destroying the node and
+    shutting rclpy down then take longer than :data:`SHUTDOWN_WATCHDOG_S`, every thread's stack goes to stderr
+    with a warning and the process leaves with the exit code it had (a thread that needs the GIL); should a
+    native call hold the GIL, a C-level timer 15 s later writes the stacks and exits with code 1. Run as a
+    program (``args`` is None, the console scripts), the process leaves with ``os._exit`` once stdout and
+    stderr are flushed: the interpreter's own teardown of DDS, torch and OpenMP threads has nothing left to do
+    and is where a stuck native thread would hold the exit.
     """
     import threading
+    import time
 
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -87,6 +100,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     def on_signal(signum, frame) -> None:  # noqa: ARG001
         stop.set()
 
+    as_program = args is None
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
@@ -105,13 +119,39 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
         print(f"error: {err}", file=sys.stderr)
         code = 2
     finally:
-        if node is not None:
-            if after_spin is not None:
-                code = code or after_spin(node)
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if node is not None and after_spin is not None:
+            code = code or after_spin(node)
+        t0 = time.monotonic()
+        done = threading.Event()
+
+        def watchdog(exit_code: int) -> None:
+            if done.wait(SHUTDOWN_WATCHDOG_S):
+                return
+            print(f"warning: shutdown stuck for {SHUTDOWN_WATCHDOG_S:.0f} s after the node's work was done; "
+                  "every thread's stack follows, then the process exits", file=sys.stderr, flush=True)
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+            sys.stderr.flush()
+            os._exit(exit_code)
+
+        threading.Thread(target=watchdog, args=(code,), name="shutdown-watchdog", daemon=True).start()
+        faulthandler.dump_traceback_later(SHUTDOWN_WATCHDOG_S + 15.0, exit=True)
+        try:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            done.set()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        took = time.monotonic() - t0
+        if took > 5.0:
+            print(f"shutdown took {took:.1f} s (node destroyed, rclpy shut down)", file=sys.stderr)
+        if not as_program:
+            faulthandler.cancel_dump_traceback_later()
+    if as_program:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     return code
 
 
