@@ -23,3 +23,5 @@ calibration_node:
     outlier_factor: 2.5
     camera_name: camera
     workers: 2
+    image_transport: auto
+    input_depth: 50

@@ -75,3 +75,6 @@ dense_node:
     photometric_stereo_weight: 0.1
     photometric_fill_weight: 0.01
     photometric_confidence: 0.6
+    # camera inputs (nodes/inputs.py)
+    image_transport: auto
+    input_depth: 50

@@ -1,10 +1,6 @@
 # ROS 2 parameters of feature_node: FeatureNodeConfig (nodes/feature_node.py), FeatureConfig (core/features.py) and StreamPairConfig (core/pairs.py).
 feature_node:
   ros__parameters:
-    window: 2
-    retrieval_k: 1
-    cache_size: 40
-    queue_size: 16
     use_mask: false
     mask_wait_s: 1.0
     image_id_prefix: ''
@@ -30,3 +26,11 @@ feature_node:
     refine_min_ncc: 0.7
     consistency_px: 4.0
     verify_px: 0.0
+    window: 2
+    retrieval_k: 1
+    cache_size: 40
+    image_transport: auto
+    input_depth: 50
+    queue_size: 16
+    spool_mb: 4096.0
+    spool_dir: ''

@@ -1,7 +1,6 @@
 # ROS 2 parameters of segmentation_node: SegmentationNodeConfig, SegmentationConfig (nodes/segmentation_node.py; core/segmentation.py).
 segmentation_node:
   ros__parameters:
-    queue_size: 16
     publish_masked_image: true
     output_dir: ''
     overlay_every: 10
@@ -11,3 +10,8 @@ segmentation_node:
     resize_long_edge: 0
     device: auto
     threads: 0
+    image_transport: auto
+    input_depth: 50
+    queue_size: 16
+    spool_mb: 4096.0
+    spool_dir: ''

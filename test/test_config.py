@@ -35,11 +35,15 @@ def test_topic_mapping():
 
 
 @pytest.mark.parametrize("node_name,module,classes", [
-    ("calibration_node", "wing_inspection.nodes.calibration_node", ["CalibrationNodeConfig", "CalibrationConfig"]),
-    ("feature_node", "wing_inspection.nodes.feature_node", ["FeatureNodeConfig", "FeatureConfig", "StreamPairConfig"]),
+    ("calibration_node", "wing_inspection.nodes.calibration_node",
+     ["CalibrationNodeConfig", "CalibrationConfig", "CameraInputConfig"]),
+    ("feature_node", "wing_inspection.nodes.feature_node",
+     ["FeatureNodeConfig", "FeatureConfig", "StreamPairConfig", "CameraInputConfig", "BacklogConfig"]),
     ("pose_node", "wing_inspection.nodes.pose_node", ["PoseNodeConfig", "PoseConfig"]),
-    ("segmentation_node", "wing_inspection.nodes.segmentation_node", ["SegmentationNodeConfig", "SegmentationConfig"]),
-    ("dense_node", "wing_inspection.nodes.dense_node", ["DenseNodeConfig", "DenseConfig", "PhotometricConfig"]),
+    ("segmentation_node", "wing_inspection.nodes.segmentation_node",
+     ["SegmentationNodeConfig", "SegmentationConfig", "CameraInputConfig", "BacklogConfig"]),
+    ("dense_node", "wing_inspection.nodes.dense_node",
+     ["DenseNodeConfig", "DenseConfig", "PhotometricConfig", "CameraInputConfig"]),
     ("inspection_node", "wing_inspection.nodes.inspection_node",
      ["InspectionNodeConfig", "InspectionConfig", "MeshConfig", "DeviationConfig", "DetectabilityConfig"]),
 ])

@@ -18,6 +18,7 @@ from wing_inspection.io.bag import BagError, BagReader
 from wing_inspection.io.kit import RclpyKit
 from wing_inspection.io.playback import PlayerConfig, cdr_messages, map_topic, playable_topics
 from wing_inspection.nodes.common import best_effort_qos, declare_config, reliable_qos, run_node
+from wing_inspection.nodes.inputs import publisher
 
 
 class BagPlayerNode(Node):
@@ -38,7 +39,7 @@ class BagPlayerNode(Node):
         # so the pose and dense nodes' transient-local subscriptions match and late joiners still get it
         latched = reliable_qos(self.config.depth, transient_local=True)
         kit = RclpyKit()
-        self.pubs = {topic: self.create_publisher(kit.cls(typ), map_topic(topic, self.config),
+        self.pubs = {topic: publisher(self, kit.cls(typ), map_topic(topic, self.config),
                                                   latched if typ.endswith("/CameraInfo") else qos)
                      for topic, typ in self.topics.items()}
         self.published = 0

@@ -34,6 +34,7 @@ from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, model_to_camera_info
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.nodes.inputs import CameraInputConfig, publisher, subscribe_images
 
 
 @dataclass(frozen=True)
@@ -62,10 +63,11 @@ class CalibrationNode(Node):
         super().__init__("calibration_node", **node_kwargs)
         self.cfg = declare_config(self, CalibrationNodeConfig)
         self.calib_cfg = declare_config(self, CalibrationConfig)
+        self.input_cfg = declare_config(self, CameraInputConfig)
         self.kit = RclpyKit()
         self.camera: CameraModel | None = None
         self.result = None
-        self.pub = self.create_publisher(self.kit.cls("sensor_msgs/msg/CameraInfo"), "camera_info",
+        self.pub = publisher(self, self.kit.cls("sensor_msgs/msg/CameraInfo"), "camera_info",
                                          reliable_qos(depth=1, transient_local=True))
         self.views: list[tuple[str, np.ndarray, np.ndarray]] = []  # name, grey image, descriptor
         self._queue: collections.deque = collections.deque(maxlen=max(1, self.cfg.queue_size))  # drop-oldest
@@ -82,8 +84,7 @@ class CalibrationNode(Node):
             self._worker = threading.Thread(target=self._work, name="calibration", daemon=True)
             self._worker.start()
         if self.cfg.mode == "calibrate" or self.cfg.follow_images:
-            self.create_subscription(self.kit.cls("sensor_msgs/msg/Image"), "image_raw", self._on_image,
-                                     reliable_qos(depth=10))
+            subscribe_images(self, self.kit, "image_raw", self._on_image, self.input_cfg)
 
     # -- callbacks (short) -------------------------------------------------------------------
     def _on_image(self, msg) -> None:

@@ -162,3 +162,85 @@ def publish_status(node: Any, pub: Any, kit: Any, text: str, **fields: Any) -> N
 
     node.get_logger().info(text)
     pub.publish(kit.new("std_msgs/msg/String", {"data": status_data(node.get_name(), text, **fields)}))
+
+
+# ------------------------------------------------------------------ backlog and diagnostics
+
+
+@dataclasses.dataclass(frozen=True)
+class BacklogConfig:
+    """Where a node's images wait for its worker (parameters of the nodes with a per-image worker)."""
+
+    queue_size: int = dataclasses.field(default=16, metadata={
+        "help": "images waiting for the worker in memory; beyond them the spool on disk"})
+    spool_mb: float = dataclasses.field(default=4096.0, metadata={
+        "help": "disk for images beyond queue_size (MB; 0: none); only when it is full is an image refused "
+                "(counted as dropped on /diagnostics and in the report)"})
+    spool_dir: str = dataclasses.field(default="", metadata={
+        "help": "folder of the spool (empty: a fresh temporary folder, removed at shutdown)"})
+
+
+def ros_backlog(cfg: BacklogConfig, name: str) -> Any:
+    """A :class:`~wing_inspection.core.backlog.Backlog` of ``(tag, message)`` items; spooled ones are the
+    message's CDR bytes with its type and tag."""
+    import importlib
+    import json
+
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from wing_inspection.core.backlog import Backlog
+
+    def dump(item: tuple[str, Any]) -> bytes:
+        tag, msg = item
+        head = json.dumps([tag, type(msg).__module__, type(msg).__name__]).encode()
+        return len(head).to_bytes(4, "little") + head + serialize_message(msg)
+
+    def load(data: bytes) -> tuple[str, Any]:
+        n = int.from_bytes(data[:4], "little")
+        tag, module, cls_name = json.loads(data[4:4 + n])
+        cls = getattr(importlib.import_module(module), cls_name)
+        return tag, deserialize_message(data[4 + n:], cls)
+
+    return Backlog(max(int(cfg.queue_size), 1), int(cfg.spool_mb * 1e6), cfg.spool_dir or None, dump, load, name)
+
+
+class Diagnostics:
+    """``/diagnostics`` (diagnostic_msgs/DiagnosticArray, as diagnostic_updater sends it) once a second: one
+    DiagnosticStatus named ``<node>: <task>`` with the level, a message and key-values from ``collect()``,
+    which returns ``(level, message, {key: value})``; level 0 OK, 1 WARN, 2 ERROR."""
+
+    def __init__(self, node: Any, task: str, collect: Callable[[], tuple[int, str, dict[str, Any]]],
+                 period_s: float = 1.0) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from wing_inspection.nodes.inputs import publisher
+
+        self.node, self.task, self.collect = node, task, collect
+        self.pub = publisher(node, DiagnosticArray, "/diagnostics", reliable_qos(10))
+        self.errors = 0
+        self.last_error = ""
+        self.timer = node.create_timer(period_s, self.publish)
+
+    def error(self, text: str) -> None:
+        """Count an error (a message that could not be used) and keep its text for the next status."""
+        self.errors += 1
+        self.last_error = text
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        try:
+            level, message, values = self.collect()
+        except Exception as err:  # a status must never take the node down
+            level, message, values = 2, f"status failed: {type(err).__name__}: {err}", {}
+        values = {**values, "errors": self.errors}
+        if self.errors and level == 0:
+            level = 1
+        if self.last_error:
+            values["last_error"] = self.last_error
+        st = DiagnosticStatus(level=bytes([level]), name=f"{self.node.get_fully_qualified_name()}: {self.task}",
+                              message=message, hardware_id=self.node.get_fully_qualified_name(),
+                              values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.node.get_clock().now().to_msg()
+        self.pub.publish(arr)

@@ -36,6 +36,7 @@ from wing_inspection.io.convert import (
 )
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
+from wing_inspection.nodes.inputs import CameraInputConfig, publisher, subscribe_camera_info, subscribe_images, subscription
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,7 @@ class DenseNode(Node):
         self.node_cfg = declare_config(self, DenseNodeConfig)
         self.cfg = declare_config(self, DenseConfig)
         self.photometric_cfg = declare_config(self, PhotometricConfig)
+        self.input_cfg = declare_config(self, CameraInputConfig)
         self.kit = RclpyKit()
         k = self.kit
         self.rec = DenseReconstructor(self.cfg, log=lambda m: self.get_logger().info(m), photometric=self.photometric_cfg)
@@ -86,22 +88,20 @@ class DenseNode(Node):
         self._dirty = False
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self.pub = self.create_publisher(k.cls("sensor_msgs/msg/PointCloud2"), "dense_points", reliable_qos(1, True))
-        self.pub_status = self.create_publisher(k.cls("std_msgs/msg/String"), "dense/status", reliable_qos(20, True))
+        self.pub = publisher(self, k.cls("sensor_msgs/msg/PointCloud2"), "dense_points", reliable_qos(1, True))
+        self.pub_status = publisher(self, k.cls("std_msgs/msg/String"), "dense/status", reliable_qos(20, True))
         image_cls = k.cls("sensor_msgs/msg/Image")
         for ns in self.node_cfg.cameras:
             ns = ns.strip("/")
-            self.create_subscription(image_cls, f"{ns}/image_raw", lambda m, ns=ns: self._on_image(ns, m),
-                                     reliable_qos(50))
+            subscribe_images(self, k, f"{ns}/image_raw", lambda m, ns=ns: self._on_image(ns, m), self.input_cfg)
             if self.cfg.use_masks:
-                self.create_subscription(image_cls, f"{ns}/parts/mask", lambda m, ns=ns: self._on_mask(ns, m),
-                                         reliable_qos(50))
-            self.create_subscription(k.cls("sensor_msgs/msg/CameraInfo"), f"{ns}/camera_info",
-                                     lambda m, ns=ns: self._on_camera_info(ns, m), reliable_qos(5, True))
-            self.create_subscription(k.cls("nav_msgs/msg/Path"), f"{ns}/path", lambda m, ns=ns: self._on_path(ns, m),
-                                     reliable_qos(5, True))
-        self.create_subscription(k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", self._on_sparse,
-                                 reliable_qos(1, True))
+                subscription(self, image_cls, f"{ns}/parts/mask", lambda m, ns=ns: self._on_mask(ns, m),
+                             reliable_qos(50))
+            subscribe_camera_info(self, k, f"{ns}/camera_info", lambda m, ns=ns: self._on_camera_info(ns, m))
+            subscription(self, k.cls("nav_msgs/msg/Path"), f"{ns}/path", lambda m, ns=ns: self._on_path(ns, m),
+                         reliable_qos(5, True))
+        subscription(self, k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", self._on_sparse,
+                     reliable_qos(1, True))
         self._worker = threading.Thread(target=self._work, name="dense", daemon=True)
         self._worker.start()
         self._status(f"waiting for posed images from {', '.join(self.node_cfg.cameras)} "

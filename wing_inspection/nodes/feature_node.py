@@ -1,6 +1,8 @@
 """feature_node (module 2): ``image_raw`` (+ optional ``parts/mask``) -> ``features`` and ``matches``.
 
-Inference runs on a worker thread fed by a bounded queue, so the executor never waits on the network.
+Inference runs on a worker thread fed by a backlog (memory, then a disk spool), so the executor never waits on
+the network and a slow CPU loses no image. Images come raw or compressed from any publisher's QoS
+(:mod:`wing_inspection.nodes.inputs`).
 Each new image is matched with the previous ``window`` images and with the ``retrieval_k`` most
 similar older images in a bounded cache (loops of the orbit), the rule of :mod:`wing_inspection.core.pairs`
 that the offline pipeline applies too; every pair goes out as one Matches.
@@ -30,7 +32,14 @@ from wing_inspection.core.pairs import StreamPairConfig, image_signature, stream
 from wing_inspection.io.convert import MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
-from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.nodes.common import BacklogConfig, Diagnostics, declare_config, reliable_qos, ros_backlog, run_node
+from wing_inspection.nodes.inputs import (
+    CameraInputConfig,
+    publisher,
+    subscribe_camera_info,
+    subscribe_images,
+    subscription,
+)
 
 STATS_EVERY_S = 5.0   # feature_stats.json: the longest its counts lag the stream
 
@@ -39,7 +48,6 @@ STATS_EVERY_S = 5.0   # feature_stats.json: the longest its counts lag the strea
 class FeatureNodeConfig:
     """Parameters of feature_node besides :class:`FeatureConfig`."""
 
-    queue_size: int = field(default=16, metadata={"help": "images waiting for the worker; the oldest is dropped"})
     use_mask: bool = field(default=False, metadata={"help": "drop keypoints outside parts/mask (same stamp)"})
     mask_wait_s: float = field(default=1.0, metadata={"help": "how long to wait for the mask of an image"})
     image_id_prefix: str = field(default="", metadata={"help": "prefix of image ids (default: the node namespace)"})
@@ -75,6 +83,8 @@ class FeatureNode(Node):
         self.node_cfg = declare_config(self, FeatureNodeConfig)
         self.cfg = declare_config(self, FeatureConfig)
         self.pairs = declare_config(self, StreamPairConfig)
+        self.input_cfg = declare_config(self, CameraInputConfig)
+        self.backlog_cfg = declare_config(self, BacklogConfig)
         self.refine = RefineConfig.from_features(self.cfg)
         self.kit = RclpyKit()
         self.extractor = make_extractor(self.cfg)  # load weights once, before any message
@@ -89,24 +99,23 @@ class FeatureNode(Node):
         self.cameras: dict[str, object] = {}   # namespace -> CameraModel of its latest camera_info
         self._warned_no_camera: set[str] = set()
         image_cls = self.kit.cls("sensor_msgs/msg/Image")
+        self.queue = ros_backlog(self.backlog_cfg, "features")
+        self.processed = 0
+        self.received = 0
+        self.diagnostics = Diagnostics(self, "features", self._health)
         for ns in streams:
             rel = (lambda name, ns=ns: f"{ns}/{name}" if ns else name)
-            self.pub_features[ns] = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Features"),
-                                                          rel("features"), reliable_qos(depth=50))
-            self.pub_matches[ns] = self.create_publisher(self.kit.cls("wing_inspection_msgs/msg/Matches"),
-                                                         rel("matches"), reliable_qos(depth=200))
-            self.create_subscription(image_cls, rel("image_raw"), lambda m, ns=ns: self._on_image(m, ns),
-                                     reliable_qos(50))
+            self.pub_features[ns] = publisher(self, self.kit.cls("wing_inspection_msgs/msg/Features"),
+                                              rel("features"), reliable_qos(depth=50))
+            self.pub_matches[ns] = publisher(self, self.kit.cls("wing_inspection_msgs/msg/Matches"),
+                                             rel("matches"), reliable_qos(depth=200))
+            subscribe_images(self, self.kit, rel("image_raw"), lambda m, ns=ns: self._on_image(m, ns), self.input_cfg)
             if self.cfg.verify_px > 0:
-                self.create_subscription(self.kit.cls("sensor_msgs/msg/CameraInfo"), rel("camera_info"),
-                                         lambda m, ns=ns: self._on_camera_info(m, ns), reliable_qos(10))
+                subscribe_camera_info(self, self.kit, rel("camera_info"), lambda m, ns=ns: self._on_camera_info(m, ns))
             if self.node_cfg.use_mask:
-                self.create_subscription(image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
-                                         reliable_qos(50))
+                subscription(self, image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
+                             reliable_qos(50))
         self.cache: collections.deque = collections.deque(maxlen=self.pairs.cache_size)
-        self.queue: collections.deque = collections.deque(maxlen=self.node_cfg.queue_size)
-        self.dropped = 0
-        self.processed = 0
         self.stats: dict[str, dict] = {}   # image id -> keypoints, seconds, matches per partner (output_dir)
         self._stats_dirty, self._stats_written = False, 0.0
         self._wake = threading.Event()
@@ -117,11 +126,16 @@ class FeatureNode(Node):
                                f"retrieval {self.pairs.retrieval_k}")
 
     def _on_image(self, msg, ns: str = "") -> None:
-        if len(self.queue) == self.queue.maxlen:
-            self.dropped += 1
-            self.get_logger().warning(f"worker behind: dropped the oldest image ({self.dropped} so far)")
-        self.queue.append((ns, msg))
+        self.received += 1
+        if not self.queue.put((ns, msg)):
+            self.get_logger().warning(f"backlog and spool full: image at {stamp_to_ns(msg.header.stamp)} ns dropped "
+                                      f"({self.queue.dropped} so far)")
         self._wake.set()
+
+    def _health(self) -> tuple[int, str, dict]:
+        st = self.queue.stats()
+        return (1 if st["dropped"] else 0), f"{self.processed}/{self.received} images with features, " \
+            f"{st['waiting']} waiting", {"received": self.received, "processed": self.processed, **st}
 
     def _on_camera_info(self, msg, ns: str = "") -> None:
         try:
@@ -152,13 +166,18 @@ class FeatureNode(Node):
             if not self._wake.wait(0.2):
                 continue
             self._wake.clear()
-            while self.queue and not self._stop.is_set():
-                ns, msg = self.queue.popleft()
+            while not self._stop.is_set():
+                item = self.queue.get()
+                if item is None:
+                    break
+                ns, msg = item
                 try:
                     self._process(msg, ns)
                 except (MessageConversionError, FeatureError) as err:
+                    self.diagnostics.error(f"image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
                     self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
                 except Exception as err:  # the worker must never die silently
+                    self.diagnostics.error(f"image at {stamp_to_ns(msg.header.stamp)} ns: {type(err).__name__}: {err}")
                     self.get_logger().error(f"features failed on image at {stamp_to_ns(msg.header.stamp)} ns "
                                             f"({type(err).__name__}: {err}); skipped")
                 self._write_stats()   # a backlog is worked off in this loop: its counts are due meanwhile too
@@ -229,6 +248,7 @@ class FeatureNode(Node):
         self._stop.set()
         self._worker.join(timeout=10)
         self._write_stats(force=True)
+        self.queue.close()
         super().destroy_node()
 
 

@@ -33,6 +33,7 @@ from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud
 from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
+from wing_inspection.nodes.inputs import publisher, subscription
 
 
 @dataclass(frozen=True)
@@ -79,14 +80,14 @@ class InspectionNode(Node):
         self._request = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self.pub_mesh = self.create_publisher(k.cls("visualization_msgs/msg/Marker"), "mesh", reliable_qos(1, True))
-        self.pub_report = self.create_publisher(k.cls("wing_inspection_msgs/msg/InspectionReport"),
+        self.pub_mesh = publisher(self, k.cls("visualization_msgs/msg/Marker"), "mesh", reliable_qos(1, True))
+        self.pub_report = publisher(self, k.cls("wing_inspection_msgs/msg/InspectionReport"),
                                                 "inspection/report", reliable_qos(5, True))
-        self.pub_status = self.create_publisher(k.cls("std_msgs/msg/String"), "inspection/status",
+        self.pub_status = publisher(self, k.cls("std_msgs/msg/String"), "inspection/status",
                                                 reliable_qos(20, True))
-        self.create_subscription(k.cls("sensor_msgs/msg/PointCloud2"), "dense_points", self._on_cloud,
+        subscription(self, k.cls("sensor_msgs/msg/PointCloud2"), "dense_points", self._on_cloud,
                                  reliable_qos(1, True))
-        self.create_subscription(k.cls("std_msgs/msg/Empty"), "inspection/request", lambda m: self._request.set(),
+        subscription(self, k.cls("std_msgs/msg/Empty"), "inspection/request", lambda m: self._request.set(),
                                  reliable_qos(5))
         self._worker = threading.Thread(target=self._work, name="inspection", daemon=True)
         self._worker.start()

@@ -42,6 +42,7 @@ from wing_inspection.io.convert import (
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
+from wing_inspection.nodes.inputs import publisher, subscribe_camera_info, subscription
 
 
 @dataclass(frozen=True)
@@ -86,19 +87,18 @@ class PoseNode(Node):
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self.pub_poses = self.create_publisher(k.cls("geometry_msgs/msg/PoseArray"), "poses", reliable_qos(5, True))
-        self.pub_points = self.create_publisher(k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", reliable_qos(1, True))
-        self.pub_status = self.create_publisher(k.cls("std_msgs/msg/String"), "poses/status", reliable_qos(20, True))
+        self.pub_poses = publisher(self, k.cls("geometry_msgs/msg/PoseArray"), "poses", reliable_qos(5, True))
+        self.pub_points = publisher(self, k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", reliable_qos(1, True))
+        self.pub_status = publisher(self, k.cls("std_msgs/msg/String"), "poses/status", reliable_qos(20, True))
         self.pub_paths = {}
         for ns in self.node_cfg.cameras:
             ns = ns.strip("/")
-            self.create_subscription(k.cls("wing_inspection_msgs/msg/Features"), f"{ns}/features", self._on_features,
+            subscription(self, k.cls("wing_inspection_msgs/msg/Features"), f"{ns}/features", self._on_features,
                                      reliable_qos(200))
-            self.create_subscription(k.cls("wing_inspection_msgs/msg/Matches"), f"{ns}/matches", self._on_matches,
+            subscription(self, k.cls("wing_inspection_msgs/msg/Matches"), f"{ns}/matches", self._on_matches,
                                      reliable_qos(500))
-            self.create_subscription(k.cls("sensor_msgs/msg/CameraInfo"), f"{ns}/camera_info",
-                                     lambda msg, ns=ns: self._on_camera_info(ns, msg), reliable_qos(5, True))
-            self.pub_paths[ns] = self.create_publisher(k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
+            subscribe_camera_info(self, k, f"{ns}/camera_info", lambda msg, ns=ns: self._on_camera_info(ns, msg))
+            self.pub_paths[ns] = publisher(self, k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
         self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
         self._worker.start()
         self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
