@@ -78,3 +78,4 @@ dense_node:
     # camera inputs (nodes/inputs.py)
     image_transport: auto
     input_depth: 50
+    latched_camera_info: true

@@ -31,6 +31,7 @@ feature_node:
     cache_size: 40
     image_transport: auto
     input_depth: 50
+    latched_camera_info: true
     queue_size: 16
     spool_mb: 4096.0
     spool_dir: ''

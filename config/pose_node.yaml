@@ -16,3 +16,4 @@ pose_node:
     seed: 0
     num_threads: 1
     multiple_models: false
+    latched_camera_info: true

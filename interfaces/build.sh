@@ -20,6 +20,7 @@ done
 export AMENT_PREFIX_PATH="$venv" CMAKE_PREFIX_PATH="$venv" PATH="$venv/bin:$PATH"
 rm -rf "$build"
 mkdir -p "$(dirname "$build")"
+touch "$(dirname "$build")/COLCON_IGNORE"   # a colcon workspace holding this repository must not crawl the build tree
 cmake -S "$here/wing_inspection_msgs" -B "$build" \
   -DCMAKE_INSTALL_PREFIX="$venv" -DCMAKE_BUILD_TYPE=Release \
   -DPython3_EXECUTABLE="$py" -DPYTHON_EXECUTABLE="$py" -DBUILD_TESTING=OFF >"$build.log" 2>&1 \

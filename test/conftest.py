@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+# a random domain, not one from the pid: runs started one after the other got neighbouring pids, one domain
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + int.from_bytes(os.urandom(2), "little") % 101))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="wing_ros_log_"))
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")  # node logs are read by the tests

@@ -99,6 +99,43 @@ def test_graph_end_to_end(small_flight, graph_run):
         assert (out / "logs" / f"{node}.log").stat().st_size > 0
 
 
+def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight, tmp_path):
+    """`graph --live`: no bag player; a separate driver process publishes as camera drivers do (sensor-data QoS,
+    best effort, volatile; camera_info with every image): drone1 JPEG CompressedImage, drone2 raw Image. Every
+    image is registered, nothing is dropped, and the run ends by itself once no image has come for --settle s."""
+    from helpers.ros import HELPERS
+
+    sim, cfg = small_flight
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "wing_inspection.cli", "graph", "--live", "drone1,drone2", "--no-calibrate",
+           "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "15",
+           "--timeout", "2400", "--params", str(sim / "params.yaml")]
+    graph = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    driver_log = tmp_path / "driver.log"
+    with open(driver_log, "w") as log:
+        driver = subprocess.Popen([sys.executable, str(HELPERS / "drone_driver.py"), str(bag_path_for(sim, "mcap")),
+                                   "drone1:compressed,drone2:raw", "0.5"], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        stdout, stderr = graph.communicate(timeout=3000)
+    finally:
+        driver.kill() if driver.poll() is None else None
+    assert graph.returncode == 0, stdout[-3000:] + stderr[-3000:] + driver_log.read_text()[-2000:]
+    assert driver.wait(timeout=60) == 0 and f"sent {cfg.drones * cfg.images_per_drone} images" in driver_log.read_text()
+    result = json.loads((out / "graph_result.json").read_text())
+    assert result["live"] is True and result["images"] == cfg.drones * cfg.images_per_drone, result
+    assert result["registered"] == cfg.drones * cfg.images_per_drone, result
+    assert "no new image for 15 s" in stdout
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["sections"]["poses"]["registered"] == cfg.drones * cfg.images_per_drone
+    inputs = report["sections"]["inputs"]
+    feats = next(v for k, v in inputs.items() if k.endswith("feature_node: features"))
+    assert int(feats["received"]) == int(feats["processed"]) == cfg.drones * cfg.images_per_drone, inputs
+    assert all(int(v.get("dropped", 0)) == 0 for v in inputs.values()), inputs
+    with BagReader(out / "outputs.mcap") as reader:
+        names = {t.name: t.count for t in reader.topics()}
+    assert names["/drone1/camera/parts/mask"] == names["/drone2/camera/parts/mask"] == cfg.images_per_drone, names
+
+
 def test_killed_node_is_named_with_its_exit_code(small_flight, tmp_path):
     sim, _ = small_flight
     out = tmp_path / "run"

@@ -47,6 +47,10 @@ class GraphConfig:
     """Options of ``wing-inspect graph``."""
 
     drones: int = field(default=0, metadata={"help": "drones to run (0: every /<drone>/camera/image_raw in the bag)"})
+    live: tuple[str, ...] = field(default=(), metadata={
+        "help": "live mode: these drones' /<drone>/camera/image_raw[/compressed] and camera_info from other "
+                "processes (drivers, ros2 bag play); no bag player. Ends on /inspection/finish or settle_s "
+                "without a new image once images have come"})
     reference_path: str = field(default="", metadata={"help": "reference mesh for the inspection node"})
     board: tuple[int, ...] = field(default=(9, 6), metadata={"help": "chessboard inner corners (cols, rows)"})
     square_m: float = field(default=0.022, metadata={"help": "chessboard square size (m)"})
@@ -54,7 +58,8 @@ class GraphConfig:
         "help": "calibrate each drone from its chessboard topic (else play the bag's camera_info)"})
     rate: float = field(default=1.0, metadata={
         "help": "bag playback rate: 1 as recorded (live-like), 0 as fast as DDS takes it (nodes may then miss images)"})
-    settle_s: float = field(default=20.0, metadata={"help": "quiet time after the bag that ends the run"})
+    settle_s: float = field(default=20.0, metadata={
+        "help": "quiet time after the bag (live: after the last image) that ends the run"})
     timeout_s: float = field(default=1800.0, metadata={"help": "give up after this long"})
     startup_timeout_s: float = field(default=120.0, metadata={"help": "longest wait for the nodes to come up"})
     record: bool = field(default=True, metadata={"help": "record every output topic into outputs.mcap"})
@@ -99,22 +104,57 @@ def _bin(name: str) -> str:
 
 @dataclass
 class NodeProc:
+    """One node of the plan: how ``graph`` starts it (``argv``) and what a launch file needs (executable,
+    namespace, parameter file, remappings)."""
+
     name: str
     argv: list[str]
     log: Path
     proc: subprocess.Popen | None = None
+    executable: str = ""
+    namespace: str = "/"
+    params_file: str = ""
+    remaps: tuple[str, ...] = ()
+
+
+IMAGE_TOPICS = ("camera/image_raw", "camera/image_raw/compressed")
 
 
 def _drones_in(bag: Path) -> tuple[list[str], dict[str, int]]:
-    """Drones with a ``/<drone>/camera/image_raw`` topic, and the message count of every topic."""
+    """Drones with a ``/<drone>/camera/image_raw`` (or ``image_raw/compressed``) topic, and the message count of
+    every topic."""
     from wing_inspection.io.bag import BagReader
     from wing_inspection.io.info import drone_of
 
     with BagReader(bag) as reader:
         topics = reader.image_topics()
         counts = {t.name: t.count for t in reader.topics()}
-    drones = sorted({drone_of(t) for t in topics if t.endswith("camera/image_raw")})
+    drones = sorted({drone_of(t) for t in topics if t.endswith(IMAGE_TOPICS)})
     return drones, counts
+
+
+def _camera_topic(d: str, topics: dict[str, int]) -> str:
+    """The drone's image topic in the bag: raw when it has one, else compressed."""
+    raw = f"/{d}/camera/image_raw"
+    return raw if raw in topics or f"{raw}/compressed" not in topics else f"{raw}/compressed"
+
+
+def check_drone_names(drones: list[str] | tuple[str, ...]) -> list[str]:
+    """Drone names as ROS name tokens (letters, digits, underscores, not starting with a digit)."""
+    import re
+
+    out = []
+    for d in drones:
+        d = d.strip().strip("/")
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", d):
+            raise GraphError(f"drone name {d!r} is not a ROS name token (letters, digits, _; not starting with a "
+                             "digit)", 2)
+        out.append(d)
+    if not out:
+        raise GraphError("--live needs at least one drone name", 2)
+    if len(set(out)) != len(out):
+        raise GraphError(f"drone names repeat: {', '.join(out)}", 2)
+    return out
 
 
 def _typed(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
@@ -129,13 +169,20 @@ def _typed(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any
     return out
 
 
-def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False) -> tuple[list[NodeProc], list[str]]:
+def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig,
+               in_process: bool = False) -> tuple[list[NodeProc], list[str]]:
     """The node processes (params files written) and the drones.
 
+    ``bag`` None: live mode (``cfg.live`` names the drones), no bag player; a calibration node per drone listens
+    on ``/<drone>/calibration/image_raw`` unless ``cfg.calibrate`` is off (the drivers' camera_info).
     ``in_process``: torch's thread count is one per process, so no node pins it (``threads`` 0), and the
     player does not shut the shared context down when the bag ends.
     """
-    drones, topics = _drones_in(bag)  # topics: name -> message count
+    if bag is None:
+        drones = check_drone_names(cfg.live)
+        topics = {f"/{d}/calibration/image_raw": 0 for d in drones} if cfg.calibrate else {}
+    else:
+        drones, topics = _drones_in(bag)  # topics: name -> message count
     if cfg.drones:
         drones = drones[: cfg.drones]
     if not drones:
@@ -161,7 +208,8 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
         argv = [_bin(exe), "--ros-args", "-r", f"__ns:={ns}", "--params-file", str(pfile)]
         for r in remaps:
             argv += ["-r", r]
-        procs.append(NodeProc(name, argv, out / "logs" / f"{name}.log"))
+        procs.append(NodeProc(name, argv, out / "logs" / f"{name}.log", executable=exe, namespace=ns,
+                              params_file=str(pfile), remaps=tuple(remaps)))
 
     for d in drones:
         calib_topic = f"/{d}/calibration/image_raw"
@@ -177,15 +225,20 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
                                                              "output_dir": str(out / "masks" / d)},
             ns=f"/{d}/camera")
     # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
-    add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000, "output_dir": str(out / "features")})
-    add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses")})
-    add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense")})
+    # live without calibration: camera_info comes only from the drivers (best effort), no latched subscription
+    info = {"latched_camera_info": False} if bag is None and not cfg.calibrate else {}
+    add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000, "output_dir": str(out / "features"),
+                                         **info})
+    add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses"), **info})
+    add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense"), **info})
     # the report gathers what the upstream nodes wrote (Fig. 10, 14, 15), as the offline pipeline's does
     upstream = [str(out / "calibration" / d) for d in drones if any(p.name == f"calibration_node_{d}" for p in procs)]
     upstream += [str(out / "features"), str(out / "poses")] + [str(out / "masks" / d) for d in drones]
     add("inspection_node", "inspection_node", {"reference_path": cfg.reference_path, "aircraft_id": cfg.aircraft_id,
                                                "output_dir": str(out / "report"), "upstream_dirs": upstream})
-    play = [f"/{d}/camera/image_raw" for d in drones]
+    if bag is None:
+        return procs, drones
+    play = [_camera_topic(d, topics) for d in drones]
     play += [f"/{d}/calibration/image_raw" for d in drones if cfg.calibrate and f"/{d}/calibration/image_raw" in topics]
     if not cfg.calibrate:
         play += [f"/{d}/camera/camera_info" for d in drones if f"/{d}/camera/camera_info" in topics]
@@ -195,11 +248,25 @@ def plan_graph(bag: Path, out: Path, cfg: GraphConfig, in_process: bool = False)
     return procs, drones
 
 
+def launch_plan(bag: str | Path | None, out: str | Path, cfg: GraphConfig) -> list[dict[str, Any]]:
+    """The graph's plan as ``launch_ros.actions.Node`` arguments (``launch/inspection.launch.py``): the same nodes,
+    namespaces, remappings and parameter files (written into ``out/params``) as ``wing-inspect graph``."""
+    procs, _ = plan_graph(Path(bag) if bag else None, Path(out), cfg)
+    nodes = []
+    for p in procs:
+        nodes.append({"package": "wing_inspection", "executable": p.executable,
+                      "namespace": p.namespace, "parameters": [p.params_file],
+                      "remappings": [tuple(r.split(":=", 1)) for r in p.remaps], "output": "screen"})
+    return nodes
+
+
 OUTPUT_TOPICS = [("/poses", "geometry_msgs/msg/PoseArray"), ("/sparse_points", "sensor_msgs/msg/PointCloud2"),
                  ("/dense_points", "sensor_msgs/msg/PointCloud2"), ("/mesh", "visualization_msgs/msg/Marker"),
                  ("/inspection/report", "wing_inspection_msgs/msg/InspectionReport"),
                  ("/poses/status", "std_msgs/msg/String"), ("/dense/status", "std_msgs/msg/String"),
-                 ("/inspection/status", "std_msgs/msg/String")]
+                 ("/inspection/status", "std_msgs/msg/String"),
+                 ("/inspection/findings", "visualization_msgs/msg/MarkerArray"),
+                 ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")]
 PER_DRONE_TOPICS = [("camera/parts/mask", "sensor_msgs/msg/Image"),
                     ("camera/features", "wing_inspection_msgs/msg/Features"),
                     ("camera/matches", "wing_inspection_msgs/msg/Matches"), ("camera/path", "nav_msgs/msg/Path"),
@@ -336,12 +403,14 @@ class _InProcess:
         return codes
 
 
-def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig(), log=print,
+def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphConfig(), log=print,
               in_process: bool = False) -> dict[str, Any]:
     """Run the graph on ``bag`` (see the module doc); raises :class:`GraphError` when a node fails.
 
-    ``in_process``: the same nodes with the same parameters, all in this process on one executor
-    (``wing-inspect run``) instead of one process each.
+    ``bag`` None: live mode on the drones of ``cfg.live`` (images from other processes). In both modes a
+    ``std_srvs/Trigger`` on ``/inspection/finish`` ends the run early: the graph works off what has arrived,
+    waits for the final report and answers with its path. ``in_process``: the same nodes with the same
+    parameters, all in this process on one executor (``wing-inspect run``) instead of one process each.
     """
     import rclpy
 
@@ -349,75 +418,121 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
     from wing_inspection.io.kit import RclpyKit, stamp_to_ns
     from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
 
-    bag, out = Path(bag), Path(out)
+    live = bag is None
+    if live:
+        check_drone_names(cfg.live)
+    else:
+        bag = Path(bag)
+        if not bag.exists():
+            raise GraphError(f"no bag at {bag}", 2)
+    out = Path(out)
     prepare_output(out, cfg.overwrite)
     procs, drones = plan_graph(bag, out, cfg, in_process=in_process)
-    counts = _drones_in(bag)[1]
-    total_images = sum(counts.get(f"/{d}/camera/image_raw", 0) for d in drones)
+    counts = {} if live else _drones_in(bag)[1]
+    total_images = sum(counts.get(_camera_topic(d, counts), 0) for d in drones)
     configure_ros_environment()
     tag = "[run]" if in_process else "[graph]"
     t0 = time.monotonic()
-    player = next(p for p in procs if p.name == "bag_player")
+    player = next((p for p in procs if p.name == "bag_player"), None)
     nodes = [p for p in procs if p is not player]
     backend = _InProcess(out, log) if in_process else _Processes(out, log)
     if not in_process:
         backend.start(nodes)
         log(f"{tag} {len(nodes)} nodes for {', '.join(drones)}; logs in {out / 'logs'}")
-    rclpy.init(args=[])
-    client = rclpy.create_node("graph_launcher")
-    backend.attach(client)
-    kit = RclpyKit()
-    state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "counts": {},
-             "status": {}}
-    writer = BagWriter(out / "outputs.mcap") if cfg.record else None
+    writer = None
+    try:
+        rclpy.init(args=[])
+        client = rclpy.create_node("graph_launcher")
+        backend.attach(client)
+        writer = BagWriter(out / "outputs.mcap") if cfg.record else None
+        kit = RclpyKit()
+        state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "counts": {},
+                 "status": {}, "pose_images": [], "diag": {}, "finish": None, "images_seen": 0, "last_image_t": 0.0}
 
-    def recorder(topic: str, typ: str):
-        def cb(raw: bytes) -> None:
-            state["last_activity"] = time.monotonic()
-            state["counts"][topic] = state["counts"].get(topic, 0) + 1
-            if writer is not None:
-                writer.write_raw(topic, typ, bytes(raw), time.time_ns())
-        return cb
+        def recorder(topic: str, typ: str):
+            def cb(raw: bytes) -> None:
+                if topic != "/diagnostics":   # once a second from every node: not a sign of progress
+                    state["last_activity"] = time.monotonic()
+                state["counts"][topic] = state["counts"].get(topic, 0) + 1
+                if writer is not None:
+                    writer.write_raw(topic, typ, bytes(raw), time.time_ns())
+            return cb
 
-    topics = list(OUTPUT_TOPICS) + [(f"/{d}/{t}", typ) for d in drones for t, typ in PER_DRONE_TOPICS]
-    latched = {"/poses", "/sparse_points", "/dense_points", "/mesh", "/inspection/report", "/poses/status",
-               "/dense/status", "/inspection/status"} | {f"/{d}/camera/path" for d in drones} | \
-        {f"/{d}/camera/camera_info" for d in drones}
-    for topic, typ in topics:
-        client.create_subscription(kit.cls(typ), topic, recorder(topic, typ),
-                                   reliable_qos(200, topic in latched), raw=True)
+        topics = list(OUTPUT_TOPICS) + [(f"/{d}/{t}", typ) for d in drones for t, typ in PER_DRONE_TOPICS]
+        latched = {"/poses", "/sparse_points", "/dense_points", "/mesh", "/inspection/report", "/poses/status",
+                   "/dense/status", "/inspection/status", "/inspection/findings"} | \
+            {f"/{d}/camera/path" for d in drones} | \
+            {f"/{d}/camera/camera_info" for d in drones}
+        from wing_inspection.nodes.inputs import sensor_qos
 
-    def on_report(msg) -> None:
-        state["reports"].append((time.monotonic(), stamp_to_ns(msg.header.stamp), len(msg.findings)))
+        for topic, typ in topics:
+            # live camera_info comes from drivers (best effort, volatile): a reliable reader would not match them
+            qos = sensor_qos(200) if live and topic.endswith("/camera_info") else reliable_qos(200, topic in latched)
+            client.create_subscription(kit.cls(typ), topic, recorder(topic, typ), qos, raw=True)
 
-    def on_dense(msg) -> None:
-        state["last_dense_ns"] = stamp_to_ns(msg.header.stamp)
-        state["last_dense_t"] = time.monotonic()
+        def on_report(msg) -> None:
+            state["reports"].append((time.monotonic(), stamp_to_ns(msg.header.stamp), len(msg.findings)))
 
-    def on_status(topic):
-        def cb(msg) -> None:
-            st = parse_status(msg.data)
-            state["status"][topic] = st["text"]
-            if topic == "/poses/status" and int(st.get("images", 0)) >= total_images:
-                state["pose_done_t"] = time.monotonic()
-            if topic == "/dense/status" and st.get("all_fused"):
-                state["dense_done_t"] = time.monotonic()
-        return cb
+        def on_dense(msg) -> None:
+            state["last_dense_ns"] = stamp_to_ns(msg.header.stamp)
+            state["last_dense_t"] = time.monotonic()
 
-    client.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report", on_report,
-                               reliable_qos(5, True))
-    client.create_subscription(kit.cls("sensor_msgs/msg/PointCloud2"), "/dense_points", on_dense, reliable_qos(1, True))
-    client.create_subscription(kit.cls("geometry_msgs/msg/PoseArray"), "/poses",
-                               lambda m: state.__setitem__("registered", len(m.poses)), reliable_qos(5, True))
-    for t in ("/poses/status", "/dense/status", "/inspection/status"):
-        client.create_subscription(kit.cls("std_msgs/msg/String"), t, on_status(t), reliable_qos(20, True))
-    request = client.create_publisher(kit.cls("std_msgs/msg/Empty"), "/inspection/request", reliable_qos(5))
+        def on_status(topic):
+            def cb(msg) -> None:
+                st = parse_status(msg.data)
+                state["status"][topic] = st["text"]
+                if topic == "/poses/status":
+                    state["pose_images"].append((time.monotonic(), int(st.get("images", 0))))
+                if topic == "/dense/status" and st.get("all_fused"):
+                    state["dense_done_t"] = time.monotonic()
+            return cb
 
-    def spin(seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            backend.spin_once(0.05)
+        client.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report", on_report,
+                                   reliable_qos(5, True))
+        client.create_subscription(kit.cls("sensor_msgs/msg/PointCloud2"), "/dense_points", on_dense, reliable_qos(1, True))
+        client.create_subscription(kit.cls("geometry_msgs/msg/PoseArray"), "/poses",
+                                   lambda m: state.__setitem__("registered", len(m.poses)), reliable_qos(5, True))
+        for t in ("/poses/status", "/dense/status", "/inspection/status"):
+            client.create_subscription(kit.cls("std_msgs/msg/String"), t, on_status(t), reliable_qos(20, True))
+        request = client.create_publisher(kit.cls("std_msgs/msg/Empty"), "/inspection/request", reliable_qos(5))
 
+        def on_diagnostics(msg) -> None:
+            for st in msg.status:
+                values = {kv.key: kv.value for kv in st.values}
+                state["diag"][st.name] = values
+                if st.name.endswith("feature_node: features"):
+                    seen = int(values.get("received", 0))
+                    if seen > state["images_seen"]:
+                        state["images_seen"], state["last_image_t"] = seen, time.monotonic()
+
+        client.create_subscription(kit.cls("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics", on_diagnostics,
+                                   reliable_qos(50))
+
+        from rclpy.task import Future
+
+        async def on_finish(req, response):  # noqa: ARG001  (Trigger's request is empty)
+            if state["finish"] is None:
+                state["finish"] = Future()
+                state["finish_t"] = time.monotonic()
+                log(f"{tag} /inspection/finish called: working off what has arrived, then the final report")
+            ok, message = await state["finish"]
+            response.success, response.message = ok, message
+            return response
+
+        from std_srvs.srv import Trigger
+
+        client.create_service(Trigger, "/inspection/finish", on_finish)
+        def spin(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                backend.spin_once(0.05)
+
+    except BaseException:   # no node outlives a launcher that could not start
+        backend.stop()
+        if writer is not None:
+            writer.close()
+        rclpy.try_shutdown()
+        raise
     result: dict[str, Any] = {"drones": drones, "out": str(out), "in_process": in_process}
     codes: dict[str, int | None] = {}
     try:
@@ -438,7 +553,8 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
                                  f"{', '.join(sorted(expected - have))}")
         # a node's name shows before its subscriptions exist (models load first): wait for every consumer of
         # the played topics, or a bag played at full speed is gone before the last one listens
-        consumers = {f"/{d}/camera/image_raw": 3 for d in drones}   # segmentation, feature and dense nodes
+        consumers = {(f"/{d}/camera/image_raw" if live else _camera_topic(d, counts)): 3   # segmentation, features,
+                     for d in drones}                                                       # dense
         consumers.update({f"/{d}/calibration/image_raw": 1 for d in drones
                           if any(p.name == f"calibration_node_{d}" for p in nodes)})
         while True:
@@ -450,9 +566,14 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             if time.monotonic() > deadline:
                 raise GraphError(f"subscribers missing after {cfg.startup_timeout_s:.0f} s on "
                                  + ", ".join(f"{t} ({client.count_subscribers(t)}/{n})" for t, n in waiting.items()))
-        log(f"{tag} all nodes up in {time.monotonic() - t0:.0f} s; playing {bag}")
-        spin(2.0)
-        backend.start_player(player)
+        if live:
+            log(f"{tag} all nodes up in {time.monotonic() - t0:.0f} s; listening on "
+                + ", ".join(f"/{d}/camera/image_raw[/compressed]" for d in drones)
+                + f"; ends on /inspection/finish or {cfg.settle_s:.0f} s without a new image")
+        else:
+            log(f"{tag} all nodes up in {time.monotonic() - t0:.0f} s; playing {bag}")
+            spin(2.0)
+            backend.start_player(player)
         t_play = time.monotonic()
         played = False
         asked = 0.0
@@ -461,40 +582,63 @@ def run_graph(bag: str | Path, out: str | Path, cfg: GraphConfig = GraphConfig()
             spin(0.5)
             backend.check()
             now = time.monotonic()
-            if not played and backend.played():
+            if not live and not played and backend.played():
                 played = True
                 state["played_t"] = now
                 log(f"{tag} bag played in {now - t_play:.0f} s")
+            if live and not played and state["images_seen"] and now - state["last_image_t"] > cfg.settle_s:
+                played = True
+                state["played_t"] = now
+                log(f"{tag} no new image for {cfg.settle_s:.0f} s after {state['images_seen']}: finishing")
+            if state["finish"] is not None and not played:
+                played = True
+                state["played_t"] = now
             if now - last_print > 15:
                 last_print = now
                 log(f"{tag} {now - t0:5.0f} s: registered {state['registered']}; "
                     + " | ".join(v for v in state["status"].values()))
-            quiet = now - state["last_activity"] > cfg.settle_s
+            # the images to wait for: the bag's (all of them, unless the run was asked to finish), or what came
+            target = state["images_seen"] if live or state["finish"] is not None else total_images
+            quiet = now - state["last_activity"] > cfg.settle_s or (state["finish"] is not None and target > 0)
             # done: every image has its features, the pose node has seen them all, the dense node fused after
             # that, and a report came after the last cloud
             feats = sum(state["counts"].get(f"/{d}/camera/features", 0) for d in drones)
-            pose_t = state.get("pose_done_t", 0.0)
+            pose_t = max((t for t, n in state["pose_images"] if n >= target), default=0.0) if target else 0.0
+            state["pose_done_t"] = pose_t or state.get("pose_done_t", 0.0)
             dense_t = state.get("last_dense_t", 0.0)
             dense_done = state.get("dense_done_t", 0.0) > pose_t > 0
             fresh = [r for r in state["reports"] if r[0] > max(dense_t, state.get("dense_done_t", 0.0))]
-            if played and quiet and feats >= total_images and dense_done and fresh:
+            if played and quiet and feats >= target and dense_done and fresh:
                 break
             if played and now - state["last_activity"] > 3 * cfg.settle_s and dense_done and fresh:
-                log(f"{tag} WARNING: only {feats}/{total_images} images got features (messages lost upstream); "
+                log(f"{tag} WARNING: only {feats}/{target} images got features (messages lost upstream); "
                     "finishing with what arrived")
                 break
-            if played and quiet and dense_done and not fresh and now - asked > cfg.settle_s:
+            if played and quiet and dense_done and not fresh and now - asked > min(cfg.settle_s, 10.0):
                 request.publish(kit.new("std_msgs/msg/Empty", {}))  # the node reports on demand
                 asked = now
+            if played and state["finish"] is not None and target == 0 and now - state["finish_t"] > 2:
+                raise GraphError("/inspection/finish called before any image arrived: no report", 4)
             if now - t0 > cfg.timeout_s:
                 raise GraphError(f"no final report after {cfg.timeout_s:.0f} s; status: {state['status']}")
+        total_images = target
         result.update(registered=state["registered"], findings=state["reports"][-1][2], seconds=now - t0,
                       images=total_images, startup_s=t_play - t0, play_s=state.get("played_t", now) - t_play,
                       poses_done_s=state.get("pose_done_t", now) - t_play,
                       dense_done_s=state.get("dense_done_t", now) - t_play,
-                      counts=dict(state["counts"]))
+                      counts=dict(state["counts"]), live=live,
+                      inputs={k: v for k, v in state["diag"].items()})
         log(f"{tag} done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
+        if state["finish"] is not None:
+            state["finish"].set_result((True, str(out / "report" / "report.json")))
+            spin(1.0)   # the response goes out before the nodes stop
     finally:
+        if state["finish"] is not None and not state["finish"].done():
+            state["finish"].set_result((False, "the graph stopped before its final report; see its log"))
+            try:
+                spin(0.5)
+            except Exception:  # the context may be gone already
+                pass
         result["peak_rss_mib"] = backend.peak_memory()
         codes = backend.stop()
         result["exit_codes"] = codes

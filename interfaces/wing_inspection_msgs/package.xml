@@ -3,8 +3,7 @@
 <package format="3">
   <name>wing_inspection_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of wing_inspection: features, matches, damage findings, inspection report.
-    The .msg sources live in the repository's top-level msg/ folder.</description>
+  <description>Messages of wing_inspection: features, matches, damage findings, inspection report.</description>
   <maintainer email="dev@wing-inspection.invalid">wing_inspection developers</maintainer>
   <license>Apache-2.0</license>
   <buildtool_depend>ament_cmake</buildtool_depend>

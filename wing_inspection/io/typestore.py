@@ -18,18 +18,22 @@ MSG_NAMES = ("DamageFinding", "Features", "Matches", "InspectionReport")
 
 
 def msg_dir() -> Path:
-    """Folder of our ``.msg`` sources: the repository's ``msg/`` or the installed interface share."""
-    candidates = [
-        Path(__file__).resolve().parents[2] / "msg",
-        Path(sys.prefix) / "share" / MSG_PACKAGE / "msg",
-    ]
+    """Folder of our ``.msg`` sources: the interface package's ``msg/`` in the repository, or the installed
+    interface package's share (found through the ament index, e.g. in a colcon workspace, or in the venv)."""
+    from wing_inspection.paths import ament_share
+
+    candidates = [Path(__file__).resolve().parents[2] / "interfaces" / MSG_PACKAGE / "msg"]
+    share = ament_share(MSG_PACKAGE)
+    if share is not None:
+        candidates.append(share / "msg")
+    candidates.append(Path(sys.prefix) / "share" / MSG_PACKAGE / "msg")
     for cand in candidates:
         if (cand / "Features.msg").is_file():
             return cand
     raise FileNotFoundError(
         "wing_inspection message definitions not found; looked in "
         + ", ".join(str(c) for c in candidates)
-        + " (run the README's install command)"
+        + " (run the README's install command, or source the colcon workspace's install/setup.bash)"
     )
 
 

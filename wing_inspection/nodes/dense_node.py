@@ -36,7 +36,14 @@ from wing_inspection.io.convert import (
 )
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
-from wing_inspection.nodes.inputs import CameraInputConfig, publisher, subscribe_camera_info, subscribe_images, subscription
+from wing_inspection.nodes.inputs import (
+    CameraInfoInputConfig,
+    CameraInputConfig,
+    publisher,
+    subscribe_camera_info,
+    subscribe_images,
+    subscription,
+)
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,7 @@ class DenseNode(Node):
     def __init__(self, **node_kwargs) -> None:
         super().__init__("dense_node", **node_kwargs)
         self.node_cfg = declare_config(self, DenseNodeConfig)
+        self.info_cfg = declare_config(self, CameraInfoInputConfig)
         self.cfg = declare_config(self, DenseConfig)
         self.photometric_cfg = declare_config(self, PhotometricConfig)
         self.input_cfg = declare_config(self, CameraInputConfig)
@@ -97,7 +105,8 @@ class DenseNode(Node):
             if self.cfg.use_masks:
                 subscription(self, image_cls, f"{ns}/parts/mask", lambda m, ns=ns: self._on_mask(ns, m),
                              reliable_qos(50))
-            subscribe_camera_info(self, k, f"{ns}/camera_info", lambda m, ns=ns: self._on_camera_info(ns, m))
+            subscribe_camera_info(self, k, f"{ns}/camera_info", lambda m, ns=ns: self._on_camera_info(ns, m),
+                                  self.info_cfg.latched_camera_info)
             subscription(self, k.cls("nav_msgs/msg/Path"), f"{ns}/path", lambda m, ns=ns: self._on_path(ns, m),
                          reliable_qos(5, True))
         subscription(self, k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", self._on_sparse,

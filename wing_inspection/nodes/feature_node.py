@@ -34,6 +34,7 @@ from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import BacklogConfig, Diagnostics, declare_config, reliable_qos, ros_backlog, run_node
 from wing_inspection.nodes.inputs import (
+    CameraInfoInputConfig,
     CameraInputConfig,
     publisher,
     subscribe_camera_info,
@@ -81,6 +82,7 @@ class FeatureNode(Node):
     def __init__(self, **node_kwargs) -> None:
         super().__init__("feature_node", **node_kwargs)
         self.node_cfg = declare_config(self, FeatureNodeConfig)
+        self.info_cfg = declare_config(self, CameraInfoInputConfig)
         self.cfg = declare_config(self, FeatureConfig)
         self.pairs = declare_config(self, StreamPairConfig)
         self.input_cfg = declare_config(self, CameraInputConfig)
@@ -111,7 +113,8 @@ class FeatureNode(Node):
                                              rel("matches"), reliable_qos(depth=200))
             subscribe_images(self, self.kit, rel("image_raw"), lambda m, ns=ns: self._on_image(m, ns), self.input_cfg)
             if self.cfg.verify_px > 0:
-                subscribe_camera_info(self, self.kit, rel("camera_info"), lambda m, ns=ns: self._on_camera_info(m, ns))
+                subscribe_camera_info(self, self.kit, rel("camera_info"), lambda m, ns=ns: self._on_camera_info(m, ns),
+                                  self.info_cfg.latched_camera_info)
             if self.node_cfg.use_mask:
                 subscription(self, image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
                              reliable_qos(50))

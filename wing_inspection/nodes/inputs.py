@@ -44,6 +44,16 @@ class CameraInputConfig:
             raise ValueError(f"input_depth must be >= 1, got {self.input_depth}")
 
 
+@dataclass(frozen=True)
+class CameraInfoInputConfig:
+    """How a node takes camera_info (parameters of every node that reads it)."""
+
+    latched_camera_info: bool = field(default=True, metadata={
+        "help": "also a reliable transient-local camera_info subscription, for a latched camera_info published "
+                "before this node started (calibration_node); off when only drivers publish it (best effort), "
+                "whose logs then show no incompatible-QoS warning"})
+
+
 def overridable(entity_id: str | None = None) -> Any:
     """``QoSOverridingOptions`` with the default policies (history, depth, reliability, durability...)."""
     from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -112,11 +122,15 @@ def subscribe_images(node: Any, kit: Any, topic: str, callback: Callable, cfg: C
     return subs
 
 
-def subscribe_camera_info(node: Any, kit: Any, topic: str, callback: Callable, depth: int = 5) -> list[Any]:
-    """Subscribe ``callback`` to ``topic`` (CameraInfo) from any writer, latched ones included (see the module doc);
-    a latched message can arrive twice, so ``callback`` must be idempotent."""
+def subscribe_camera_info(node: Any, kit: Any, topic: str, callback: Callable, latched: bool = True,
+                          depth: int = 5) -> list[Any]:
+    """Subscribe ``callback`` to ``topic`` (CameraInfo) from any writer, with ``latched`` latched ones published
+    earlier too (see the module doc); a latched message can arrive twice, so ``callback`` must be idempotent."""
     from wing_inspection.nodes.common import reliable_qos
 
     cls = kit.cls("sensor_msgs/msg/CameraInfo")
-    return [subscription(node, cls, topic, callback, sensor_qos(depth)),
-            subscription(node, cls, topic, callback, reliable_qos(1, transient_local=True), entity_id="latched")]
+    subs = [subscription(node, cls, topic, callback, sensor_qos(depth))]
+    if latched:
+        subs.append(subscription(node, cls, topic, callback, reliable_qos(1, transient_local=True),
+                                 entity_id="latched"))
+    return subs

@@ -82,13 +82,19 @@ class InspectionNode(Node):
         self._lock = threading.Lock()
         self.pub_mesh = publisher(self, k.cls("visualization_msgs/msg/Marker"), "mesh", reliable_qos(1, True))
         self.pub_report = publisher(self, k.cls("wing_inspection_msgs/msg/InspectionReport"),
-                                                "inspection/report", reliable_qos(5, True))
-        self.pub_status = publisher(self, k.cls("std_msgs/msg/String"), "inspection/status",
-                                                reliable_qos(20, True))
+                                    "inspection/report", reliable_qos(5, True))
+        self.pub_status = publisher(self, k.cls("std_msgs/msg/String"), "inspection/status", reliable_qos(20, True))
         subscription(self, k.cls("sensor_msgs/msg/PointCloud2"), "dense_points", self._on_cloud,
-                                 reliable_qos(1, True))
+                     reliable_qos(1, True))
         subscription(self, k.cls("std_msgs/msg/Empty"), "inspection/request", lambda m: self._request.set(),
-                                 reliable_qos(5))
+                     reliable_qos(5))
+        # what every node says about its inputs (received, processed, spooled, dropped, errors): the report's
+        # "inputs" section, so an image lost anywhere upstream is counted in the report
+        self.inputs: dict[str, dict] = {}
+        subscription(self, k.cls("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics", self._on_diagnostics,
+                     reliable_qos(50))
+        self.pub_findings = publisher(self, k.cls("visualization_msgs/msg/MarkerArray"), "inspection/findings",
+                                      reliable_qos(1, True))
         self._worker = threading.Thread(target=self._work, name="inspection", daemon=True)
         self._worker.start()
         self._status(f"waiting for dense_points; reference "
@@ -96,6 +102,16 @@ class InspectionNode(Node):
 
     def _status(self, text: str, **fields) -> None:
         publish_status(self, self.pub_status, self.kit, text, **fields)
+
+    def _on_diagnostics(self, msg) -> None:
+        for st in msg.status:
+            if st.name.startswith(self.get_fully_qualified_name() + ":"):
+                continue
+            entry = {kv.key: kv.value for kv in st.values}
+            entry.update(level=int.from_bytes(bytes(st.level), "little") if isinstance(st.level, bytes)
+                         else int(st.level), message=st.message)
+            with self._lock:
+                self.inputs[st.name] = entry
 
     def _on_cloud(self, msg) -> None:
         try:
@@ -140,6 +156,9 @@ class InspectionNode(Node):
         report = Report(self.cfg.aircraft_id)
         add_upstream(report, self.node_cfg.upstream_dirs)
         report.add_section("dense", {"points": len(cloud), "stamp_ns": stamp})
+        with self._lock:
+            if self.inputs:
+                report.add_section("inputs", {k: dict(v) for k, v in sorted(self.inputs.items())})
         if self.reference_error:
             report.add_error("reference", self.reference_error)
         t0 = time.perf_counter()
@@ -167,6 +186,7 @@ class InspectionNode(Node):
                           "area_mm2": f["area_mm2"], "depth_mm": f["depth_mm"], "extent_mm": f["extent_mm"],
                           "confidence": f["confidence"]} for f in res["findings"]]})
         self.pub_report.publish(msg)
+        self.pub_findings.publish(findings_markers(res["findings"], stamp, self.node_cfg.frame_id, self.kit))
         errs = "; ".join(f"{e['stage']}: {e['message']}" for e in report.errors)
         text = (f"report {self.reports}: {len(res['findings'])} findings from {len(cloud)} points in "
                 f"{time.perf_counter() - t0:.1f} s -> {paths['html']}{' | errors: ' + errs if errs else ''}")
@@ -206,6 +226,28 @@ class InspectionNode(Node):
         if self.node_cfg.report_at_shutdown and self.cloud is not None and self.reported_stamp != self.cloud_stamp:
             self.inspect()
         super().destroy_node()
+
+
+KIND_COLOURS = {"dent": (0.9, 0.2, 0.1), "bump": (0.1, 0.4, 0.95)}
+
+
+def findings_markers(findings: list[dict], stamp: int, frame_id: str, kit) -> object:
+    """visualization_msgs/MarkerArray of the findings for RViz and Foxglove: per finding a flat cylinder at its
+    centre as wide as its extent (namespace ``findings``, id = its index in report.json) and a text label
+    (``labels``: id, kind, part, depth in mm); a DELETEALL first, so a shorter list leaves no stale markers."""
+    markers = [{"header": header_dict(stamp, frame_id), "ns": "findings", "id": 0, "action": 3}]
+    for i, f in enumerate(findings):
+        c = f["center_m"]
+        d = max(float(f.get("extent_mm", 10.0)) / 1000.0, 0.005)
+        r, g, b = KIND_COLOURS.get(f["kind"], (0.9, 0.8, 0.1))
+        base = {"header": header_dict(stamp, frame_id), "id": i, "action": 0,
+                "pose": {"position": {"x": c[0], "y": c[1], "z": c[2]}, "orientation": {"w": 1.0}}}
+        markers.append({**base, "ns": "findings", "type": 3, "scale": {"x": d, "y": d, "z": max(d / 8, 0.002)},
+                        "color": {"r": r, "g": g, "b": b, "a": 0.8}})
+        markers.append({**base, "ns": "labels", "type": 9, "scale": {"z": max(d / 2, 0.01)},
+                        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                        "text": f"#{i} {f['kind']} {f['part']} {float(f['depth_mm']):+.1f} mm"})
+    return kit.new("visualization_msgs/msg/MarkerArray", {"markers": markers})
 
 
 def main(args: list[str] | None = None) -> int:

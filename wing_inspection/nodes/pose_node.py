@@ -42,7 +42,7 @@ from wing_inspection.io.convert import (
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
 from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
-from wing_inspection.nodes.inputs import publisher, subscribe_camera_info, subscription
+from wing_inspection.nodes.inputs import CameraInfoInputConfig, publisher, subscribe_camera_info, subscription
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,7 @@ class PoseNode(Node):
     def __init__(self, **node_kwargs) -> None:
         super().__init__("pose_node", **node_kwargs)
         self.node_cfg = declare_config(self, PoseNodeConfig)
+        self.info_cfg = declare_config(self, CameraInfoInputConfig)
         self.cfg = declare_config(self, PoseConfig)
         # a bad priors file is a bad parameter: one line and exit code 2 (run_node), before anything is set up
         self.priors = read_pose_priors(self.node_cfg.pose_priors_file) if self.node_cfg.pose_priors_file else None
@@ -78,6 +79,7 @@ class PoseNode(Node):
         self.stamps: dict[str, int] = {}
         self.matches: dict = {}
         self.cameras: dict = {}
+        self._batch_retry = 0       # image count of the last batch re-solve
         self.model: SparseModel | None = None      # the solver's model, in its own (moving) gauge
         self.published: SparseModel | None = None  # the same in the frame of the first model (what goes out)
         self._pending = 0          # new images since the last update
@@ -97,7 +99,8 @@ class PoseNode(Node):
                                      reliable_qos(200))
             subscription(self, k.cls("wing_inspection_msgs/msg/Matches"), f"{ns}/matches", self._on_matches,
                                      reliable_qos(500))
-            subscribe_camera_info(self, k, f"{ns}/camera_info", lambda msg, ns=ns: self._on_camera_info(ns, msg))
+            subscribe_camera_info(self, k, f"{ns}/camera_info", lambda msg, ns=ns: self._on_camera_info(ns, msg),
+                                  self.info_cfg.latched_camera_info)
             self.pub_paths[ns] = publisher(self, k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
         self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
         self._worker.start()
@@ -182,18 +185,31 @@ class PoseNode(Node):
             if len(feats) < self.node_cfg.min_images:
                 continue  # a camera_info arriving later counts as news and wakes this up again
             try:
-                self._update(feats, matches, {i: cams[i] for i in feats})
+                self._update(feats, matches, {i: cams[i] for i in feats}, settled)
             except WingInspectionError as err:
                 self._status(f"no model yet: {err}")
             except Exception as err:  # a failing solver must not take the node down
                 self._status(f"reconstruction failed ({type(err).__name__}: {err}); keeping the last model")
 
-    def _update(self, feats, matches, cams) -> None:
+    def _update(self, feats, matches, cams, settled: bool = False) -> None:
         work = Path(self.node_cfg.output_dir or "/tmp/wing_inspection_pose_node") / "colmap"
         if self.model is None:
             model = reconstruct(feats, matches, cams, work / "batch", self.cfg)
         else:
             model = extend(self.model, feats, matches, cams, work / "online", self.cfg)
+            # an image the online extension left out stays out of every later extension; once the stream has
+            # paused, a batch solve over everything that came gets another start (kept when it registers more)
+            if settled and len(model.registered) < len(feats) and len(feats) != self._batch_retry:
+                self._batch_retry = len(feats)
+                try:
+                    batch = reconstruct(feats, matches, cams, work / "batch_retry", self.cfg)
+                except WingInspectionError as err:
+                    self._status(f"batch re-solve after the pause: {err}")
+                    batch = None
+                if batch is not None and len(batch.registered) > len(model.registered):
+                    self._status(f"batch re-solve after the pause registered {len(batch.registered)}/{len(feats)} "
+                                 f"images (online {len(model.registered)})")
+                    model = batch
         self.model = model
         out, sim = self._metric_frame(model) if self.priors else (None, None)
         if out is None:

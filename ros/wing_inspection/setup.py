@@ -1,26 +1,39 @@
-"""ament_python package wing_inspection; the interfaces (msg/) are built by interfaces/build.sh."""
+"""ament_python package wing_inspection (colcon, or ``pip install -e ros/wing_inspection``).
+
+The Python sources, config/, models/ and launch/ live at the repository's top level; this folder holds what makes
+them a ROS 2 package (package.xml, setup.cfg, the ament index marker), so that the repository's root is no
+package and colcon also finds the interface package in interfaces/wing_inspection_msgs.
+"""
 
 from pathlib import Path
 
 from setuptools import find_packages, setup
 
-here = Path(__file__).parent
 package = "wing_inspection"
+here = Path(__file__).resolve().parent
+root = here.parents[1]                      # the repository
+rel = Path("..") / ".."                     # setuptools wants paths relative to this folder
+
+
+def files(folder: str, pattern: str = "*") -> list[str]:
+    return sorted(str(rel / folder / p.name) for p in (root / folder).glob(pattern) if p.is_file())
+
 
 setup(
     name=package,
     version="0.1.0",
     description="Drone images of an aircraft -> measured 3D surface and damage report (ROS 2 Jazzy)",
-    packages=find_packages(include=[package, f"{package}.*"]),
+    package_dir={"": str(rel)},
+    packages=find_packages(str(root), include=[package, f"{package}.*"]),
     package_data={package: ["schema/*.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{package}"]),
         (f"share/{package}", ["package.xml"]),
-        (f"share/{package}/config", sorted(str(p) for p in (here / "config").glob("*") if p.is_file())),
-        (f"share/{package}/msg", sorted(str(p) for p in (here / "msg").glob("*.msg"))),
-        (f"share/{package}/models", sorted(str(p) for p in (here / "models").glob("*.pt"))),
+        (f"share/{package}/config", files("config")),
+        (f"share/{package}/launch", files("launch", "*.py")),
+        (f"share/{package}/models", files("models", "*.pt")),
     ],
-    python_requires=">=3.11,<3.12",
+    python_requires=">=3.11",
     zip_safe=False,
     entry_points={
         "console_scripts": [
