@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -99,6 +100,34 @@ def test_graph_end_to_end(small_flight, graph_run):
         assert (out / "logs" / f"{node}.log").stat().st_size > 0
 
 
+def _call_finish(timeout_s: float):
+    """Call the graph's /inspection/finish (std_srvs/Trigger) from this process; the response, or None."""
+    import rclpy
+    from std_srvs.srv import Trigger
+
+    from wing_inspection.nodes.common import configure_ros_environment
+
+    configure_ros_environment()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node("fleet_client", context=ctx)
+        client = node.create_client(Trigger, "/inspection/finish")
+        if not client.wait_for_service(timeout_sec=60):
+            return None
+        future = client.call_async(Trigger.Request())
+        from rclpy.executors import SingleThreadedExecutor
+
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        end = time.monotonic() + timeout_s
+        while not future.done() and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.2)
+        return future.result() if future.done() else None
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight, tmp_path):
     """`graph --live`: no bag player; a separate driver process publishes as camera drivers do (sensor-data QoS,
     best effort, volatile; camera_info with every image): drone1 JPEG CompressedImage, drone2 raw Image. Every
@@ -111,20 +140,36 @@ def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight
            "--out", str(out), "--reference", str(sim / "truth" / "aircraft_reference.ply"), "--settle", "15",
            "--timeout", "2400", "--params", str(sim / "params.yaml")]
     graph = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(graph.stdout.readline, "")), daemon=True)
+    reader.start()
     driver_log = tmp_path / "driver.log"
     with open(driver_log, "w") as log:
         driver = subprocess.Popen([sys.executable, str(HELPERS / "drone_driver.py"), str(bag_path_for(sim, "mcap")),
                                    "drone1:compressed,drone2:raw", "0.5"], stdout=log, stderr=subprocess.STDOUT)
     try:
-        stdout, stderr = graph.communicate(timeout=3000)
+        # once the run has ended by itself, a fleet client asks /inspection/finish: the answer waits for the final
+        # report and names it
+        deadline = time.monotonic() + 2400
+        while not any("no new image for 15 s" in ln for ln in lines) and graph.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.5)
+        answer = _call_finish(timeout_s=1200) if graph.poll() is None else None
+        graph.wait(timeout=600)
+        reader.join(timeout=10)
+        stdout, stderr = "".join(lines), graph.stderr.read()
     finally:
-        driver.kill() if driver.poll() is None else None
+        if driver.poll() is None:
+            driver.kill()
+        if graph.poll() is None:
+            graph.kill()
     assert graph.returncode == 0, stdout[-3000:] + stderr[-3000:] + driver_log.read_text()[-2000:]
     assert driver.wait(timeout=60) == 0 and f"sent {cfg.drones * cfg.images_per_drone} images" in driver_log.read_text()
     result = json.loads((out / "graph_result.json").read_text())
     assert result["live"] is True and result["images"] == cfg.drones * cfg.images_per_drone, result
     assert result["registered"] == cfg.drones * cfg.images_per_drone, result
     assert "no new image for 15 s" in stdout
+    assert answer is not None and answer.success and answer.message == str(out / "report" / "report.json"), answer
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["sections"]["poses"]["registered"] == cfg.drones * cfg.images_per_drone
     inputs = report["sections"]["inputs"]
