@@ -1,5 +1,5 @@
 # ROS 2 parameters of bag_player (PlayerConfig in wing_inspection/io/playback.py).
-bag_player:
+/**:
   ros__parameters:
     bag: ""
     topics: []

@@ -1,6 +1,6 @@
 # ROS 2 parameters of calibration_node: CalibrationNodeConfig (nodes/calibration_node.py) and
 # CalibrationConfig (core/calibration.py). `wing-inspect calibrate --params` reads the same section.
-calibration_node:
+/**:
   ros__parameters:
     mode: load
     camera_info_url: ''

@@ -1,5 +1,5 @@
 # ROS 2 parameters of dense_node: DenseNodeConfig, DenseConfig (nodes/dense_node.py; core/dense/config.py).
-dense_node:
+/**:
   ros__parameters:
     cameras:
     - drone1/camera

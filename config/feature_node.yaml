@@ -1,5 +1,5 @@
 # ROS 2 parameters of feature_node: FeatureNodeConfig (nodes/feature_node.py), FeatureConfig (core/features.py) and StreamPairConfig (core/pairs.py).
-feature_node:
+/**:
   ros__parameters:
     use_mask: false
     mask_wait_s: 1.0

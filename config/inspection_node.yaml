@@ -1,5 +1,5 @@
 # ROS 2 parameters of inspection_node: InspectionNodeConfig, InspectionConfig, MeshConfig, DeviationConfig (nodes/inspection_node.py; core/inspection.py, core/surface.py, core/deviation.py).
-inspection_node:
+/**:
   ros__parameters:
     output_dir: inspection
     settle_s: 5.0

@@ -1,5 +1,5 @@
 # ROS 2 parameters of pose_node: PoseNodeConfig (nodes/pose_node.py) and PoseConfig (core/poses.py).
-pose_node:
+/**:
   ros__parameters:
     cameras:
     - drone1/camera

@@ -1,5 +1,5 @@
 # ROS 2 parameters of segmentation_node: SegmentationNodeConfig, SegmentationConfig (nodes/segmentation_node.py; core/segmentation.py).
-segmentation_node:
+/**:
   ros__parameters:
     publish_masked_image: true
     output_dir: ''

@@ -53,7 +53,7 @@ def test_node_yaml_holds_every_parameter_with_its_default(node_name, module, cla
 
     import yaml
     mod = importlib.import_module(module)
-    params = yaml.safe_load((CONFIG / f"{node_name}.yaml").read_text())[node_name]["ros__parameters"]
+    params = yaml.safe_load((CONFIG / f"{node_name}.yaml").read_text())["/**"]["ros__parameters"]
     names = set()
     for cls_name in classes:
         cls = getattr(mod, cls_name)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from wing_inspection.sim.flight import SimConfig, bag_path_for, load_truth, simu
 # each pause of the cloud: interim reports slow the upstream nodes on 2 cores. --timeout and the subprocess
 # timeouts are hang guards, not speed checks. docs/performance.md has the measured times.
 KEYPOINTS = 512
+VENV_BIN = Path(sys.executable).parent
 # one parameter file for the three paths (graph, run, inspect): they read it the same way
 PARAMS = {"feature_node": {"ros__parameters": {"max_keypoints": KEYPOINTS, "window": 2, "retrieval_k": 1}},
           "pose_node": {"ros__parameters": {"update_every": 6}},
@@ -54,10 +56,60 @@ def _graph_cmd(sim, out, *extra, verb="graph"):
 
 @pytest.fixture(scope="module")
 def graph_run(small_flight, tmp_path_factory):
+    """The graph run as a fleet client asks for it: a goal to inspection_server's /inspect_flight action, which runs
+    `wing-inspect graph` on the bag; the run's folder, with the action's feedback and result beside it."""
+    import rclpy
+    from rclpy.action import ActionClient
+    from rclpy.executors import SingleThreadedExecutor
+
+    from wing_inspection.nodes.common import configure_ros_environment
+    from wing_inspection_msgs.action import InspectFlight
+
     sim, _ = small_flight
-    out = tmp_path_factory.mktemp("graph_run") / "run"
-    proc = subprocess.run(_graph_cmd(sim, out), capture_output=True, text=True, timeout=3000)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    root = tmp_path_factory.mktemp("graph_run")
+    log = root / "server.log"
+    with open(log, "w") as f:
+        server = subprocess.Popen([str(VENV_BIN / "inspection_server"), "--ros-args", "-p", f"out_root:={root}",
+                                   "-p", f"params_file:={sim / 'params.yaml'}", "-p", "timeout_s:=2400.0"],
+                                  stdout=f, stderr=subprocess.STDOUT)
+    configure_ros_environment()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    feedback = []
+    try:
+        node = rclpy.create_node("fleet_client", context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        client = ActionClient(node, InspectFlight, "/inspect_flight")
+        assert client.wait_for_server(timeout_sec=120), log.read_text()
+
+        def until(future, seconds):
+            end = time.monotonic() + seconds
+            while not future.done() and time.monotonic() < end and server.poll() is None:
+                ex.spin_once(timeout_sec=0.2)
+            assert future.done(), log.read_text()[-3000:]
+            return future.result()
+
+        bad = InspectFlight.Goal(aircraft_id="x", bag=str(sim / "no_such_bag.mcap"))
+        assert not until(client.send_goal_async(bad), 60).accepted   # refused at once, nothing runs
+        goal = InspectFlight.Goal(aircraft_id="test-jet", reference_path=str(sim / "truth" / "aircraft_reference.ply"),
+                                  bag=str(bag_path_for(sim, "mcap")), calibrate=True, settle_s=8.0)
+        handle = until(client.send_goal_async(goal, feedback_callback=lambda m: feedback.append(m.feedback)), 60)
+        assert handle.accepted
+        answer = until(handle.get_result_async(), 3000)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+        server.send_signal(signal.SIGINT)
+        server.wait(timeout=120)
+    result = answer.result
+    out = Path(result.output_dir)
+    assert result.success, (result.message, (out.parent / f"{out.name}.log").read_text()[-3000:])
+    assert out.parent == root and out.name.startswith("test-jet-") and result.report_path == str(out / "report" / "report.json")
+    (out / "action.json").write_text(json.dumps({
+        "images": result.images, "registered": result.registered,
+        "findings": [{"part": f.part, "kind": f.kind, "depth_mm": f.depth_mm} for f in result.findings],
+        "feedback": [{"received": f.images_received, "registered": f.images_registered, "points": f.dense_points,
+                      "findings": f.findings, "stage": f.stage} for f in feedback]}))
     return out
 
 
@@ -69,6 +121,16 @@ def test_graph_end_to_end(small_flight, graph_run):
     assert all(c in (0, -signal.SIGINT, 130) for c in result["exit_codes"].values()), result["exit_codes"]
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["schema_version"] == "1.1" and (out / "report" / "report.html").stat().st_size > 50_000
+    # what the fleet client got from the action: the counts and the findings of the report, feedback on the way
+    action = json.loads((out / "action.json").read_text())
+    assert action["registered"] == result["registered"] and action["images"] == cfg.drones * cfg.images_per_drone
+    assert [(f["kind"], round(f["depth_mm"], 3)) for f in action["findings"]] == \
+        [(f["kind"], round(f["depth_mm"], 3)) for f in report["findings"]]
+    fb = action["feedback"]
+    assert len(fb) > 20 and fb[-1]["received"] == cfg.drones * cfg.images_per_drone, fb[-3:]
+    assert max(f["registered"] for f in fb) == cfg.drones * cfg.images_per_drone and max(f["points"] for f in fb) > 10_000
+    regs = [f["registered"] for f in fb]
+    assert any(0 < r < max(regs) for r in regs)   # it came in while the graph ran, not only at the end
     assert (out / "dense" / "dense_points.ply").stat().st_size > 10_000
     # the live report holds the upstream modules too, from what their nodes wrote: calibration (Fig. 10), feature
     # counts, poses (Fig. 14), part overlays (Fig. 15)
@@ -96,6 +158,15 @@ def test_graph_end_to_end(small_flight, graph_run):
                   "/drone2/camera/features"):
         assert names.get(topic, 0) >= 1, names
     assert names["/drone1/camera/parts/mask"] == cfg.images_per_drone
+    # the offered QoS is recorded with each topic, so `ros2 bag play` re-latches what was latched
+    from rosbags.interfaces import QosDurability, QosReliability
+    from rosbags.rosbag2 import Reader
+
+    with Reader(out / "outputs.mcap") as raw:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in raw.connections}
+    assert qos["/dense_points"] and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in qos["/dense_points"])
+    assert qos["/drone1/camera/features"][0].durability == QosDurability.VOLATILE
+    assert all(q.reliability == QosReliability.RELIABLE for q in qos["/drone1/camera/features"])
     for node in ("pose_node", "dense_node", "inspection_node", "feature_node", "segmentation_node_drone2"):
         assert (out / "logs" / f"{node}.log").stat().st_size > 0
 

@@ -140,3 +140,37 @@ def test_colcon_workspace_builds_both_packages_and_a_node_runs_from_it(tmp_path)
             node.send_signal(signal.SIGINT)
         code = node.wait(timeout=60)
     assert code == 0, log.read_text()[-3000:]
+
+
+def _python312() -> str | None:
+    import glob
+
+    found = shutil.which("python3.12")
+    cands = ([found] if found else []) + sorted(glob.glob(str(Path.home() / ".pyenv/versions/3.12*/bin/python3.12")))
+    for c in cands:
+        if subprocess.run([c, "--version"], capture_output=True).returncode == 0:
+            return c
+    return None
+
+
+@pytest.mark.skipif(_python312() is None, reason="no Python 3.12 on this machine")
+def test_sources_parse_as_python_312_and_import_nothing_it_removed():
+    """Jazzy's own Python on Ubuntu 24.04 is 3.12 (the PyPI wheels are 3.11): every source parses with 3.12's
+    grammar and imports no module 3.12 removed."""
+    script = (
+        "import ast, pathlib, sys\n"
+        "removed = {'distutils', 'imp', 'asynchat', 'asyncore', 'smtpd'}\n"
+        "bad = []\n"
+        "for f in sys.argv[1:]:\n"
+        "    tree = ast.parse(pathlib.Path(f).read_text(), f)\n"
+        "    for n in ast.walk(tree):\n"
+        "        names = [a.name for a in n.names] if isinstance(n, ast.Import) else \\\n"
+        "            [n.module or ''] if isinstance(n, ast.ImportFrom) else []\n"
+        "        bad += [f'{f}: {m}' for m in names if m.split('.')[0] in removed]\n"
+        "print(len(sys.argv) - 1); print('\\n'.join(bad))\n")
+    files = [str(p) for d in ("wing_inspection", "launch", "test", "tools", "bench") for p in (REPO / d).rglob("*.py")]
+    files.append(str(REPO / "ros" / "wing_inspection" / "setup.py"))
+    res = subprocess.run([_python312(), "-c", script, *files], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    count, *bad = res.stdout.splitlines()
+    assert int(count) == len(files) > 100 and not [b for b in bad if b], bad

@@ -45,7 +45,8 @@ def generate(node: str) -> None:
     path = CONFIG / f"{node}.yaml"
     header = [line for line in path.read_text().splitlines() if line.startswith("#")] if path.exists() else \
         [f"# ROS 2 parameters of {node}: {', '.join(classes)}."]
-    body = yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False, default_flow_style=False)
+    # "/**": the file applies to the node in any namespace (ros2 run ... --params-file, launch files)
+    body = yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=False, default_flow_style=False)
     path.write_text("\n".join(header) + "\n" + body)
     print(f"wrote {path} ({len(params)} parameters)")
 

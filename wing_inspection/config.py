@@ -46,14 +46,15 @@ def from_mapping(cls: type[C], values: dict[str, Any], source: str = "config") -
 
 
 def load_config(cls: type[C], path: str | Path | None, node_name: str, **overrides: Any) -> C:
-    """Read ``node_name: ros__parameters:`` of a ROS 2 parameter YAML into ``cls`` (defaults when no file)."""
+    """Read the ``ros__parameters`` of ``/**`` and ``node_name`` (its own section wins) of a ROS 2 parameter YAML into
+    ``cls`` (defaults when no file)."""
     values: dict[str, Any] = {}
     if path is not None:
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"parameter file {path} not found")
         doc = yaml.safe_load(path.read_text()) or {}
-        for key in (node_name, f"/{node_name}", "/**"):
+        for key in ("/**", node_name, f"/{node_name}"):   # the node's own section over the wildcard
             section = doc.get(key)
             if isinstance(section, dict):
                 values.update(section.get("ros__parameters", {}) or {})
@@ -102,8 +103,8 @@ class StageParams:
         path = share_dir("config") / f"{node}.yaml"
         if not path.is_file():
             return {}
-        doc = yaml.safe_load(path.read_text()) or {}
-        return dict((doc.get(node) or {}).get("ros__parameters") or {})
+        doc = yaml.safe_load(path.read_text()) or {}   # "/**": applies to the node in any namespace
+        return dict((doc.get("/**") or doc.get(node) or {}).get("ros__parameters") or {})
 
     def values(self, node: str) -> dict[str, Any]:
         """The merged parameters of ``node``."""

@@ -362,6 +362,9 @@ class _InProcess:
             node = factory(cli_args=p.argv[1:], use_global_arguments=False)
         except WingInspectionError as err:
             raise GraphError(f"node {p.name} could not start: {err}", 2) from err
+        from wing_inspection.nodes.common import refuse_parameter_changes
+
+        refuse_parameter_changes(node)
         self.nodes.append((p, node))
         self.executor.add_node(node)
         return node
@@ -455,7 +458,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                     state["last_activity"] = time.monotonic()
                 state["counts"][topic] = state["counts"].get(topic, 0) + 1
                 if writer is not None:
-                    writer.write_raw(topic, typ, bytes(raw), time.time_ns())
+                    writer.write_raw(topic, typ, bytes(raw), time.time_ns(), qos=lambda: offered_qos(client, topic))
             return cb
 
         topics = list(OUTPUT_TOPICS) + [(f"/{d}/{t}", typ) for d in drones for t, typ in PER_DRONE_TOPICS]
@@ -660,6 +663,26 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         result["report_errors"] = [{"stage": "report", "message": f"cannot read report.json: {err}"}]
     (out / "graph_result.json").write_text(json.dumps(result, indent=2, default=str))
     return result
+
+
+def offered_qos(node: Any, topic: str) -> list[Any]:
+    """The QoS that ``topic``'s publishers offer, as rosbags ``Qos`` for a bag's metadata (as ``ros2 bag record``
+    stores them)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    def t(d) -> Any:
+        ns = int(d.nanoseconds)
+        return QosTime(2147483647, 4294967295) if ns <= 0 or ns >= 2**62 else QosTime(ns // 10**9, ns % 10**9)
+
+    out = []
+    for info in node.get_publishers_info_by_topic(topic):
+        q = info.qos_profile
+        out.append(Qos(history=QosHistory(int(q.history)), depth=int(q.depth),
+                       reliability=QosReliability(int(q.reliability)), durability=QosDurability(int(q.durability)),
+                       deadline=t(q.deadline), lifespan=t(q.lifespan), liveliness=QosLiveliness(int(q.liveliness)),
+                       liveliness_lease_duration=t(q.liveliness_lease_duration),
+                       avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions)))
+    return out
 
 
 def _exe_name(p: NodeProc) -> str:

@@ -3,7 +3,7 @@
 <package format="3">
   <name>wing_inspection_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of wing_inspection: features, matches, damage findings, inspection report.</description>
+  <description>Messages of wing_inspection: features, matches, damage findings, inspection report; the InspectFlight action.</description>
   <maintainer email="dev@wing-inspection.invalid">wing_inspection developers</maintainer>
   <license>Apache-2.0</license>
   <buildtool_depend>ament_cmake</buildtool_depend>
@@ -11,6 +11,7 @@
   <depend>std_msgs</depend>
   <depend>geometry_msgs</depend>
   <depend>builtin_interfaces</depend>
+  <depend>action_msgs</depend>
   <exec_depend>rosidl_default_runtime</exec_depend>
   <member_of_group>rosidl_interface_packages</member_of_group>
   <export>

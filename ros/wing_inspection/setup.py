@@ -45,6 +45,7 @@ setup(
             "segmentation_node = wing_inspection.nodes.segmentation_node:main",
             "dense_node = wing_inspection.nodes.dense_node:main",
             "inspection_node = wing_inspection.nodes.inspection_node:main",
+            "inspection_server = wing_inspection.nodes.inspection_server:main",
         ],
     },
 )

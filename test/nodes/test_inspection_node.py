@@ -17,7 +17,10 @@ from wing_inspection.nodes.common import reliable_qos
 from wing_inspection.sim.aircraft import AircraftParams, apply_geometric_damage, build_aircraft, default_damage, place_damage
 
 
-def test_inspection_node_publishes_findings_markers_and_reports_its_inputs(node, tmp_path, venv_bin):
+def test_inspection_node_publishes_findings_markers_tf_and_reports_its_inputs(node, tmp_path, venv_bin):
+    """A metric cloud in the pose node's frame ("world"): the findings as markers, /tf_static aircraft -> world
+    (tf2_msgs/TFMessage built from its definition: the same RIHS01 type hash as ROS's), the upstream
+    diagnostics in the report."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
     params = AircraftParams(edge_length=1 / 150)
@@ -31,7 +34,9 @@ def test_inspection_node_publishes_findings_markers_and_reports_its_inputs(node,
     cloud = LabelledCloud(pts + rng.normal(0, 0.0003, (n, 1)) * nrm, np.full((n, 3), 200, np.uint8), nrm,
                           damaged.face_part[faces], np.full(n, 6), np.full(n, 0.9, np.float32))
     kit = RclpyKit()
-    markers, reports = [], []
+    markers, reports, tfs = [], [], []
+    node.create_subscription(kit.cls("tf2_msgs/msg/TFMessage"), "/tf_static", tfs.append,
+                             reliable_qos(1, transient_local=True))
     node.create_subscription(kit.cls("visualization_msgs/msg/MarkerArray"), "/inspection/findings", markers.append,
                              reliable_qos(1, transient_local=True))
     node.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report",
@@ -52,10 +57,18 @@ def test_inspection_node_publishes_findings_markers_and_reports_its_inputs(node,
                 level=bytes([1]), name="/drone7/camera/segmentation_node: segmentation", message=f"{k} images",
                 values=[KeyValue(key="received", value=str(10 + k)), KeyValue(key="dropped", value="1")])]))
             spin_until(node, lambda: False, 0.3)
-        pub_cloud.publish(cloud_to_pointcloud2(cloud, kit, stamp_ns=7 * 10**9, frame_id="aircraft"))
-        assert spin_until(node, lambda: markers and reports, 300), log.read_text()[-3000:]
+        pub_cloud.publish(cloud_to_pointcloud2(cloud, kit, stamp_ns=7 * 10**9, frame_id="world"))
+        assert spin_until(node, lambda: markers and reports and tfs, 300), log.read_text()[-3000:]
+        hashes = {str(i.topic_type_hash) for i in node.get_publishers_info_by_topic("/tf_static")}
     finally:
         stop_node(proc, log, 60)
+    from wing_inspection.io.typestore import typestore
+
+    assert hashes == {typestore().hash_rihs01("tf2_msgs/msg/TFMessage")}, hashes
+    (tf,) = tfs[-1].transforms
+    assert tf.header.frame_id == "aircraft" and tf.child_frame_id == "world"
+    t, q = tf.transform.translation, tf.transform.rotation
+    assert np.linalg.norm([t.x, t.y, t.z]) < 0.002 and abs(abs(q.w) - 1) < 1e-4   # the cloud was in the reference frame
     report = json.loads((out / "report.json").read_text())
     findings = report["findings"]
     assert len(findings) >= 2 and len(reports[-1].findings) == len(findings)
@@ -67,7 +80,7 @@ def test_inspection_node_publishes_findings_markers_and_reports_its_inputs(node,
     labels = [m for m in arr if m.ns == "labels"]
     assert len(discs) == len(labels) == len(findings)
     for m, lab, f in zip(discs, labels, findings):
-        assert m.header.frame_id == "aircraft" and m.type == 3 and lab.type == 9
+        assert m.header.frame_id == "aircraft" and m.type == 3 and lab.type == 9   # the report's frame
         assert np.allclose([m.pose.position.x, m.pose.position.y, m.pose.position.z], f["center_m"], atol=1e-6)
         assert abs(m.scale.x - f["extent_mm"] / 1000) < 1e-6 and f["kind"] in lab.text and f["part"] in lab.text
         assert (m.color.r > m.color.b) == (f["kind"] == "dent")

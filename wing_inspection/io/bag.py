@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -363,11 +363,15 @@ class BagWriter:
         data = self.store.serialize_ros1(msg, typename) if self.fmt == "bag" else self.store.serialize_cdr(msg, typename)
         self._writer.write(conn, int(log_time_ns), data)
 
-    def write_raw(self, topic: str, typename: str, raw: bytes, log_time_ns: int) -> None:
-        """Append an already serialised message (CDR for ROS 2 formats)."""
+    def write_raw(self, topic: str, typename: str, raw: bytes, log_time_ns: int,
+                  qos: Callable[[], Sequence[Any]] | None = None) -> None:
+        """Append an already serialised message (CDR for ROS 2 formats). ``qos()``, called once per topic, gives the
+        publishers' offered QoS (rosbags ``Qos``) to record with the topic, so ``ros2 bag play`` offers the same
+        (a latched topic is replayed latched)."""
         conn = self._conns.get(topic)
         if conn is None:
-            conn = self._writer.add_connection(topic, typename, typestore=self.store)
+            extra = {"offered_qos_profiles": list(qos())} if qos is not None and self.fmt != "bag" else {}
+            conn = self._writer.add_connection(topic, typename, typestore=self.store, **extra)
             self._conns[topic] = conn
         self._writer.write(conn, int(log_time_ns), raw)
 

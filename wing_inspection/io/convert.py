@@ -325,6 +325,18 @@ def cam_from_world_to_pose(T: np.ndarray) -> dict[str, Any]:
     return {"position": {"x": c[0], "y": c[1], "z": c[2]}, "orientation": {"x": x, "y": y, "z": z, "w": w}}
 
 
+def transform_stamped(parent: str, child: str, parent_from_child: np.ndarray, stamp_ns: int = 0) -> dict[str, Any]:
+    """geometry_msgs/TransformStamped (as a dict) of the rigid ``parent_from_child`` (4x4): where ``child`` is in
+    ``parent`` (tf2's convention)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(parent_from_child, float)
+    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return {"header": header_dict(stamp_ns, parent), "child_frame_id": child,
+            "transform": {"translation": {"x": T[0, 3], "y": T[1, 3], "z": T[2, 3]},
+                          "rotation": {"x": x, "y": y, "z": z, "w": w}}}
+
+
 def pose_to_cam_from_world(pose: Any) -> np.ndarray:
     """4x4 ``cam_from_world`` from a geometry_msgs/Pose written by :func:`cam_from_world_to_pose`."""
     from scipy.spatial.transform import Rotation

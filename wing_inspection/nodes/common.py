@@ -65,12 +65,13 @@ SHUTDOWN_WATCHDOG_S = 30.0
 
 
 def run_node(factory: Callable[[], Any], args: list[str] | None = None,
-             after_spin: Callable[[Any], int] | None = None) -> int:
+             after_spin: Callable[[Any], int] | None = None, multi_threaded: bool = False) -> int:
     """Standard node main: init, spin until shutdown or Ctrl-C, destroy, shutdown. Returns an exit code.
 
     ``factory`` builds the node; a :class:`~wing_inspection.errors.WingInspectionError` raised there
     (bad bag, bad parameter) is reported in one line and gives exit code 2. ``after_spin`` (the node's last
-    work, e.g. a final report) runs before the node is destroyed.
+    work, e.g. a final report) runs before the node is destroyed. ``multi_threaded``: a MultiThreadedExecutor, for
+    a node whose callbacks block (an action server's execute callback).
 
     Shutdown is bounded. Once ``after_spin`` is done the node's work is complete; if destroying the node and
     shutting rclpy down then take longer than :data:`SHUTDOWN_WATCHDOG_S`, every thread's stack goes to stderr
@@ -84,7 +85,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     import time
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     from wing_inspection.errors import WingInspectionError
@@ -107,9 +108,10 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     code = 0
     try:
         node = factory()
+        refuse_parameter_changes(node)
         # callbacks only store messages and wake each node's worker thread, so one executor thread is enough;
         # the multi-threaded executor's pool could keep a node alive after SIGTERM (rclpy issues 893, 1724)
-        executor = SingleThreadedExecutor()
+        executor = MultiThreadedExecutor(num_threads=4) if multi_threaded else SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
@@ -153,6 +155,20 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def refuse_parameter_changes(node: Any) -> None:
+    """``ros2 param set`` on a running node is refused with the reason: the nodes read their parameters once, when
+    they start (call after every parameter is declared: declaring runs the same callbacks)."""
+    from rcl_interfaces.msg import SetParametersResult
+
+    def refuse(params: list) -> Any:
+        names = ", ".join(p.name for p in params)
+        return SetParametersResult(successful=False, reason=(
+            f"{names}: read once at start-up; restart {node.get_fully_qualified_name()} with the new value "
+            "(--ros-args -p NAME:=VALUE, or a parameter file)"))
+
+    node.add_on_set_parameters_callback(refuse)
 
 
 def publish_status(node: Any, pub: Any, kit: Any, text: str, **fields: Any) -> None:

@@ -30,7 +30,7 @@ from wing_inspection.core.report import SCHEMA_VERSION, Report
 from wing_inspection.core.surface import MeshConfig
 from wing_inspection.core.upstream import add_upstream
 from wing_inspection.errors import WingInspectionError
-from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud
+from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud, transform_stamped
 from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
 from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
 from wing_inspection.nodes.inputs import publisher, subscription
@@ -95,6 +95,10 @@ class InspectionNode(Node):
                      reliable_qos(50))
         self.pub_findings = publisher(self, k.cls("visualization_msgs/msg/MarkerArray"), "inspection/findings",
                                       reliable_qos(1, True))
+        # tf2's /tf_static: frame_id (the reference, metres) -> the cloud's frame, once the alignment is known and
+        # rigid (a metric model, e.g. with pose priors); TF has no scale, so a model in arbitrary units gets none
+        self.pub_tf_static = publisher(self, k.cls("tf2_msgs/msg/TFMessage"), "/tf_static", reliable_qos(1, True))
+        self.cloud_frame = ""
         self._worker = threading.Thread(target=self._work, name="inspection", daemon=True)
         self._worker.start()
         self._status(f"waiting for dense_points; reference "
@@ -121,6 +125,7 @@ class InspectionNode(Node):
             return
         with self._lock:
             self.cloud, self.cloud_stamp, self.cloud_time = cloud, stamp_to_ns(msg.header.stamp), time.monotonic()
+            self.cloud_frame = msg.header.frame_id
             self._version = getattr(self, "_version", 0) + 1
 
     def _work(self) -> None:
@@ -187,11 +192,28 @@ class InspectionNode(Node):
                           "confidence": f["confidence"]} for f in res["findings"]]})
         self.pub_report.publish(msg)
         self.pub_findings.publish(findings_markers(res["findings"], stamp, self.node_cfg.frame_id, self.kit))
+        if res["deviation"] is not None:
+            self._publish_alignment(res["deviation"].alignment, stamp)
         errs = "; ".join(f"{e['stage']}: {e['message']}" for e in report.errors)
         text = (f"report {self.reports}: {len(res['findings'])} findings from {len(cloud)} points in "
                 f"{time.perf_counter() - t0:.1f} s -> {paths['html']}{' | errors: ' + errs if errs else ''}")
         self._last = (marker, msg, text)
         self._status(text)
+
+    def _publish_alignment(self, alignment, stamp: int) -> None:
+        """``frame_id -> cloud frame`` on /tf_static when the alignment's scale is 1 within 1 %."""
+        child = self.cloud_frame or "world"
+        if child == self.node_cfg.frame_id or abs(alignment.scale - 1.0) > 0.01:
+            if not getattr(self, "_said_scale", False):
+                self._said_scale = True
+                self.get_logger().info(f"no /tf_static {self.node_cfg.frame_id} -> {child}: the model's scale is "
+                                       f"{alignment.scale:.4g} reference metres per unit (TF cannot carry a scale; "
+                                       "pose priors make the model metric)")
+            return
+        T = np.asarray(alignment.transform, float).copy()
+        T[:3, :3] /= alignment.scale
+        self.pub_tf_static.publish(self.kit.new("tf2_msgs/msg/TFMessage", {
+            "transforms": [transform_stamped(self.node_cfg.frame_id, child, T, stamp)]}))
 
     def _marker(self, mesh: LabelledMesh, colors, stamp: int):
         from geometry_msgs.msg import Point

@@ -38,6 +38,7 @@ from wing_inspection.io.convert import (
     camera_info_to_model,
     numpy_to_pointcloud2,
     points_to_fields,
+    transform_stamped,
 )
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
@@ -102,6 +103,9 @@ class PoseNode(Node):
             subscribe_camera_info(self, k, f"{ns}/camera_info", lambda msg, ns=ns: self._on_camera_info(ns, msg),
                                   self.info_cfg.latched_camera_info)
             self.pub_paths[ns] = publisher(self, k.cls("nav_msgs/msg/Path"), f"{ns}/path", reliable_qos(5, True))
+        # tf2's /tf: each camera's latest registered image as <drone>/camera_optical_frame (REP-103 optical: z
+        # forward, x right, y down, as COLMAP's cameras) in frame_id, stamped with that image's stamp
+        self.pub_tf = publisher(self, k.cls("tf2_msgs/msg/TFMessage"), "/tf", reliable_qos(100))
         self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
         self._worker.start()
         self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
@@ -248,6 +252,14 @@ class PoseNode(Node):
                 "header": header_dict(last, frame),
                 "poses": [{"header": header_dict(self.stamps.get(i, 0), frame), "pose": pose(model.cam_from_world[i])}
                           for i in mine]}))
+        transforms = []
+        for ns in self.pub_paths:
+            mine = [i for i in ids if i.startswith(ns + "/")]
+            if mine:
+                T = np.linalg.inv(model.cam_from_world[mine[-1]])
+                transforms.append(transform_stamped(frame, optical_frame(ns), T, self.stamps.get(mine[-1], 0)))
+        if transforms:
+            self.pub_tf.publish(self.kit.new("tf2_msgs/msg/TFMessage", {"transforms": transforms}))
         pts = points_to_fields(model.points, rgb=model.colors)
         self.pub_points.publish(numpy_to_pointcloud2(pts, self.kit, stamp_ns=last, frame_id=frame))
 
@@ -255,6 +267,11 @@ class PoseNode(Node):
         self._stop.set()
         self._worker.join(timeout=30)
         super().destroy_node()
+
+
+def optical_frame(ns: str) -> str:
+    """The optical frame of a camera namespace: ``drone1/camera`` -> ``drone1/camera_optical_frame``."""
+    return f"{ns.strip('/')}_optical_frame"
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1,0 +1,15 @@
+cmake_minimum_required(VERSION 3.16)
+project(tf2_msgs)
+
+# Only TFMessage, for environments without ROS's tf2_msgs (the PyPI wheels have none): the same definition as
+# ros2/geometry2's tf2_msgs, so the type (and its RIHS01 hash) is the one tf2, RViz and Foxglove expect.
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(geometry_msgs REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/TFMessage.msg"
+  DEPENDENCIES geometry_msgs
+)
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()
