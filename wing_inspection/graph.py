@@ -362,8 +362,9 @@ class _InProcess:
             node = factory(cli_args=p.argv[1:], use_global_arguments=False)
         except WingInspectionError as err:
             raise GraphError(f"node {p.name} could not start: {err}", 2) from err
-        from wing_inspection.nodes.common import refuse_parameter_changes
+        from wing_inspection.nodes.common import ensure_diagnostics, refuse_parameter_changes
 
+        ensure_diagnostics(node)   # before the refusal: creating its publisher declares QoS parameters
         refuse_parameter_changes(node)
         self.nodes.append((p, node))
         self.executor.add_node(node)

@@ -57,6 +57,11 @@ def test_inspection_node_publishes_findings_markers_tf_and_reports_its_inputs(no
                 level=bytes([1]), name="/drone7/camera/segmentation_node: segmentation", message=f"{k} images",
                 values=[KeyValue(key="received", value=str(10 + k)), KeyValue(key="dropped", value="1")])]))
             spin_until(node, lambda: False, 0.3)
+        # a malformed cloud first (two fields named x): logged and dropped, the node goes on
+        bad = cloud_to_pointcloud2(cloud, kit, stamp_ns=6 * 10**9, frame_id="world")
+        bad.fields = [bad.fields[0], bad.fields[0], *bad.fields[2:]]
+        pub_cloud.publish(bad)
+        assert spin_until(node, lambda: "two fields named 'x'" in log.read_text(), 60), log.read_text()[-2000:]
         pub_cloud.publish(cloud_to_pointcloud2(cloud, kit, stamp_ns=7 * 10**9, frame_id="world"))
         assert spin_until(node, lambda: markers and reports and tfs, 300), log.read_text()[-3000:]
         hashes = {str(i.topic_type_hash) for i in node.get_publishers_info_by_topic("/tf_static")}

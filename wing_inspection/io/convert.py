@@ -188,8 +188,19 @@ def camera_info_to_model(msg: Any, name: str = "camera") -> CameraModel:
     K = np.asarray(get_field(msg, "k"), dtype=np.float64)
     if K.size != 9 or K[0] == 0:
         raise MessageConversionError("camera_info has no intrinsic matrix K (all zero: uncalibrated)")
-    return CameraModel(width=int(msg.width), height=int(msg.height), K=K.reshape(3, 3),
-                       dist=np.asarray(get_field(msg, "d"), dtype=np.float64),
+    dist = np.asarray(get_field(msg, "d"), dtype=np.float64)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist))):
+        raise MessageConversionError("camera_info has NaN or infinite values in K or D")
+    fx, fy, cx, cy = K[0], K[4], K[2], K[5]
+    if fx <= 0 or fy <= 0:
+        raise MessageConversionError(f"camera_info focal lengths must be positive, got fx={fx:g} fy={fy:g}")
+    width, height = int(msg.width), int(msg.height)
+    if width <= 0 or height <= 0:
+        raise MessageConversionError(f"camera_info image size must be positive, got {width}x{height}")
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        raise MessageConversionError(f"camera_info principal point ({cx:g}, {cy:g}) lies outside the "
+                                     f"{width}x{height} image")
+    return CameraModel(width=width, height=height, K=K.reshape(3, 3), dist=dist,
                        distortion_model=str(msg.distortion_model) or "plumb_bob", name=name)
 
 
@@ -264,12 +275,17 @@ def pointcloud2_to_numpy(msg: Any) -> np.ndarray:
         dt = _POINTFIELD_DTYPES.get(int(f.datatype))
         if dt is None:
             raise MessageConversionError(f"PointField {f.name!r} has unknown datatype {f.datatype}")
+        if str(f.name) in names:
+            raise MessageConversionError(f"PointCloud2 has two fields named {f.name!r}")
         names.append(str(f.name))
         count = int(f.count) or 1
         formats.append((np.dtype(dt), (count,)) if count > 1 else np.dtype(dt))
         offsets.append(int(f.offset))
     n = int(msg.height) * int(msg.width)
     step = int(msg.point_step)
+    for name, fmt, off in zip(names, formats, offsets):
+        if off < 0 or off + np.dtype(fmt).itemsize > step:
+            raise MessageConversionError(f"PointField {name!r} at offset {off} does not fit the point step {step}")
     dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
     if bool(msg.is_bigendian):
         dtype = dtype.newbyteorder(">")
@@ -342,8 +358,13 @@ def pose_to_cam_from_world(pose: Any) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     q, p = pose.orientation, pose.position
-    R_wc = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    quat = np.array([q.x, q.y, q.z, q.w], float)
+    centre = np.array([p.x, p.y, p.z], float)
+    norm = float(np.linalg.norm(quat))
+    if not (np.all(np.isfinite(quat)) and np.all(np.isfinite(centre))) or abs(norm - 1.0) > 0.01:
+        raise MessageConversionError(f"pose needs a unit quaternion and a finite position, got |q| = {norm:g}")
+    R_wc = Rotation.from_quat(quat / norm).as_matrix()
     T = np.eye(4)
     T[:3, :3] = R_wc.T
-    T[:3, 3] = -R_wc.T @ np.array([p.x, p.y, p.z])
+    T[:3, 3] = -R_wc.T @ centre
     return T

@@ -108,6 +108,7 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     code = 0
     try:
         node = factory()
+        ensure_diagnostics(node)   # before the refusal: creating its publisher declares QoS parameters
         refuse_parameter_changes(node)
         # callbacks only store messages and wake each node's worker thread, so one executor thread is enough;
         # the multi-threaded executor's pool could keep a node alive after SIGTERM (rclpy issues 893, 1724)
@@ -155,6 +156,13 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def ensure_diagnostics(node: Any) -> None:
+    """Give a node without its own :class:`Diagnostics` one (``<node>: node``), so the messages it had to drop are
+    counted on ``/diagnostics`` like everyone's."""
+    if getattr(node, "diagnostics", None) is None:
+        node.diagnostics = Diagnostics(node, "node", lambda: (0, "running", {}))
 
 
 def refuse_parameter_changes(node: Any) -> None:

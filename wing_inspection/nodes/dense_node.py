@@ -163,7 +163,10 @@ class DenseNode(Node):
     def _on_path(self, ns: str, msg) -> None:
         with self._lock:
             for ps in msg.poses:
-                self.poses[(ns, stamp_to_ns(ps.header.stamp))] = pose_to_cam_from_world(ps.pose)
+                try:
+                    self.poses[(ns, stamp_to_ns(ps.header.stamp))] = pose_to_cam_from_world(ps.pose)
+                except MessageConversionError as err:   # that pose only
+                    self.get_logger().warning(f"{ns}/path: pose at {stamp_to_ns(ps.header.stamp)} ns skipped: {err}")
             self._pose_news += 1
         self._touch()
 

@@ -69,10 +69,33 @@ def sensor_qos(depth: int) -> Any:
                       durability=DurabilityPolicy.VOLATILE)
 
 
+def guarded(node: Any, topic: str, callback: Callable) -> Callable:
+    """``callback`` that survives any message: an exception is logged with the topic and the message's stamp,
+    counted on the node's ``/diagnostics`` (and so in the report), and the message dropped; the node goes on."""
+
+    def cb(msg: Any) -> None:
+        try:
+            callback(msg)
+        except Exception as err:  # noqa: BLE001 - one message must not take the node down
+            try:
+                st = msg.header.stamp
+                where = f" (stamp {st.sec}.{st.nanosec:09d})"
+            except AttributeError:
+                where = ""
+            text = f"message on {topic}{where} dropped: {type(err).__name__}: {err}"
+            node.get_logger().error(text)
+            diag = getattr(node, "diagnostics", None)
+            if diag is not None:
+                diag.error(text)
+    return cb
+
+
 def subscription(node: Any, cls: Any, topic: str, callback: Callable, qos: Any, entity_id: str | None = None,
                  **kwargs: Any) -> Any:
-    """``node.create_subscription`` with QoS overrides by parameter."""
-    return node.create_subscription(cls, topic, callback, qos, qos_overriding_options=overridable(entity_id), **kwargs)
+    """``node.create_subscription`` with QoS overrides by parameter and a callback that survives any message
+    (:func:`guarded`)."""
+    return node.create_subscription(cls, topic, guarded(node, topic, callback), qos,
+                                    qos_overriding_options=overridable(entity_id), **kwargs)
 
 
 def publisher(node: Any, cls: Any, topic: str, qos: Any, entity_id: str | None = None) -> Any:
