@@ -110,7 +110,13 @@ class BagReader:
             if mcap is None:
                 raise BagError(f"cannot read bag {self.path}: {err} "
                                f"(expected a ROS 1 .bag, or a ROS 2 bag folder / .mcap / .db3 file)") from err
-            self._recovered = _McapRecovery(mcap, store)
+            try:
+                self._recovered = _McapRecovery(mcap, store)
+            except BagError:
+                raise
+            except Exception as err2:  # the scanner keeps what came before damage; anything else is unreadable
+                raise BagError(f"cannot read bag {self.path}: {err}; recovery failed: {type(err2).__name__}: "
+                               f"{err2}") from err2
             if not self._recovered.messages and not self._recovered.channels:
                 raise BagError(f"cannot read bag {self.path}: {err}; no message could be recovered") from err
             self.damage = (f"{mcap.name} is damaged ({err}); recovered {len(self._recovered.messages)} "
@@ -231,10 +237,23 @@ class _McapRecovery:
         self.channels: dict[int, tuple[str, str]] = {}
         self.messages: list[tuple[str, str, int, bytes]] = []
         self.stopped = "end of file"
-        data = path.read_bytes()
-        if data[:8] != b"\x89MCAP0\r\n":
-            raise BagError(f"{path} is not an MCAP file (bad magic)")
-        self._scan(memoryview(data), 8, top=True)
+        import mmap
+
+        with open(path, "rb") as f:   # mapped, not read: a flight's file can exceed memory
+            try:
+                mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            except ValueError as err:   # an empty file cannot be mapped
+                raise BagError(f"{path} is empty") from err
+        try:
+            view = memoryview(mapped)
+            try:
+                if bytes(view[:8]) != b"\x89MCAP0\r\n":
+                    raise BagError(f"{path} is not an MCAP file (bad magic)")
+                self._scan(view, 8, top=True)
+            finally:
+                view.release()
+        finally:
+            mapped.close()
         self.messages.sort(key=lambda m: m[2])
         self._register_types()
 
@@ -253,28 +272,40 @@ class _McapRecovery:
                 self.stopped = f"a cut record (op 0x{op:02x}) at byte {pos}"
                 return
             body = buf[body_start:body_start + length]
-            if op == 0x03:
-                sid, = struct.unpack_from("<H", body, 0)
-                name, p = _mcap_str(body, 2)
-                enc, p = _mcap_str(body, p)
-                (dlen,) = struct.unpack_from("<I", body, p)
-                self.schemas[sid] = (name, enc, bytes(body[p + 4:p + 4 + dlen]))
-            elif op == 0x04:
-                cid, sid = struct.unpack_from("<HH", body, 0)
-                topic, _ = _mcap_str(body, 4)
-                self.channels[cid] = (topic, self.schemas.get(sid, ("", "", b""))[0])
-            elif op == 0x05:
-                cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
-                if cid in self.channels:
-                    topic, typ = self.channels[cid]
-                    self.messages.append((topic, typ, log_time, bytes(body[22:])))
-            elif op == 0x06 and top:
-                self._chunk(body, partial=False)
-            elif op == 0x02:  # footer
+            try:
+                done = self._record(op, body, top)
+            except (struct.error, UnicodeDecodeError, ValueError, IndexError) as err:
+                self.stopped = f"a malformed record (op 0x{op:02x}) at byte {pos}: {err}"
+                return
+            if done:
                 return
             pos = body_start + length
 
+    def _record(self, op: int, body: memoryview, top: bool) -> bool:
+        """Take one record; True at the footer."""
+        if op == 0x03:
+            sid, = struct.unpack_from("<H", body, 0)
+            name, p = _mcap_str(body, 2)
+            enc, p = _mcap_str(body, p)
+            (dlen,) = struct.unpack_from("<I", body, p)
+            self.schemas[sid] = (name, enc, bytes(body[p + 4:p + 4 + dlen]))
+        elif op == 0x04:
+            cid, sid = struct.unpack_from("<HH", body, 0)
+            topic, _ = _mcap_str(body, 4)
+            self.channels[cid] = (topic, self.schemas.get(sid, ("", "", b""))[0])
+        elif op == 0x05:
+            cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
+            if cid in self.channels:
+                topic, typ = self.channels[cid]
+                self.messages.append((topic, typ, log_time, bytes(body[22:])))
+        elif op == 0x06 and top:
+            self._chunk(body, partial=False)
+        elif op == 0x02:  # footer
+            return True
+        return False
+
     def _chunk(self, body: memoryview, partial: bool) -> None:
+        """The records of a chunk (``partial``: cut by the end of the file): as far as they decompress and parse."""
         if len(body) < 32:
             return
         comp, p = _mcap_str(body, 28)
