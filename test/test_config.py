@@ -117,6 +117,27 @@ def test_graph_refuses_an_earlier_runs_folder_unless_told_to_replace_it(tmp_path
         prepare_output(tmp_path / "file", overwrite=True)
 
 
+def test_graph_overwrite_keeps_the_earlier_run_when_the_new_bag_is_unreadable(tmp_path):
+    """`graph --overwrite` with a bag that cannot be read: exit 2 with the reader's message, and the earlier
+    run's report is still there (the bag is checked before anything is removed)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    (out / "report").mkdir(parents=True)
+    (out / "report" / "report.json").write_text('{"earlier": true}')
+    bad = tmp_path / "broken.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n" + bytes(100))
+    for cmd in (["--bag", str(bad)], ["--bag", str(tmp_path / "missing.mcap")], ["--live", "1drone"]):
+        proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "graph", *cmd, "--out", str(out),
+                               "--overwrite"], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+        assert (out / "report" / "report.json").read_text() == '{"earlier": true}'
+    assert "broken.mcap" in subprocess.run([sys.executable, "-m", "wing_inspection.cli", "graph", "--bag", str(bad),
+                                            "--out", str(out), "--overwrite"], capture_output=True, text=True,
+                                           timeout=300).stderr
+
+
 def test_stage_params_are_one_truth_for_the_offline_path_and_the_graph(tmp_path):
     """The shipped YAML, then a parameter file's node sections, then --set overrides: the offline path's
     dataclasses and the graph's node parameter files get the same values; a parameter no node has is refused."""

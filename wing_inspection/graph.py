@@ -429,6 +429,13 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         bag = Path(bag)
         if not bag.exists():
             raise GraphError(f"no bag at {bag}", 2)
+        from wing_inspection.io.bag import BagError
+
+        try:   # a bag that cannot be read is refused before an earlier run's outputs are removed
+            if not _drones_in(bag)[0]:
+                raise GraphError(f"{bag} has no /<drone>/camera/image_raw topic", 2)
+        except BagError as err:
+            raise GraphError(str(err), 2) from err
     out = Path(out)
     prepare_output(out, cfg.overwrite)
     procs, drones = plan_graph(bag, out, cfg, in_process=in_process)

@@ -123,8 +123,13 @@ class Report:
                 files.setdefault(section, []).append({"caption": caption, "file": f"figures/{name}"})
                 blobs.setdefault(section, []).append((caption, data))
         doc = self.to_json(files)
-        (out / "report.json").write_text(json.dumps(doc, indent=2))
-        (out / "report.html").write_text(_html(doc, blobs))
+        from wing_inspection.core.upstream import written_whole
+
+        # whole files: the inspection node rewrites them on every report while a browser or fleet client reads
+        with written_whole(out / "report.json") as tmp:
+            tmp.write_text(json.dumps(doc, indent=2))
+        with written_whole(out / "report.html") as tmp:
+            tmp.write_text(_html(doc, blobs))
         return {"json": out / "report.json", "html": out / "report.html", "figures": out / "figures"}
 
 

@@ -144,19 +144,20 @@ def write_model(model: SparseModel, out: Path, frame: tuple | None = None) -> No
         rec = pycolmap.Reconstruction(str(sparse))
         rec.transform(pycolmap.Sim3d(frame[0], pycolmap.Rotation3d(frame[1]), frame[2]))
         rec.write(str(sparse))
+    from wing_inspection.core.upstream import written_whole
+
     poses = {k: np.round(T, 10).tolist() for k, T in sorted(model.cam_from_world.items())}
-    (out / "poses.json").write_text(json.dumps({
-        "frame": "model" if model.scale is None else "metric", "convention": "cam_from_world 4x4",
-        "scale": None if model.scale is None else model.scale.to_json(),
-        "note": "up to scale: no pose priors or known length given" if model.scale is None else "",
-        "cam_from_world": poses}, indent=1) + "\n")
+    with written_whole(out / "poses.json") as tmp:   # a reader never sees half of it (a live pose node rewrites it)
+        tmp.write_text(json.dumps({
+            "frame": "model" if model.scale is None else "metric", "convention": "cam_from_world 4x4",
+            "scale": None if model.scale is None else model.scale.to_json(),
+            "note": "up to scale: no pose priors or known length given" if model.scale is None else "",
+            "cam_from_world": poses}, indent=1) + "\n")
     stats = {k: {"registered": s.registered, "keypoints": s.num_keypoints, "observations": s.num_observations,
                  "mean_reproj_error_px": None if np.isnan(s.mean_reproj_error_px) else round(s.mean_reproj_error_px, 4)}
              for k, s in sorted(model.stats.items())}
     # the stats and the plot are written whole: a live pose node rewrites them on every update while the
     # inspection node may be reading them (core/upstream.py)
-    from wing_inspection.core.upstream import written_whole
-
     with written_whole(out / "sparse_stats.json") as tmp:
         tmp.write_text(json.dumps({
             "registered": len(model.registered), "images": len(model.stats), "points": int(len(model.points)),

@@ -25,6 +25,7 @@ from rclpy.node import Node
 from wing_inspection.core.cloud import write_cloud_ply
 from wing_inspection.core.dense import DenseConfig, DenseError, DenseReconstructor, PhotometricConfig, prepare_view
 from wing_inspection.core.keyframes import scene_size, select_keyframes
+from wing_inspection.core.upstream import written_whole
 from wing_inspection.io.convert import (
     MessageConversionError,
     camera_info_to_model,
@@ -279,7 +280,8 @@ class DenseNode(Node):
         self.pub.publish(cloud_to_pointcloud2(cloud, self.kit, stamp_ns=stamp, frame_id=self.node_cfg.frame_id))
         self.published += 1
         if self.node_cfg.output_dir:
-            write_cloud_ply(Path(self.node_cfg.output_dir) / "dense_points.ply", cloud)
+            with written_whole(Path(self.node_cfg.output_dir) / "dense_points.ply") as tmp:   # rewritten each update
+                write_cloud_ply(tmp, cloud)
         self._status(f"dense cloud: {len(cloud)} points from {len(self.rec.fused)}/{len(self.rec.views)} keyframes"
                      f"{' (all fused)' if final else ''}", points=len(cloud), fused=len(self.rec.fused),
                      keyframes=len(self.rec.views), all_fused=bool(final))

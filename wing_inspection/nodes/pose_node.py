@@ -81,6 +81,7 @@ class PoseNode(Node):
         self.matches: dict = {}
         self.cameras: dict = {}
         self._batch_retry = 0       # image count of the last batch re-solve
+        self._scratch: Path | None = None   # COLMAP's work folder without output_dir (removed at shutdown)
         self.model: SparseModel | None = None      # the solver's model, in its own (moving) gauge
         self.published: SparseModel | None = None  # the same in the frame of the first model (what goes out)
         self._pending = 0          # new images since the last update
@@ -196,7 +197,11 @@ class PoseNode(Node):
                 self._status(f"reconstruction failed ({type(err).__name__}: {err}); keeping the last model")
 
     def _update(self, feats, matches, cams, settled: bool = False) -> None:
-        work = Path(self.node_cfg.output_dir or "/tmp/wing_inspection_pose_node") / "colmap"
+        if not self.node_cfg.output_dir and self._scratch is None:   # a folder of its own, not a shared /tmp path
+            import tempfile
+
+            self._scratch = Path(tempfile.mkdtemp(prefix="wing_inspection_pose_node_"))
+        work = Path(self.node_cfg.output_dir or self._scratch) / "colmap"
         if self.model is None:
             model = reconstruct(feats, matches, cams, work / "batch", self.cfg)
         else:
@@ -266,6 +271,10 @@ class PoseNode(Node):
     def destroy_node(self) -> None:
         self._stop.set()
         self._worker.join(timeout=30)
+        if self._scratch is not None:
+            import shutil
+
+            shutil.rmtree(self._scratch, ignore_errors=True)
         super().destroy_node()
 
 
