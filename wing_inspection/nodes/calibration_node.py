@@ -111,23 +111,31 @@ class CalibrationNode(Node):
             while self._queue and self.camera is None and not self._stop.is_set():
                 msg = self._queue.popleft()
                 try:
-                    rgb = image_msg_to_rgb8(msg)
+                    self._take(msg, cc)
                 except MessageConversionError as err:
                     self.get_logger().warning(f"skipping an image: {err}")
-                    continue
-                gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-                corners, _ = detect_corners(gray, cc.board_cols, cc.board_rows, cc.detector)
-                if corners is None:
-                    continue
-                desc = view_diversity(corners, gray.shape[1], gray.shape[0])
-                if self.views and min(np.linalg.norm(desc - d) for _, _, d in self.views) < self.cfg.min_view_distance:
-                    continue
-                name = f"{stamp_to_ns(msg.header.stamp)}"
-                self.views.append((name, gray, desc))
-                self.get_logger().info(f"kept view {len(self.views)}/{self.cfg.views_needed} (x {desc[0]:.2f} "
-                                       f"y {desc[1]:.2f} size {desc[2]:.2f} skew {desc[3]:.2f})")
-                if len(self.views) >= self.cfg.views_needed:
-                    self._calibrate(frame_id=msg.header.frame_id, stamp_ns=stamp_to_ns(msg.header.stamp))
+                except Exception as err:  # the worker must never die silently (a full disk, a bad frame)
+                    text = f"image at {stamp_to_ns(msg.header.stamp)} ns: {type(err).__name__}: {err}"
+                    self.get_logger().error(f"calibration step failed on {text}; skipped")
+                    if getattr(self, "diagnostics", None) is not None:
+                        self.diagnostics.error(text)
+
+    def _take(self, msg, cc) -> None:
+        """One chessboard image: kept as a view when its board is new enough; calibrate when there are enough."""
+        rgb = image_msg_to_rgb8(msg)
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        corners, _ = detect_corners(gray, cc.board_cols, cc.board_rows, cc.detector)
+        if corners is None:
+            return
+        desc = view_diversity(corners, gray.shape[1], gray.shape[0])
+        if self.views and min(np.linalg.norm(desc - d) for _, _, d in self.views) < self.cfg.min_view_distance:
+            return
+        name = f"{stamp_to_ns(msg.header.stamp)}"
+        self.views.append((name, gray, desc))
+        self.get_logger().info(f"kept view {len(self.views)}/{self.cfg.views_needed} (x {desc[0]:.2f} "
+                               f"y {desc[1]:.2f} size {desc[2]:.2f} skew {desc[3]:.2f})")
+        if len(self.views) >= self.cfg.views_needed:
+            self._calibrate(frame_id=msg.header.frame_id, stamp_ns=stamp_to_ns(msg.header.stamp))
 
     def _calibrate(self, frame_id: str, stamp_ns: int) -> None:
         try:

@@ -141,7 +141,13 @@ class InspectionNode(Node):
                     self._republish()   # asked again about the cloud it has just reported on
                     continue
                 done_version = version
-                self.inspect()
+                try:
+                    self.inspect()
+                except Exception as err:  # the worker must never die silently: the next cloud gets its report
+                    text = f"report failed: {type(err).__name__}: {err}"
+                    self.get_logger().error(text)
+                    if getattr(self, "diagnostics", None) is not None:
+                        self.diagnostics.error(text)
 
     def _republish(self) -> None:
         """The last report again (its cloud has not changed since): a request costs no new inspection."""
@@ -173,7 +179,14 @@ class InspectionNode(Node):
         except Exception as err:  # a failing stage must not take the node down; the report says what happened
             report.add_error("inspection", f"{type(err).__name__}: {err}")
             res = {"mesh": None, "deviation": None, "findings": []}
-        paths = report.write(out)
+        try:
+            paths = report.write(out)
+        except OSError as err:   # a full disk or a folder gone: this report is lost, the node goes on
+            text = f"cannot write the report into {out}: {err}"
+            self.get_logger().error(text)
+            if getattr(self, "diagnostics", None) is not None:
+                self.diagnostics.error(text)
+            paths = {"html": out / "report.html"}
         self.reported_stamp = stamp
         self.reports += 1
         mesh = res["deviation"].mesh if res["deviation"] is not None else res["mesh"]
