@@ -59,3 +59,19 @@ def test_sparse_options_default_to_the_stage_configs():
     args = build_parser().parse_args(["sparse", "--images", "x", "--out", "y"])
     assert (args.pairs, args.window, args.retrieval_k) == (PairConfig.mode, PairConfig.window, PairConfig.retrieval_k)
     assert (args.max_keypoints, args.resize) == (FeatureConfig.max_keypoints, FeatureConfig.resize_long_edge)
+
+
+def test_segment_refuses_images_that_would_share_a_mask_file(tmp_path):
+    import subprocess
+    import sys
+
+    import cv2
+    import numpy as np
+
+    (tmp_path / "imgs").mkdir()
+    for name in ("a.jpg", "a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "imgs" / name), np.zeros((48, 64, 3), np.uint8))
+    proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "segment", "--images", str(tmp_path / "imgs"),
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "a.jpg, a.png -> a.png" in proc.stderr, proc.stderr
+    assert not (tmp_path / "out").exists()   # nothing half written

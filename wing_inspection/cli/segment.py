@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from wing_inspection.cli.common import load_images
@@ -18,6 +19,15 @@ def _cmd_segment(args: argparse.Namespace) -> int:
                              resize_long_edge=args.resize, device=args.device)
     segmenter = PartSegmenter(cfg)
     images = load_images(args.images, None, args.max_images)
+    by_stem: dict[str, list[str]] = {}
+    for name, _ in images:
+        by_stem.setdefault(Path(name).stem, []).append(Path(name).name)
+    clash = {stem: names for stem, names in by_stem.items() if len(names) > 1}
+    if clash:   # one mask per image: two images may not share the name of their mask
+        print("wing-inspect segment: error: images would share a mask file: "
+              + "; ".join(f"{', '.join(n)} -> {stem}.png" for stem, n in sorted(clash.items()))
+              + " (rename or move one of each)", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {}

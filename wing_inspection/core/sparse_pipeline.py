@@ -99,7 +99,11 @@ def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, Cam
                      pose_cfg: PoseConfig = PoseConfig(), pair_cfg: PairConfig = PairConfig(),
                      masks: Mapping[str, np.ndarray] | None = None, progress: bool = True):
     """What :func:`run_sparse` maps: ``(features, matches, pose_cfg)``, the keypoints refined and the matches
-    checked as ``feature_cfg`` says, ``pose_cfg``'s pixel threshold scaled to the resolution the network saw."""
+    checked as ``feature_cfg`` says, ``pose_cfg``'s pixel threshold scaled to the resolution the network saw.
+    Fewer than 2 images: :class:`PoseError` (there is nothing to match)."""
+    if len(images) < 2:
+        raise PoseError(f"{len(images)} usable image{'s' if len(images) != 1 else ''}: poses need at least 2 "
+                        "(check the topic, the image folder, or the frames dropped as unreadable)")
     extractor = make_extractor(feature_cfg)
     features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
                 for i in _progress(list(images), "features", progress)}
