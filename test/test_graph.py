@@ -158,6 +158,19 @@ def test_graph_end_to_end(small_flight, graph_run):
                   "/drone2/camera/features"):
         assert names.get(topic, 0) >= 1, names
     assert names["/drone1/camera/parts/mask"] == cfg.images_per_drone
+    # /tf: each drone's latest camera as <drone>/camera_optical_frame in the pose node's frame
+    with BagReader(out / "outputs.mcap") as reader:
+        tf = [t for m in reader.messages(["/tf"]) for t in m.msg.transforms]
+    assert {t.child_frame_id for t in tf} == {f"{d}/camera_optical_frame" for d in drones}
+    assert all(t.header.frame_id == "world" and abs(np.linalg.norm(
+        [t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w]) - 1) < 1e-6
+        for t in tf)
+    # the node's report.json is valid against the published schema
+    import jsonschema
+
+    from wing_inspection.core.report import SCHEMA_PATH
+
+    jsonschema.validate(report, json.loads(SCHEMA_PATH.read_text()))
     # the offered QoS is recorded with each topic, so `ros2 bag play` re-latches what was latched
     from rosbags.interfaces import QosDurability, QosReliability
     from rosbags.rosbag2 import Reader

@@ -266,7 +266,8 @@ OUTPUT_TOPICS = [("/poses", "geometry_msgs/msg/PoseArray"), ("/sparse_points", "
                  ("/poses/status", "std_msgs/msg/String"), ("/dense/status", "std_msgs/msg/String"),
                  ("/inspection/status", "std_msgs/msg/String"),
                  ("/inspection/findings", "visualization_msgs/msg/MarkerArray"),
-                 ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")]
+                 ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"), ("/tf", "tf2_msgs/msg/TFMessage"),
+                 ("/tf_static", "tf2_msgs/msg/TFMessage")]
 PER_DRONE_TOPICS = [("camera/parts/mask", "sensor_msgs/msg/Image"),
                     ("camera/features", "wing_inspection_msgs/msg/Features"),
                     ("camera/matches", "wing_inspection_msgs/msg/Matches"), ("camera/path", "nav_msgs/msg/Path"),
@@ -471,7 +472,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
 
         topics = list(OUTPUT_TOPICS) + [(f"/{d}/{t}", typ) for d in drones for t, typ in PER_DRONE_TOPICS]
         latched = {"/poses", "/sparse_points", "/dense_points", "/mesh", "/inspection/report", "/poses/status",
-                   "/dense/status", "/inspection/status", "/inspection/findings"} | \
+                   "/dense/status", "/inspection/status", "/inspection/findings", "/tf_static"} | \
             {f"/{d}/camera/path" for d in drones} | \
             {f"/{d}/camera/camera_info" for d in drones}
         from wing_inspection.nodes.inputs import sensor_qos
