@@ -183,6 +183,8 @@ def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig,
         topics = {f"/{d}/calibration/image_raw": 0 for d in drones} if cfg.calibrate else {}
     else:
         drones, topics = _drones_in(bag)  # topics: name -> message count
+        if drones:   # they become folder names (masks/<drone>) and namespaces
+            check_drone_names(drones)
     if cfg.drones:
         drones = drones[: cfg.drones]
     if not drones:
