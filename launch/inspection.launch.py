@@ -24,6 +24,8 @@ ARGUMENTS = {
     "bag": ("", "play this bag with our bag player instead of listening to live topics"),
     "params": ("", "a ROS 2 parameter YAML over the shipped config/*.yaml (sections per node or /**)"),
     "aircraft_id": ("aircraft", "name in the report"),
+    "enclaves": ("", "DDS security: run each node in the SROS2 enclave <enclaves><namespace>/<executable> of the "
+                     "keystore in ROS_SECURITY_KEYSTORE (e.g. /wing_inspection); empty: none"),
 }
 
 
@@ -35,7 +37,7 @@ def plan(values: dict) -> list[dict]:
     cfg = GraphConfig(live=drones, reference_path=values["reference"],
                       calibrate=values["calibrate"].lower() in ("true", "1", "yes"),
                       params_file=values["params"], aircraft_id=values["aircraft_id"])
-    return launch_plan(values["bag"] or None, values["out"], cfg)
+    return launch_plan(values["bag"] or None, values["out"], cfg, enclaves=values["enclaves"])
 
 
 def _nodes(context, *args, **kwargs):

@@ -85,6 +85,10 @@ def test_launch_file_starts_the_graphs_nodes_with_its_parameters(tmp_path):
     pose = next(n for n in nodes if n["executable"] == "pose_node")
     params = yaml.safe_load(Path(pose["parameters"][0]).read_text())["/**"]["ros__parameters"]
     assert params["cameras"] == ["d1/camera", "d2/camera"] and params["latched_camera_info"] is False
+    assert all("ros_arguments" not in n for n in nodes)
+    secured = [n.kwargs for n in opaque.kwargs["function"]({**context, "enclaves": "/wing_inspection"})]
+    assert ["--enclave", "/wing_inspection/d1/camera/segmentation_node"] in [n["ros_arguments"] for n in secured]
+    assert all(n["ros_arguments"][1].endswith("/" + n["executable"]) for n in secured)
     inspection = next(n for n in nodes if n["executable"] == "inspection_node")
     assert yaml.safe_load(Path(inspection["parameters"][0]).read_text())["/**"]["ros__parameters"][
         "reference_path"] == "/ref.ply"

@@ -250,15 +250,21 @@ def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig,
     return procs, drones
 
 
-def launch_plan(bag: str | Path | None, out: str | Path, cfg: GraphConfig) -> list[dict[str, Any]]:
+def launch_plan(bag: str | Path | None, out: str | Path, cfg: GraphConfig,
+                enclaves: str = "") -> list[dict[str, Any]]:
     """The graph's plan as ``launch_ros.actions.Node`` arguments (``launch/inspection.launch.py``): the same nodes,
-    namespaces, remappings and parameter files (written into ``out/params``) as ``wing-inspect graph``."""
+    namespaces, remappings and parameter files (written into ``out/params``) as ``wing-inspect graph``.
+    ``enclaves`` (e.g. ``/wing_inspection``): each node runs in the SROS2 enclave ``<enclaves><namespace>/<exe>``
+    of the keystore in ``ROS_SECURITY_KEYSTORE``."""
     procs, _ = plan_graph(Path(bag) if bag else None, Path(out), cfg)
     nodes = []
     for p in procs:
-        nodes.append({"package": "wing_inspection", "executable": p.executable,
-                      "namespace": p.namespace, "parameters": [p.params_file],
-                      "remappings": [tuple(r.split(":=", 1)) for r in p.remaps], "output": "screen"})
+        node = {"package": "wing_inspection", "executable": p.executable,
+                "namespace": p.namespace, "parameters": [p.params_file],
+                "remappings": [tuple(r.split(":=", 1)) for r in p.remaps], "output": "screen"}
+        if enclaves:
+            node["ros_arguments"] = ["--enclave", f"/{enclaves.strip('/')}{p.namespace.rstrip('/')}/{p.executable}"]
+        nodes.append(node)
     return nodes
 
 
