@@ -6,6 +6,7 @@
     - drone2/camera
     min_images: 6
     update_every: 4
+    max_images: 5000
     settle_s: 5.0
     output_dir: ''
     frame_id: world

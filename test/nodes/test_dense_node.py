@@ -57,8 +57,17 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
         assert spin_until(node, ready, 60), log.read_text()
         spin_until(node, lambda: False, 1.0)
         cam = flight[0][1]
-        info_pub.publish(model_to_camera_info(cam, kit, frame_id=ns))
+        # malformed inputs of every kind first: each logged and dropped, the node goes on
+        bad_info = model_to_camera_info(cam, kit, frame_id=ns)
+        bad_info.k = [float("nan")] + list(bad_info.k)[1:]
+        info_pub.publish(bad_info)
         pts, _ = sample_surface(truth, 2000, np.random.default_rng(0))
+        bad_cloud = numpy_to_pointcloud2(points_to_fields(pts), kit, frame_id="world")
+        bad_cloud.fields = [bad_cloud.fields[0], bad_cloud.fields[0], *bad_cloud.fields[2:]]
+        sparse_pub.publish(bad_cloud)
+        assert spin_until(node, lambda: "NaN or infinite" in log.read_text() and "two fields named" in log.read_text(),
+                          60), log.read_text()[-2000:]
+        info_pub.publish(model_to_camera_info(cam, kit, frame_id=ns))
         sparse_pub.publish(numpy_to_pointcloud2(points_to_fields(pts), kit, frame_id="world"))
         img_pub.publish(kit.new("sensor_msgs/msg/Image", {"height": 2, "width": 2, "encoding": "yuv9", "step": 2,
                                                           "data": np.zeros(4, np.uint8)}))
@@ -69,7 +78,8 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
         path_pub.publish(kit.new("nav_msgs/msg/Path", {
             "header": header_dict(flight[-1][0].stamp_ns, "world"),
             "poses": [{"header": header_dict(f_.stamp_ns, "world"), "pose": cam_from_world_to_pose(f_.cam_from_world)}
-                      for f_, _, _ in flight]}))
+                      for f_, _, _ in flight]
+            + [{"header": header_dict(1, "world"), "pose": {"orientation": {"w": 0.0}}}]}))   # a zero quaternion
         # the first "all fused" must already hold every view: the node may not call a pass final while posed
         # images still wait to become keyframes
         done = lambda: any("all fused" in s for s in status) and clouds  # noqa: E731
@@ -88,4 +98,4 @@ def test_dense_node_builds_a_labelled_cloud(node, tmp_path, venv_bin):
     ply = read_cloud_ply(out / "dense_points.ply")
     assert len(ply) == len(cloud)
     text = log.read_text()
-    assert "skipping image" in text and "skipping mask" in text
+    assert "skipping image" in text and "skipping mask" in text and "unit quaternion" in text

@@ -42,7 +42,7 @@ from wing_inspection.io.convert import (
 )
 from wing_inspection.io.feature_msgs import msg_to_features, msg_to_matches
 from wing_inspection.io.kit import RclpyKit, header_dict
-from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
+from wing_inspection.nodes.common import Diagnostics, declare_config, publish_status, reliable_qos, run_node
 from wing_inspection.nodes.inputs import CameraInfoInputConfig, publisher, subscribe_camera_info, subscription
 
 
@@ -54,6 +54,9 @@ class PoseNodeConfig:
         "help": "namespaces whose features, matches and camera_info feed the one model"})
     min_images: int = field(default=6, metadata={"help": "images before the first reconstruction"})
     update_every: int = field(default=4, metadata={"help": "new images between model updates"})
+    max_images: int = field(default=5000, metadata={
+        "help": "images one model takes (a bound on the memory of a long stream); the features of more are refused "
+                "and counted as dropped on /diagnostics"})
     settle_s: float = field(default=5.0, metadata={
         "help": "also update when new features/matches have come and nothing else for this long, and for 2.5 "
                 "times the stream's median gap between new images (the end of a stream, a pause; s)"})
@@ -81,6 +84,7 @@ class PoseNode(Node):
         self.matches: dict = {}
         self.cameras: dict = {}
         self._batch_retry = 0       # image count of the last batch re-solve
+        self.dropped = 0            # images refused beyond max_images
         self._scratch: Path | None = None   # COLMAP's work folder without output_dir (removed at shutdown)
         self.model: SparseModel | None = None      # the solver's model, in its own (moving) gauge
         self.published: SparseModel | None = None  # the same in the frame of the first model (what goes out)
@@ -107,9 +111,17 @@ class PoseNode(Node):
         # tf2's /tf: each camera's latest registered image as <drone>/camera_optical_frame (REP-103 optical: z
         # forward, x right, y down, as COLMAP's cameras) in frame_id, stamped with that image's stamp
         self.pub_tf = publisher(self, k.cls("tf2_msgs/msg/TFMessage"), "/tf", reliable_qos(100))
+        self.diagnostics = Diagnostics(self, "poses", self._health)
         self._worker = threading.Thread(target=self._work, name="poses", daemon=True)
         self._worker.start()
         self._status(f"waiting for {self.node_cfg.min_images} images from {', '.join(self.node_cfg.cameras)}")
+
+    def _health(self) -> tuple[int, str, dict]:
+        with self._lock:
+            n, pairs = len(self.features), len(self.matches)
+        reg = len(self.model.registered) if self.model is not None else 0
+        return (1 if self.dropped else 0), f"{reg}/{n} images registered", \
+            {"received": n, "registered": reg, "pairs": pairs, "dropped": self.dropped}
 
     # -- callbacks -----------------------------------------------------------------------------
     def _status(self, text: str, **fields) -> None:
@@ -135,6 +147,12 @@ class PoseNode(Node):
             return
         with self._lock:
             if image_id not in self.features:
+                if len(self.features) >= self.node_cfg.max_images:
+                    self.dropped += 1
+                    if self.dropped == 1 or self.dropped % 100 == 0:
+                        self.get_logger().warning(f"max_images {self.node_cfg.max_images} reached: features of "
+                                                  f"{image_id} refused ({self.dropped} so far)")
+                    return
                 self._pending += 1
                 self._arrivals.append(time.monotonic())
             self.features[image_id] = feats
@@ -149,6 +167,9 @@ class PoseNode(Node):
             self._status(f"bad matches message: {err}")
             return
         with self._lock:
+            # a full model takes no matches of images it refused (matches may come before their features)
+            if len(self.features) >= self.node_cfg.max_images and not (a in self.features and b in self.features):
+                return
             self.matches[(a, b)] = m
             self._pending_matches += 1
             self._last_msg = time.monotonic()
