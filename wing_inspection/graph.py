@@ -416,7 +416,11 @@ class _InProcess:
         return codes
 
 
-def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphConfig(), log=print,
+def _log(text: str) -> None:
+    print(text, flush=True)   # a caller reading the progress through a pipe sees each line when it is said
+
+
+def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphConfig(), log=_log,
               in_process: bool = False) -> dict[str, Any]:
     """Run the graph on ``bag`` (see the module doc); raises :class:`GraphError` when a node fails.
 
@@ -467,7 +471,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         writer = BagWriter(out / "outputs.mcap") if cfg.record else None
         kit = RclpyKit()
         state = {"last_activity": time.monotonic(), "reports": [], "last_dense_ns": 0, "registered": 0, "counts": {},
-                 "status": {}, "pose_images": [], "diag": {}, "finish": None, "images_seen": 0, "last_image_t": 0.0}
+                 "status": {}, "pose_images": [], "diag": {}, "images_seen": 0, "last_image_t": 0.0}
 
         def recorder(topic: str, typ: str):
             def cb(raw: bytes) -> None:
@@ -528,20 +532,31 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         client.create_subscription(kit.cls("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics", on_diagnostics,
                                    reliable_qos(50))
 
-        from rclpy.task import Future
+        # /inspection/finish is answered when the final report is written: its callback blocks until then, so it
+        # lives on a node of its own, spun by its own executor thread (a coroutine awaiting on the launcher's
+        # executor starved the launcher's subscriptions: the run stopped following the nodes)
+        import threading
 
-        async def on_finish(req, response):  # noqa: ARG001  (Trigger's request is empty)
-            if state["finish"] is None:
-                state["finish"] = Future()
-                state["finish_t"] = time.monotonic()
-                log(f"{tag} /inspection/finish called: working off what has arrived, then the final report")
-            ok, message = await state["finish"]
-            response.success, response.message = ok, message
-            return response
-
+        from rclpy.executors import MultiThreadedExecutor
         from std_srvs.srv import Trigger
 
-        client.create_service(Trigger, "/inspection/finish", on_finish)
+        finish = {"asked": threading.Event(), "done": threading.Event(), "answer": (False, "")}
+
+        def on_finish(req, response):  # noqa: ARG001  (Trigger's request is empty)
+            if not finish["asked"].is_set():
+                state["finish_t"] = time.monotonic()
+                finish["asked"].set()
+                log(f"{tag} /inspection/finish called: working off what has arrived, then the final report")
+            finish["done"].wait()
+            response.success, response.message = finish["answer"]
+            return response
+
+        finisher = rclpy.create_node("graph_finish")
+        finisher.create_service(Trigger, "/inspection/finish", on_finish)
+        finish_exec = MultiThreadedExecutor(num_threads=4)   # several callers may wait at once
+        finish_exec.add_node(finisher)
+        threading.Thread(target=finish_exec.spin, name="finish-service", daemon=True).start()
+
         def spin(seconds: float) -> None:
             end = time.monotonic() + seconds
             while time.monotonic() < end:
@@ -610,7 +625,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                 played = True
                 state["played_t"] = now
                 log(f"{tag} no new image for {cfg.settle_s:.0f} s after {state['images_seen']}: finishing")
-            if state["finish"] is not None and not played:
+            if finish["asked"].is_set() and not played:
                 played = True
                 state["played_t"] = now
             if now - last_print > 15:
@@ -618,8 +633,9 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                 log(f"{tag} {now - t0:5.0f} s: registered {state['registered']}; "
                     + " | ".join(v for v in state["status"].values()))
             # the images to wait for: the bag's (all of them, unless the run was asked to finish), or what came
-            target = state["images_seen"] if live or state["finish"] is not None else total_images
-            quiet = now - state["last_activity"] > cfg.settle_s or (state["finish"] is not None and target > 0)
+            asked_to_finish = finish["asked"].is_set()
+            target = state["images_seen"] if live or asked_to_finish else total_images
+            quiet = now - state["last_activity"] > cfg.settle_s or (asked_to_finish and target > 0)
             # done: every image has its features, the pose node has seen them all, the dense node fused after
             # that, and a report came after the last cloud
             feats = sum(state["counts"].get(f"/{d}/camera/features", 0) for d in drones)
@@ -637,7 +653,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
             if played and quiet and dense_done and not fresh and now - asked > min(cfg.settle_s, 10.0):
                 request.publish(kit.new("std_msgs/msg/Empty", {}))  # the node reports on demand
                 asked = now
-            if played and state["finish"] is not None and target == 0 and now - state["finish_t"] > 2:
+            if played and asked_to_finish and target == 0 and now - state["finish_t"] > 2:
                 raise GraphError("/inspection/finish called before any image arrived: no report", 4)
             if now - t0 > cfg.timeout_s:
                 raise GraphError(f"no final report after {cfg.timeout_s:.0f} s; status: {state['status']}")
@@ -649,16 +665,19 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                       counts=dict(state["counts"]), live=live,
                       inputs={k: v for k, v in state["diag"].items()})
         log(f"{tag} done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
-        if state["finish"] is not None:
-            state["finish"].set_result((True, str(out / "report" / "report.json")))
-            spin(1.0)   # the response goes out before the nodes stop
+        if finish["asked"].is_set():
+            finish["answer"] = (True, str(out / "report" / "report.json"))
+            finish["done"].set()
+            time.sleep(1.0)   # the response goes out before the nodes stop
     finally:
-        if state["finish"] is not None and not state["finish"].done():
-            state["finish"].set_result((False, "the graph stopped before its final report; see its log"))
-            try:
-                spin(0.5)
-            except Exception:  # the context may be gone already
-                pass
+        if "finish" in locals():
+            if finish["asked"].is_set() and not finish["done"].is_set():
+                finish["answer"] = (False, "the graph stopped before its final report; see its log")
+                finish["done"].set()
+                time.sleep(0.5)
+            finish["done"].set()
+            finish_exec.shutdown(timeout_sec=2.0)
+            finisher.destroy_node()
         result["peak_rss_mib"] = backend.peak_memory()
         codes = backend.stop()
         result["exit_codes"] = codes
