@@ -184,8 +184,9 @@ def test_graph_end_to_end(small_flight, graph_run):
         assert (out / "logs" / f"{node}.log").stat().st_size > 0
 
 
-def _call_finish(timeout_s: float):
-    """Call the graph's /inspection/finish (std_srvs/Trigger) from this process; the response, or None."""
+def _call_finish(timeout_s: float, alive=lambda: True):
+    """Call the graph's /inspection/finish (std_srvs/Trigger) from this process; the response, or None (also when
+    ``alive()`` turns false: the graph ended without answering)."""
     import rclpy
     from std_srvs.srv import Trigger
 
@@ -205,7 +206,7 @@ def _call_finish(timeout_s: float):
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         end = time.monotonic() + timeout_s
-        while not future.done() and time.monotonic() < end:
+        while not future.done() and time.monotonic() < end and alive():
             ex.spin_once(timeout_sec=0.2)
         return future.result() if future.done() else None
     finally:
@@ -238,7 +239,7 @@ def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight
         while not any("no new image for 15 s" in ln for ln in lines) and graph.poll() is None \
                 and time.monotonic() < deadline:
             time.sleep(0.5)
-        answer = _call_finish(timeout_s=1200) if graph.poll() is None else None
+        answer = _call_finish(timeout_s=1200, alive=lambda: graph.poll() is None) if graph.poll() is None else None
         graph.wait(timeout=600)
         reader.join(timeout=10)
         stdout, stderr = "".join(lines), graph.stderr.read()
