@@ -36,7 +36,7 @@ from wing_inspection.io.convert import (
     pose_to_cam_from_world,
 )
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
-from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
+from wing_inspection.nodes.common import Diagnostics, declare_config, publish_status, reliable_qos, run_node
 from wing_inspection.nodes.inputs import (
     CameraInfoInputConfig,
     CameraInputConfig,
@@ -58,7 +58,8 @@ class DenseNodeConfig:
     keyframe_distance: float = field(default=0.05, metadata={
         "help": "... or its centre lies this share of the scene size away from every keyframe"})
     max_keyframes: int = field(default=120, metadata={"help": "keyframes kept (bounded memory)"})
-    buffer_images: int = field(default=150, metadata={"help": "images waiting for their pose (oldest dropped)"})
+    buffer_images: int = field(default=150, metadata={
+        "help": "images waiting for their pose (beyond: the oldest dropped, counted on /diagnostics)"})
     settle_s: float = field(default=3.0, metadata={"help": "fuse everything after this long without news"})
     repose_distance: float = field(default=0.001, metadata={
         "help": "a keyframe whose refined pose moved this share of the scene size (after the change of frame) "
@@ -112,6 +113,9 @@ class DenseNode(Node):
                          reliable_qos(5, True))
         subscription(self, k.cls("sensor_msgs/msg/PointCloud2"), "sparse_points", self._on_sparse,
                      reliable_qos(1, True))
+        self.received = 0
+        self.evicted = 0
+        self.diagnostics = Diagnostics(self, "dense", self._health)
         self._worker = threading.Thread(target=self._work, name="dense", daemon=True)
         self._worker.start()
         self._status(f"waiting for posed images from {', '.join(self.node_cfg.cameras)} "
@@ -130,8 +134,17 @@ class DenseNode(Node):
         buf[key] = value
         while len(buf) > self.node_cfg.buffer_images:
             buf.popitem(last=False)
+            if buf is self.images:
+                self.evicted += 1   # gone before it was used: counted as dropped on /diagnostics
+
+    def _health(self) -> tuple[int, str, dict]:
+        with self._lock:
+            waiting, keys = len(self.images), len(self.keys)
+        return (1 if self.evicted else 0), f"{keys} keyframes, {waiting} images waiting for a pose", \
+            {"received": self.received, "keyframes": keys, "waiting": waiting, "dropped": self.evicted}
 
     def _on_image(self, ns: str, msg) -> None:
+        self.received += 1
         try:
             rgb = image_msg_to_rgb8(msg)
         except MessageConversionError as err:
