@@ -11,6 +11,7 @@ import numpy as np
 from helpers.ros import spin_until, stop_node
 
 from wing_inspection.core.evaluation import evaluate_poses
+from wing_inspection.core.features import Matches
 from wing_inspection.io.convert import model_to_camera_info
 from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
 from wing_inspection.io.kit import RclpyKit
@@ -50,6 +51,22 @@ def test_pose_node_builds_one_model_from_two_drones(node, tmp_path, venv_bin):
     try:
         assert spin_until(node, lambda: all(p[0].get_subscription_count() > 0 for p in pubs.values()), 60), log.read_text()
         order = sorted(feats, key=lambda n: (int(n.split("/")[1]), n))
+        # malformed inputs of every kind first: each logged and dropped, the node goes on
+        bad_info = model_to_camera_info(cams[order[0]], kit)
+        bad_info.k = [-1.0] + list(bad_info.k)[1:]
+        pubs["drone1/camera"][2].publish(bad_info)
+        bad = features_to_msg(feats[order[0]], kit, image_id="drone1/camera/bad", stamp_ns=1)
+        bad.scores = bad.scores[:-1]
+        pubs["drone1/camera"][0].publish(bad)
+        nan = features_to_msg(feats[order[0]], kit, image_id="drone1/camera/nan", stamp_ns=2)
+        nan.keypoints[0] = float("nan")
+        pubs["drone1/camera"][0].publish(nan)
+        first, last = order[-1].split("/"), order[0].split("/")   # (last, first): no real pair has that order
+        wild = Matches(np.array([[0, 10**6]]), np.array([0.9], np.float32))   # an index past every keypoint
+        pubs["drone1/camera"][1].publish(matches_to_msg(wild, kit, image_id0=f"{first[0]}/camera/{first[1]}",
+                                                        image_id1=f"{last[0]}/camera/{last[1]}", stamp0_ns=0,
+                                                        stamp1_ns=0, matcher="synthetic"))
+        assert spin_until(node, lambda: "focal lengths must be positive" in log.read_text(), 30), log.read_text()
         # drone1's camera_info arrives, drone2's only later: its images wait, the node says so
         pubs["drone1/camera"][2].publish(model_to_camera_info(cams[order[0]], kit))
         ids = {}
@@ -72,6 +89,9 @@ def test_pose_node_builds_one_model_from_two_drones(node, tmp_path, venv_bin):
     finally:
         stop_node(proc, log, 30)
     assert any("no camera_info yet for drone2/camera" in s for s in status), status
+    text = log.read_text()
+    assert any("bad features message" in s and "do not agree" in s for s in status), status
+    assert any("NaN or infinite" in s for s in status) and "index keypoints those images do not have" in text
     assert any(s.startswith("registered 20/20 images") for s in status), status
     assert (out / "sparse").is_dir() and (out / "poses.json").is_file()
     written = json.loads((out / "poses.json").read_text())

@@ -37,6 +37,10 @@ def msg_to_features(msg: Any) -> tuple[str, int, Features]:
     if kp.size != 2 * n or (dim and desc.size != n * dim) or (not dim and desc.size):
         raise MessageConversionError(f"Features {msg.image_id!r}: {kp.size // 2} keypoints, {n} scores, "
                                      f"{desc.size} descriptor values of dim {dim} do not agree")
+    if not (np.all(np.isfinite(kp)) and np.all(np.isfinite(scores)) and np.all(np.isfinite(desc))):
+        raise MessageConversionError(f"Features {msg.image_id!r}: NaN or infinite keypoints, scores or descriptors")
+    if not str(msg.image_id):
+        raise MessageConversionError("Features without an image_id")
     feats = Features(kp.reshape(n, 2).copy(), scores.copy(), desc.reshape(n, max(dim, 0)).copy(),
                      (int(msg.image_width), int(msg.image_height)), str(msg.extractor))
     return str(msg.image_id), stamp_to_ns(msg.header.stamp), feats
@@ -60,4 +64,6 @@ def msg_to_matches(msg: Any) -> tuple[str, str, Matches]:
     scores = _floats(msg.scores)
     if idx.size != 2 * scores.size:
         raise MessageConversionError(f"Matches {msg.image_id0}-{msg.image_id1}: {idx.size} indices for {scores.size} scores")
+    if not str(msg.image_id0) or not str(msg.image_id1) or msg.image_id0 == msg.image_id1:
+        raise MessageConversionError(f"Matches need two different image ids, got {msg.image_id0!r}, {msg.image_id1!r}")
     return str(msg.image_id0), str(msg.image_id1), Matches(idx.reshape(-1, 2), scores.copy())

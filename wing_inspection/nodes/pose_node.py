@@ -85,6 +85,7 @@ class PoseNode(Node):
         self.cameras: dict = {}
         self._batch_retry = 0       # image count of the last batch re-solve
         self.dropped = 0            # images refused beyond max_images
+        self._bad_pairs: set = set()  # matches whose indices do not fit their features (left out, said once)
         self._scratch: Path | None = None   # COLMAP's work folder without output_dir (removed at shutdown)
         self.model: SparseModel | None = None      # the solver's model, in its own (moving) gauge
         self.published: SparseModel | None = None  # the same in the frame of the first model (what goes out)
@@ -203,7 +204,19 @@ class PoseNode(Node):
                 cams = {i: self._camera_of(i) for i in self.features}
                 ready = {i for i, c in cams.items() if c is not None}
                 feats = {i: self.features[i] for i in ready}
-                matches = {p: m for p, m in self.matches.items() if set(p) <= ready}
+                matches = {}
+                for pair, m in self.matches.items():
+                    if not set(pair) <= ready:
+                        continue
+                    if len(m) and (m.indices.min() < 0 or m.indices[:, 0].max() >= len(feats[pair[0]])
+                                   or m.indices[:, 1].max() >= len(feats[pair[1]])):
+                        if pair not in self._bad_pairs:   # one such message must not stop every later update
+                            self._bad_pairs.add(pair)
+                            self.get_logger().error(f"matches {pair[0]} - {pair[1]} index keypoints those images do "
+                                                    "not have: left out")
+                            self.diagnostics.error(f"matches {pair[0]} - {pair[1]}: indices out of range")
+                        continue
+                    matches[pair] = m
                 self._pending = self._pending_matches = 0
             if len(ready) < len(cams):
                 waiting = sorted({i.rsplit("/", 1)[0] for i in set(cams) - ready})
