@@ -117,6 +117,31 @@ def test_graph_refuses_an_earlier_runs_folder_unless_told_to_replace_it(tmp_path
         prepare_output(tmp_path / "file", overwrite=True)
 
 
+def test_graph_plays_a_bags_compressed_images(tmp_path):
+    """A drone bag with only ``image_raw/compressed`` (CompressedImage, as drones record): `graph` finds the drone
+    and its player plays that topic; a bag with both plays the raw one."""
+    import numpy as np
+    import yaml
+
+    from wing_inspection.graph import GraphConfig, plan_graph
+    from wing_inspection.io.bag import BagWriter
+    from wing_inspection.io.convert import numpy_to_compressed, numpy_to_image
+
+    bag = tmp_path / "flight"
+    with BagWriter(bag) as w:
+        for k in range(3):
+            w.write("/uav3/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
+                    numpy_to_compressed(np.zeros((8, 8, 3), np.uint8), w.kit, stamp_ns=k + 1), k + 1)
+            w.write("/uav4/camera/image_raw", "sensor_msgs/msg/Image",
+                    numpy_to_image(np.zeros((8, 8, 3), np.uint8), "rgb8", w.kit, stamp_ns=k + 1), k + 1)
+            w.write("/uav4/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
+                    numpy_to_compressed(np.zeros((8, 8, 3), np.uint8), w.kit, stamp_ns=k + 1), k + 1)
+    procs, drones = plan_graph(bag, tmp_path / "run", GraphConfig(calibrate=False))
+    assert drones == ["uav3", "uav4"]
+    player = yaml.safe_load((tmp_path / "run" / "params" / "bag_player.yaml").read_text())["/**"]["ros__parameters"]
+    assert player["topics"][:2] == ["/uav3/camera/image_raw/compressed", "/uav4/camera/image_raw"]
+
+
 def test_graph_overwrite_keeps_the_earlier_run_when_the_new_bag_is_unreadable(tmp_path):
     """`graph --overwrite` with a bag that cannot be read: exit 2 with the reader's message, and the earlier
     run's report is still there (the bag is checked before anything is removed)."""
