@@ -63,7 +63,9 @@ def poisson_mesh(cloud: LabelledCloud, cfg: MeshConfig = MeshConfig()) -> tuple[
         pcd.orient_normals_consistent_tangent_plane(cfg.normal_neighbors)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=cfg.poisson_depth, scale=cfg.poisson_scale, linear_fit=False)
+            # one thread: the multi-threaded solve differs run to run (a face or two, enough to move findings on a
+            # curved panel); single-threaded it is the same mesh every time, at the same speed on 2 cores (7 s)
+            pcd, depth=cfg.poisson_depth, scale=cfg.poisson_scale, linear_fit=False, n_threads=1)
     V = np.asarray(mesh.vertices)
     F = np.asarray(mesh.triangles)
     dens = np.asarray(dens)
