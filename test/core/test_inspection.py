@@ -334,3 +334,13 @@ def test_skin_measured_worse_than_the_rest_needs_a_deeper_departure(aircraft):
     assert len(rough) <= len(rough_whole) // 3, rough                   # most of it no longer does
     assert len(dent_local) == 1 and abs(dent_local[0]["depth_mm"] + 3.0) < 0.6, dent_local
     assert res.tolerance_m is not None and res.stats["local_tolerance_median_mm"] == pytest.approx(1.2, abs=0.05)
+
+
+def test_the_same_cloud_gives_the_same_mesh_every_time(aircraft):
+    """Poisson meshing is deterministic: the findings of a report do not change between two runs on one cloud
+    (multi-threaded, Open3D's solve differed by a face or two per run)."""
+    ref, _, damaged = aircraft
+    cloud = _cloud(damaged, 120_000, 0.0003, 3)
+    meshes = [poisson_mesh(cloud)[0] for _ in range(3)]
+    for m in meshes[1:]:
+        assert np.array_equal(m.vertices, meshes[0].vertices) and np.array_equal(m.faces, meshes[0].faces)
