@@ -169,9 +169,10 @@ def _typed(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any
     return out
 
 
-def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig,
-               in_process: bool = False) -> tuple[list[NodeProc], list[str]]:
-    """The node processes (params files written) and the drones.
+def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig, in_process: bool = False,
+               inventory: tuple[list[str], dict[str, int]] | None = None) -> tuple[list[NodeProc], list[str]]:
+    """The node processes (params files written) and the drones. ``inventory``: the bag's ``_drones_in`` when the
+    caller has read it already (it is a pass over the whole bag).
 
     ``bag`` None: live mode (``cfg.live`` names the drones), no bag player; a calibration node per drone listens
     on ``/<drone>/calibration/image_raw`` unless ``cfg.calibrate`` is off (the drivers' camera_info).
@@ -182,7 +183,7 @@ def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig,
         drones = check_drone_names(cfg.live)
         topics = {f"/{d}/calibration/image_raw": 0 for d in drones} if cfg.calibrate else {}
     else:
-        drones, topics = _drones_in(bag)  # topics: name -> message count
+        drones, topics = inventory or _drones_in(bag)  # topics: name -> message count
         if drones:   # they become folder names (masks/<drone>) and namespaces
             check_drone_names(drones)
     if cfg.drones:
@@ -433,7 +434,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
 
     from wing_inspection.io.bag import BagWriter
     from wing_inspection.io.kit import RclpyKit, stamp_to_ns
-    from wing_inspection.nodes.common import configure_ros_environment, reliable_qos
+    from wing_inspection.nodes.common import best_effort_qos, configure_ros_environment, reliable_qos
 
     live = bag is None
     if live:
@@ -445,14 +446,15 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         from wing_inspection.io.bag import BagError
 
         try:   # a bag that cannot be read is refused before an earlier run's outputs are removed
-            if not _drones_in(bag)[0]:
-                raise GraphError(f"{bag} has no /<drone>/camera/image_raw topic", 2)
+            inventory = _drones_in(bag)
         except BagError as err:
             raise GraphError(str(err), 2) from err
+        if not inventory[0]:
+            raise GraphError(f"{bag} has no /<drone>/camera/image_raw topic", 2)
     out = Path(out)
     prepare_output(out, cfg.overwrite)
-    procs, drones = plan_graph(bag, out, cfg, in_process=in_process)
-    counts = {} if live else _drones_in(bag)[1]
+    procs, drones = plan_graph(bag, out, cfg, in_process=in_process, inventory=None if live else inventory)
+    counts = {} if live else inventory[1]
     total_images = sum(counts.get(_camera_topic(d, counts), 0) for d in drones)
     configure_ros_environment()
     tag = "[run]" if in_process else "[graph]"
@@ -487,11 +489,9 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                    "/dense/status", "/inspection/status", "/inspection/findings", "/tf_static"} | \
             {f"/{d}/camera/path" for d in drones} | \
             {f"/{d}/camera/camera_info" for d in drones}
-        from wing_inspection.nodes.inputs import sensor_qos
-
         for topic, typ in topics:
             # live camera_info comes from drivers (best effort, volatile): a reliable reader would not match them
-            qos = sensor_qos(200) if live and topic.endswith("/camera_info") else reliable_qos(200, topic in latched)
+            qos = best_effort_qos(200) if live and topic.endswith("/camera_info") else reliable_qos(200, topic in latched)
             client.create_subscription(kit.cls(typ), topic, recorder(topic, typ), qos, raw=True)
 
         def on_report(msg) -> None:
@@ -662,8 +662,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                       images=total_images, startup_s=t_play - t0, play_s=state.get("played_t", now) - t_play,
                       poses_done_s=state.get("pose_done_t", now) - t_play,
                       dense_done_s=state.get("dense_done_t", now) - t_play,
-                      counts=dict(state["counts"]), live=live,
-                      inputs={k: v for k, v in state["diag"].items()})
+                      counts=dict(state["counts"]), live=live, inputs=dict(state["diag"]))
         log(f"{tag} done in {now - t0:.0f} s: {state['registered']} poses, {result['findings']} findings")
         if finish["asked"].is_set():
             finish["answer"] = (True, str(out / "report" / "report.json"))

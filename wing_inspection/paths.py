@@ -22,14 +22,21 @@ def ament_share(package: str) -> Path | None:
         return None
 
 
+def share_candidates(package: str, name: str, in_repo: Path) -> list[Path]:
+    """Where folder ``name`` of ``package`` may be, in order: ``in_repo`` (an editable install), the package's
+    share in the ament index, ``<sys.prefix>/share/<package>/<name>``."""
+    candidates = [in_repo]
+    share = ament_share(package)
+    if share is not None:
+        candidates.append(share / name)
+    candidates.append(Path(sys.prefix) / "share" / package / name)
+    return candidates
+
+
 def share_dir(name: str) -> Path:
     """Folder ``name`` (``config``, ``models``, ``launch``) of the repository, of the package's share in the ament
     index, or of ``<sys.prefix>/share/wing_inspection``."""
-    candidates = [_REPO / name]
-    share = ament_share(PACKAGE)
-    if share is not None:
-        candidates.append(share / name)
-    candidates.append(Path(sys.prefix) / "share" / PACKAGE / name)
+    candidates = share_candidates(PACKAGE, name, _REPO / name)
     for cand in candidates:
         if cand.is_dir():
             return cand

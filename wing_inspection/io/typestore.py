@@ -7,7 +7,6 @@ so a bag written here carries the same types (and RIHS01 hashes) that rclpy node
 from __future__ import annotations
 
 import functools
-import sys
 from pathlib import Path
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -20,13 +19,10 @@ MSG_NAMES = ("DamageFinding", "Features", "Matches", "InspectionReport")
 def msg_dir() -> Path:
     """Folder of our ``.msg`` sources: the interface package's ``msg/`` in the repository, or the installed
     interface package's share (found through the ament index, e.g. in a colcon workspace, or in the venv)."""
-    from wing_inspection.paths import ament_share
+    from wing_inspection.paths import share_candidates
 
-    candidates = [Path(__file__).resolve().parents[2] / "interfaces" / MSG_PACKAGE / "msg"]
-    share = ament_share(MSG_PACKAGE)
-    if share is not None:
-        candidates.append(share / "msg")
-    candidates.append(Path(sys.prefix) / "share" / MSG_PACKAGE / "msg")
+    repo = Path(__file__).resolve().parents[2] / "interfaces" / MSG_PACKAGE / "msg"
+    candidates = share_candidates(MSG_PACKAGE, "msg", repo)
     for cand in candidates:
         if (cand / "Features.msg").is_file():
             return cand

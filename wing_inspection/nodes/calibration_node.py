@@ -33,7 +33,7 @@ from wing_inspection.core.calibration import (
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, model_to_camera_info
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
-from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.nodes.common import count_error, declare_config, reliable_qos, run_node
 from wing_inspection.nodes.inputs import CameraInputConfig, publisher, subscribe_images
 
 
@@ -115,10 +115,8 @@ class CalibrationNode(Node):
                 except MessageConversionError as err:
                     self.get_logger().warning(f"skipping an image: {err}")
                 except Exception as err:  # the worker must never die silently (a full disk, a bad frame)
-                    text = f"image at {stamp_to_ns(msg.header.stamp)} ns: {type(err).__name__}: {err}"
-                    self.get_logger().error(f"calibration step failed on {text}; skipped")
-                    if getattr(self, "diagnostics", None) is not None:
-                        self.diagnostics.error(text)
+                    count_error(self, f"calibration step failed on the image at {stamp_to_ns(msg.header.stamp)} ns "
+                                      f"({type(err).__name__}: {err}); skipped")
 
     def _take(self, msg, cc) -> None:
         """One chessboard image: kept as a view when its board is new enough; calibrate when there are enough."""

@@ -55,10 +55,12 @@ def reliable_qos(depth: int = 10, transient_local: bool = False) -> Any:
 
 
 def best_effort_qos(depth: int = 5) -> Any:
-    """BEST_EFFORT, KEEP_LAST ``depth`` (the sensor-data profile)."""
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    """BEST_EFFORT, VOLATILE, KEEP_LAST ``depth`` (the sensor-data profile). As a subscription it matches every
+    writer: reliable and best effort, volatile and transient local."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 SHUTDOWN_WATCHDOG_S = 30.0
@@ -156,6 +158,14 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def count_error(node: Any, text: str) -> None:
+    """Log ``text`` as an error of ``node`` and count it on its ``/diagnostics`` (and so in the report)."""
+    node.get_logger().error(text)
+    diag = getattr(node, "diagnostics", None)
+    if diag is not None:
+        diag.error(text)
 
 
 def ensure_diagnostics(node: Any) -> None:

@@ -24,6 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from wing_inspection.nodes.common import best_effort_qos, count_error, reliable_qos
+
 TRANSPORTS = ("auto", "raw", "compressed")
 
 
@@ -61,14 +63,6 @@ def overridable(entity_id: str | None = None) -> Any:
     return QoSOverridingOptions.with_default_policies(entity_id=entity_id)
 
 
-def sensor_qos(depth: int) -> Any:
-    """BEST_EFFORT, VOLATILE, KEEP_LAST ``depth``: matches reliable and best-effort, volatile and latched writers."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.VOLATILE)
-
-
 def guarded(node: Any, topic: str, callback: Callable) -> Callable:
     """``callback`` that survives any message: an exception is logged with the topic and the message's stamp,
     counted on the node's ``/diagnostics`` (and so in the report), and the message dropped; the node goes on."""
@@ -82,11 +76,7 @@ def guarded(node: Any, topic: str, callback: Callable) -> Callable:
                 where = f" (stamp {st.sec}.{st.nanosec:09d})"
             except AttributeError:
                 where = ""
-            text = f"message on {topic}{where} dropped: {type(err).__name__}: {err}"
-            node.get_logger().error(text)
-            diag = getattr(node, "diagnostics", None)
-            if diag is not None:
-                diag.error(text)
+            count_error(node, f"message on {topic}{where} dropped: {type(err).__name__}: {err}")
     return cb
 
 
@@ -138,10 +128,10 @@ def subscribe_images(node: Any, kit: Any, topic: str, callback: Callable, cfg: C
     subs = []
     if cfg.image_transport in ("raw", "auto"):
         subs.append(subscription(node, kit.cls("sensor_msgs/msg/Image"), topic,
-                                 once.on("raw") if once else callback, sensor_qos(cfg.input_depth)))
+                                 once.on("raw") if once else callback, best_effort_qos(cfg.input_depth)))
     if cfg.image_transport in ("compressed", "auto"):
         subs.append(subscription(node, kit.cls("sensor_msgs/msg/CompressedImage"), f"{topic}/compressed",
-                                 once.on("compressed") if once else callback, sensor_qos(cfg.input_depth)))
+                                 once.on("compressed") if once else callback, best_effort_qos(cfg.input_depth)))
     return subs
 
 
@@ -149,10 +139,8 @@ def subscribe_camera_info(node: Any, kit: Any, topic: str, callback: Callable, l
                           depth: int = 5) -> list[Any]:
     """Subscribe ``callback`` to ``topic`` (CameraInfo) from any writer, with ``latched`` latched ones published
     earlier too (see the module doc); a latched message can arrive twice, so ``callback`` must be idempotent."""
-    from wing_inspection.nodes.common import reliable_qos
-
     cls = kit.cls("sensor_msgs/msg/CameraInfo")
-    subs = [subscription(node, cls, topic, callback, sensor_qos(depth))]
+    subs = [subscription(node, cls, topic, callback, best_effort_qos(depth))]
     if latched:
         subs.append(subscription(node, cls, topic, callback, reliable_qos(1, transient_local=True),
                                  entity_id="latched"))

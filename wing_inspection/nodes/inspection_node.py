@@ -32,7 +32,7 @@ from wing_inspection.core.upstream import add_upstream
 from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.convert import MessageConversionError, pointcloud2_to_cloud, transform_stamped
 from wing_inspection.io.kit import RclpyKit, header_dict, stamp_to_ns
-from wing_inspection.nodes.common import declare_config, publish_status, reliable_qos, run_node
+from wing_inspection.nodes.common import count_error, declare_config, publish_status, reliable_qos, run_node
 from wing_inspection.nodes.inputs import publisher, subscription
 
 
@@ -144,10 +144,7 @@ class InspectionNode(Node):
                 try:
                     self.inspect()
                 except Exception as err:  # the worker must never die silently: the next cloud gets its report
-                    text = f"report failed: {type(err).__name__}: {err}"
-                    self.get_logger().error(text)
-                    if getattr(self, "diagnostics", None) is not None:
-                        self.diagnostics.error(text)
+                    count_error(self, f"report failed: {type(err).__name__}: {err}")
 
     def _republish(self) -> None:
         """The last report again (its cloud has not changed since): a request costs no new inspection."""
@@ -182,10 +179,7 @@ class InspectionNode(Node):
         try:
             paths = report.write(out)
         except OSError as err:   # a full disk or a folder gone: this report is lost, the node goes on
-            text = f"cannot write the report into {out}: {err}"
-            self.get_logger().error(text)
-            if getattr(self, "diagnostics", None) is not None:
-                self.diagnostics.error(text)
+            count_error(self, f"cannot write the report into {out}: {err}")
             paths = {"html": out / "report.html"}
         self.reported_stamp = stamp
         self.reports += 1

@@ -23,6 +23,7 @@ from pathlib import Path
 from rclpy.node import Node
 
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
+from wing_inspection.nodes.inputs import subscription
 from wing_inspection.status import parse_status
 
 
@@ -60,12 +61,12 @@ class InspectionServer(Node):
         from wing_inspection_msgs.msg import InspectionReport
 
         for t in ("/poses/status", "/dense/status", "/inspection/status"):
-            self.create_subscription(String, t, lambda m, t=t: self._on_status(t, m), reliable_qos(20, True),
-                                     callback_group=topics)
-        self.create_subscription(InspectionReport, "/inspection/report", self._on_report, reliable_qos(5, True),
-                                 callback_group=topics)
-        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, reliable_qos(50),
-                                 callback_group=topics)
+            subscription(self, String, t, lambda m, t=t: self._on_status(t, m), reliable_qos(20, True),
+                         callback_group=topics)
+        subscription(self, InspectionReport, "/inspection/report", self._on_report, reliable_qos(5, True),
+                     callback_group=topics)
+        subscription(self, DiagnosticArray, "/diagnostics", self._on_diagnostics, reliable_qos(50),
+                     callback_group=topics)
         self._reject = GoalResponse.REJECT
         self._accept = GoalResponse.ACCEPT
         self._cancel_ok = CancelResponse.ACCEPT

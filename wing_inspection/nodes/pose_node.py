@@ -285,16 +285,14 @@ class PoseNode(Node):
 
         self.pub_poses.publish(self.kit.new("geometry_msgs/msg/PoseArray", {
             "header": header_dict(last, frame), "poses": [pose(model.cam_from_world[i]) for i in ids]}))
+        transforms = []
         for ns, pub in self.pub_paths.items():
             mine = [i for i in ids if i.startswith(ns + "/")]
             pub.publish(self.kit.new("nav_msgs/msg/Path", {
                 "header": header_dict(last, frame),
                 "poses": [{"header": header_dict(self.stamps.get(i, 0), frame), "pose": pose(model.cam_from_world[i])}
                           for i in mine]}))
-        transforms = []
-        for ns in self.pub_paths:
-            mine = [i for i in ids if i.startswith(ns + "/")]
-            if mine:
+            if mine:   # the camera's latest registered image, for /tf
                 T = np.linalg.inv(model.cam_from_world[mine[-1]])
                 transforms.append(transform_stamped(frame, optical_frame(ns), T, self.stamps.get(mine[-1], 0)))
         if transforms:
