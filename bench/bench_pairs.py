@@ -8,13 +8,15 @@ the mean descriptor as signature instead of the fixed-codebook VLAD. Each plan i
 mapper with the bag's cameras; errors are against the truth poses (a mapping run varies by ~0.025 % of span
 with the mapper's seed, bench_poses.py --mapper-seeds).
 
-Usage: .venv/bin/python bench/bench_pairs.py [SIM_DIR]   (default: a demo flight simulated into bench/out/)
+Usage: .venv/bin/python bench/bench_pairs.py [SIM_DIR] [--seed N ...]
+  (default: the demo flight simulated into bench/out/; each --seed simulates the demo preset with that seed, so the
+  trajectory jitter, the damage and the scene differ, and a summary over the flights ends the output)
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -39,8 +41,31 @@ def mean_descriptor(f: Features) -> np.ndarray:
 
 
 def main() -> int:
-    sim = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).parent / "out" / "pairs_sim"
-    cfg = SimConfig.from_preset("demo")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("sim", nargs="?", type=Path, help="a simulated flight folder (default: bench/out/pairs_sim)")
+    ap.add_argument("--seed", type=int, action="append", help="simulate the demo preset with this seed (repeatable)")
+    args = ap.parse_args()
+    out = Path(__file__).parent / "out"
+    flights = ([(out / f"pairs_sim_seed{s}", s) for s in args.seed] if args.seed
+               else [(args.sim or out / "pairs_sim", None)])
+    table: dict[str, list[tuple[int, float, float, float]]] = {}
+    for sim, seed in flights:
+        print(f"== flight {sim}" + ("" if seed is None else f" (demo preset, seed {seed})"), flush=True)
+        for name, row in run_flight(sim, seed).items():
+            table.setdefault(name, []).append(row)
+    if len(flights) > 1:
+        print(f"== over {len(flights)} flights: median centre error / the peer's, worst ratio, median rotation")
+        for name, rows in table.items():
+            ratios = [r[3] for r in rows]
+            print(f"{name:45s} pairs {np.median([r[0] for r in rows]):5.0f}  centre {np.median([r[1] for r in rows]):.3f} %"
+                  f"  ratio median {np.median(ratios):.2f}x, worst {max(ratios):.2f}x  rotation "
+                  f"{np.median([r[2] for r in rows]):.3f} deg")
+    return 0
+
+
+def run_flight(sim: Path, seed: int | None) -> dict[str, tuple[int, float, float, float]]:
+    """Every plan on one flight: name -> (pairs, centre error % of span, rotation deg, centre error / the peer's)."""
+    cfg = SimConfig.from_preset("demo") if seed is None else SimConfig.from_preset("demo", seed=seed)
     if not bag_path_for(sim, cfg.bag_format).exists():
         simulate_to_folder(cfg, sim, progress=True)
     fl = load_flight(bag_path_for(sim, cfg.bag_format))
@@ -69,6 +94,7 @@ def main() -> int:
             matches[key] = match(f0, f1, cfg)
         return matches[key]
 
+    saved = sp.make_extractor, sp.match_features, sp.image_signature
     sp.make_extractor, sp.match_features = (lambda cfg: Once()), match_once
     plans = [("whole flight: window 2 + VLAD 2 (peer)", sp.PairConfig(mode="sequential", window=2, retrieval_k=2), None),
              ("stream 2 + 1, fixed-codebook VLAD (default)", sp.PairConfig.stream(StreamPairConfig(2, 1)), None),
@@ -76,7 +102,7 @@ def main() -> int:
              ("stream 2 + 2, mean descriptor", sp.PairConfig.stream(StreamPairConfig(2, 2)), mean_descriptor),
              ("stream 2 + 1, mean descriptor", sp.PairConfig.stream(StreamPairConfig(2, 1)), mean_descriptor),
              ("stream 2, no retrieval", sp.PairConfig.stream(StreamPairConfig(2, 0)), None)]
-    peer = None
+    peer, rows = None, {}
     for name, plan, signature in plans:
         sp.image_signature = signature or image_signature
         t0 = time.perf_counter()
@@ -88,7 +114,10 @@ def main() -> int:
         print(f"{name:45s} {len(pair_matches):4d} pairs  {e.registered}/{e.total} registered  centre "
               f"{100 * e.center_median_frac:.3f} % of span ({e.center_median_frac / peer.center_median_frac:.2f}x the "
               f"peer)  rotation {e.rotation_median_deg:.3f} deg  ({time.perf_counter() - t0:.0f} s)", flush=True)
-    return 0
+        rows[name] = (len(pair_matches), 100 * e.center_median_frac, e.rotation_median_deg,
+                      e.center_median_frac / peer.center_median_frac)
+    sp.make_extractor, sp.match_features, sp.image_signature = saved
+    return rows
 
 
 if __name__ == "__main__":

@@ -217,8 +217,6 @@ def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight
     """`graph --live`: no bag player; a separate driver process publishes as camera drivers do (sensor-data QoS,
     best effort, volatile; camera_info with every image): drone1 JPEG CompressedImage, drone2 raw Image. Every
     image is registered, nothing is dropped, and the run ends by itself once no image has come for --settle s."""
-    from helpers.ros import HELPERS
-
     sim, cfg = small_flight
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "wing_inspection.cli", "graph", "--live", "drone1,drone2", "--no-calibrate",
@@ -230,8 +228,8 @@ def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight
     reader.start()
     driver_log = tmp_path / "driver.log"
     with open(driver_log, "w") as log:
-        driver = subprocess.Popen([sys.executable, str(HELPERS / "drone_driver.py"), str(bag_path_for(sim, "mcap")),
-                                   "drone1:compressed,drone2:raw", "0.5"], stdout=log, stderr=subprocess.STDOUT)
+        driver = subprocess.Popen([sys.executable, "-m", "wing_inspection.sim.driver", str(bag_path_for(sim, "mcap")),
+                                   "drone1:compressed,drone2:raw", "--period", "0.5"], stdout=log, stderr=subprocess.STDOUT)
     try:
         # once the run has ended by itself, a fleet client asks /inspection/finish: the answer waits for the final
         # report and names it

@@ -496,6 +496,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
 
         def on_report(msg) -> None:
             state["reports"].append((time.monotonic(), stamp_to_ns(msg.header.stamp), len(msg.findings)))
+            del state["reports"][:-50]
 
         def on_dense(msg) -> None:
             state["last_dense_ns"] = stamp_to_ns(msg.header.stamp)
@@ -507,6 +508,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                 state["status"][topic] = st["text"]
                 if topic == "/poses/status":
                     state["pose_images"].append((time.monotonic(), int(st.get("images", 0))))
+                    del state["pose_images"][:-50]   # a long live stream: the latest are the ones that count
                 if topic == "/dense/status" and st.get("all_fused"):
                     state["dense_done_t"] = time.monotonic()
             return cb
@@ -639,7 +641,9 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
             # done: every image has its features, the pose node has seen them all, the dense node fused after
             # that, and a report came after the last cloud
             feats = sum(state["counts"].get(f"/{d}/camera/features", 0) for d in drones)
-            pose_t = max((t for t, n in state["pose_images"] if n >= target), default=0.0) if target else 0.0
+            # images the pose node refused beyond its max_images count as seen by it (its bound accounts for them)
+            refused = sum(int(v.get("dropped", 0)) for k, v in state["diag"].items() if k.endswith(": poses"))
+            pose_t = max((t for t, n in state["pose_images"] if n + refused >= target), default=0.0) if target else 0.0
             state["pose_done_t"] = pose_t or state.get("pose_done_t", 0.0)
             dense_t = state.get("last_dense_t", 0.0)
             dense_done = state.get("dense_done_t", 0.0) > pose_t > 0

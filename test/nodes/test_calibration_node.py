@@ -55,11 +55,26 @@ def test_calibrate_mode_from_image_stream(node, tmp_path, venv_bin):
     node.create_subscription(kit.cls("sensor_msgs/msg/CameraInfo"), "/drone2/camera/camera_info", infos.append,
                              reliable_qos(depth=10, transient_local=True))
     pub = node.create_publisher(kit.cls("sensor_msgs/msg/Image"), "/drone2/camera/image_raw", reliable_qos(50))
+    cpub = node.create_publisher(kit.cls("sensor_msgs/msg/CompressedImage"), "/drone2/camera/image_raw/compressed",
+                                 reliable_qos(10))
     log = tmp_path / "node.log"
     out = tmp_path / "calib"
     proc = start(venv_bin, log, "/drone2/camera", "mode:=calibrate", "views_needed:=10", f"output_dir:={out}")
     try:
-        assert spin_until(node, lambda: pub.get_subscription_count() > 0, 60), log.read_text()
+        assert spin_until(node, lambda: pub.get_subscription_count() > 0 and cpub.get_subscription_count() > 0, 60), \
+            log.read_text()
+        # malformed images first: an unknown encoding, data shorter than step x height, an empty image, a
+        # CompressedImage that is not JPEG/PNG; each is logged and skipped, and the stream after them calibrates
+        bad = [{"height": 2, "width": 2, "encoding": "yuv9", "step": 2, "data": np.zeros(4, np.uint8)},
+               {"height": 480, "width": 640, "encoding": "mono8", "step": 640, "data": np.zeros(1000, np.uint8)},
+               {"height": 0, "width": 0, "encoding": "mono8", "step": 0}]
+        spin_until(node, lambda: False, 1.0)  # let the reverse direction of discovery settle
+        for k, fields in enumerate(bad):
+            pub.publish(kit.new("sensor_msgs/msg/Image", {"header": {"stamp": {"sec": 50 + k}}, **fields}))
+            spin_until(node, lambda: False, 0.4)  # the node keeps at most 2 queued
+        cpub.publish(kit.new("sensor_msgs/msg/CompressedImage", {"header": {"stamp": {"sec": 60}}, "format": "jpeg",
+                                                                 "data": np.arange(64, dtype=np.uint8)}))
+        spin_until(node, lambda: False, 0.4)
         rng = np.random.default_rng(7)
         board = Board()
         for k, T in enumerate(board_poses(CAM, board, 20, rng)):
@@ -73,4 +88,6 @@ def test_calibrate_mode_from_image_stream(node, tmp_path, venv_bin):
     assert abs(est[0, 0] / CAM.fx - 1) < 0.005 and abs(est[0, 2] - CAM.cx) < 2.0
     assert (out / "camera_info.yaml").is_file() and (out / "calibration.json").is_file()
     assert abs(read_camera_info_yaml(out / "camera_info.yaml").fy / CAM.fy - 1) < 0.005
-    assert "calibrated from 10 views" in log.read_text()
+    text = log.read_text()
+    assert "calibrated from 10 views" in text
+    assert text.count("skipping an image") >= 4, text   # the three bad Images and the bad CompressedImage

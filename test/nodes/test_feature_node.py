@@ -29,6 +29,8 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
                              reliable_qos(50))
     pub = node.create_publisher(kit.cls("sensor_msgs/msg/Image"), "/drone1/camera/image_raw", reliable_qos(50))
     info = node.create_publisher(kit.cls("sensor_msgs/msg/CameraInfo"), "/drone1/camera/camera_info", reliable_qos(10))
+    cpub = node.create_publisher(kit.cls("sensor_msgs/msg/CompressedImage"), "/drone1/camera/image_raw/compressed",
+                                 reliable_qos(10))
     log = tmp_path / "node.log"
     with open(log, "w") as out:
         proc = subprocess.Popen([str(venv_bin / "feature_node"), "--ros-args", "-r", "__ns:=/drone1/camera",
@@ -38,6 +40,7 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
     try:
         # features/matches are volatile: wait until the node's publishers have matched our subscriptions too
         ready = lambda: (pub.get_subscription_count() > 0 and info.get_subscription_count() > 0  # noqa: E731
+                         and cpub.get_subscription_count() > 0
                          and node.count_publishers("/drone1/camera/features") > 0
                          and node.count_publishers("/drone1/camera/matches") > 0)
         assert spin_until(node, ready, 60), log.read_text()
@@ -46,6 +49,8 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
         bad = kit.new("sensor_msgs/msg/Image", {"height": 2, "width": 2, "encoding": "yuv9", "step": 2,
                                                 "data": np.zeros(4, np.uint8)})
         pub.publish(bad)  # the node must log and go on
+        cpub.publish(kit.new("sensor_msgs/msg/CompressedImage", {"header": {"stamp": {"sec": 3}}, "format": "png",
+                                                                 "data": np.arange(64, dtype=np.uint8)}))
         # the lens for the matches' epipolar check; an uncalibrated camera_info (K all zero) is refused, not used
         info.publish(kit.new("sensor_msgs/msg/CameraInfo", {"width": 480, "height": 360}))
         info.publish(model_to_camera_info(drone_camera(SMALL, 0), kit, frame_id="drone1/camera"))
@@ -64,7 +69,7 @@ def test_feature_node_publishes_features_and_matches(node, tmp_path, venv_bin):
     assert pairs == {(ids[a], ids[b]) for a, b in [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (0, 3)]}
     assert all(len(msg_to_matches(m)[2]) > 0 for m in matches if m.image_id1 == ids[1])
     text = log.read_text()
-    assert "skipping image" in text and "unknown image encoding" in text
+    assert "skipping image" in text and "unknown image encoding" in text and "corrupt png data" in text
     assert "bad camera_info" in text and "no camera_info" not in text
     # the counts for the inspection report (core/upstream.py): the same keypoints and pairs as the messages
     import json

@@ -43,6 +43,7 @@ from wing_inspection.nodes.inputs import (
 )
 
 STATS_EVERY_S = 5.0   # feature_stats.json: the longest its counts lag the stream
+STATS_MAX_IMAGES = 20000   # feature_stats.json keeps the latest images' counts (a long live stream stays bounded)
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,7 @@ class FeatureNode(Node):
         self.cache: collections.deque = collections.deque(maxlen=self.pairs.cache_size)
         self.stats: dict[str, dict] = {}   # image id -> keypoints, seconds, matches per partner (output_dir)
         self._stats_dirty, self._stats_written = False, 0.0
+        self._stats_left_out = 0   # older images' counts no longer in feature_stats.json
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="features", daemon=True)
@@ -226,6 +228,9 @@ class FeatureNode(Node):
             self.stats[image_id] = {"keypoints": int(len(feats)), "seconds": round(time.perf_counter() - t0, 3),
                                     "matches": {o.image_id: int(len(m)) for o, m in matches}}
             self._stats_dirty = True
+            while len(self.stats) > STATS_MAX_IMAGES:
+                self.stats.pop(next(iter(self.stats)))
+                self._stats_left_out += 1
 
     def _write_stats(self, force: bool = False) -> None:
         """``feature_stats.json`` in ``output_dir``, written whole (a reader never sees half), at most every
@@ -243,7 +248,7 @@ class FeatureNode(Node):
             with written_whole(out / "feature_stats.json") as tmp:
                 tmp.write_text(json.dumps({"extractor": self.cfg.extractor, "matcher": self.cfg.matcher,
                                            "window": self.pairs.window, "retrieval_k": self.pairs.retrieval_k,
-                                           "images": dict(self.stats)}))
+                                           "images": dict(self.stats), "images_left_out": self._stats_left_out}))
         except OSError as err:
             self.get_logger().warning(f"cannot write feature_stats.json into {out}: {err}")
 
