@@ -10,11 +10,12 @@ Both run with the keypoint refinement (core/keypoint_refine.py) and without it, 
    ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
    accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
 Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX] [--flight-seed S]
-                                            [--consistency-px PX] [--mapper-seeds N]
+                                            [--consistency-px PX] [--mapper-seeds N [--mappers A,B]]
   --mapper-seeds the simulated flight's features and matches once, mapped N times with the mapper's and RANSAC's
                  seeds 0..N-1 (PoseConfig.seed), each seed's errors and their median and range; only this.
                  One mapping run cannot judge a change of the matches: dropping 1 % of them at random moved the
                  centre error by up to 0.025 % of span; a change is real when it leaves this range
+  --mappers      with --mapper-seeds: incremental,global maps with both (COLMAP's incremental mapper as the peer)
   --flight-seed  another flight over the same scene (the plan's jitter, the sensor noise): the centre error moves
                  from flight to flight (0.101 % of span on seed 0, 0.130 % on seed 1), so judge a
                  change of the matches on two flights or more
@@ -104,8 +105,9 @@ def simulated(tmp: Path, demo, refine: bool = True, max_keypoints: int = 2048, v
           f"error against truth {100 * (s_len / e.scale - 1):+.2f} % (target 0.5 %)")
 
 
-def seed_sweep(tmp: Path, demo, n: int, fc: FeatureConfig) -> None:
-    """The flight's matches once (as :func:`simulated` makes them), mapped with the seeds 0..n-1."""
+def seed_sweep(tmp: Path, demo, n: int, fc: FeatureConfig, mappers: tuple[str, ...] = ("incremental",)) -> None:
+    """The flight's matches once (as :func:`simulated` makes them), mapped with the seeds 0..n-1 by each mapper
+    (PoseConfig.mapper; the first is the peer of the others: time and error ratios)."""
     cfg, images, cams, truth = demo
     span = cfg.aircraft.span_m
     t0 = time.perf_counter()
@@ -113,20 +115,27 @@ def seed_sweep(tmp: Path, demo, n: int, fc: FeatureConfig) -> None:
                                              DEMO_PAIRS, progress=False)
     print(f"simulated flight, features and matches once ({sum(len(m) for m in matches.values())} matches, "
           f"consistency {fc.consistency_px:g} px, verification {fc.verify_px:g} px): {time.perf_counter() - t0:.0f} s")
-    rows = []
-    for seed in range(n):
-        t0 = time.perf_counter()
-        model = reconstruct(features, matches, cams, tmp / f"seed{seed}", dataclasses.replace(pc, seed=seed),
-                            images=images)
-        e = evaluate_poses(model.cam_from_world, truth, span_m=span)
-        rows.append((100 * e.center_median_frac, e.rotation_median_deg, e.registered))
-        print(f"  mapper seed {seed}: {e.registered}/{e.total} registered in {time.perf_counter() - t0:.0f} s; centre "
-              f"error median {rows[-1][0]:.3f} % of span, max {1000 * e.center_max_m:.1f} mm; rotation median "
-              f"{e.rotation_median_deg:.3f} deg; reprojection {model.mean_reproj_error_px:.2f} px")
-    c, r = np.array([x[0] for x in rows]), np.array([x[1] for x in rows])
-    print(f"  {n} seeds: centre error median {np.median(c):.3f} % of span (range {c.min():.3f}-{c.max():.3f}, target "
-          f"0.1 %); rotation median {np.median(r):.3f} deg (range {r.min():.3f}-{r.max():.3f}); registered "
-          f"{min(x[2] for x in rows)}-{max(x[2] for x in rows)}")
+    summary = {}
+    for mapper in mappers:
+        rows = []
+        for seed in range(n):
+            t0 = time.perf_counter()
+            model = reconstruct(features, matches, cams, tmp / f"{mapper}{seed}",
+                                dataclasses.replace(pc, seed=seed, mapper=mapper), images=images)
+            e = evaluate_poses(model.cam_from_world, truth, span_m=span)
+            rows.append((100 * e.center_median_frac, e.rotation_median_deg, e.registered, time.perf_counter() - t0))
+            print(f"  {mapper} mapper seed {seed}: {e.registered}/{e.total} registered in {rows[-1][3]:.0f} s; centre "
+                  f"error median {rows[-1][0]:.3f} % of span, max {1000 * e.center_max_m:.1f} mm; rotation median "
+                  f"{e.rotation_median_deg:.3f} deg; reprojection {model.mean_reproj_error_px:.2f} px", flush=True)
+        c, r = np.array([x[0] for x in rows]), np.array([x[1] for x in rows])
+        summary[mapper] = (float(np.median(c)), float(np.median([x[3] for x in rows])))
+        print(f"  {mapper}, {n} seeds: centre error median {np.median(c):.3f} % of span (range {c.min():.3f}-"
+              f"{c.max():.3f}, target 0.1 %); rotation median {np.median(r):.3f} deg (range {r.min():.3f}-{r.max():.3f});"
+              f" registered {min(x[2] for x in rows)}-{max(x[2] for x in rows)}; {summary[mapper][1]:.1f} s a mapping")
+    peer = mappers[0]
+    for mapper in mappers[1:]:
+        print(f"  {mapper} against {peer}: centre error x{summary[mapper][0] / summary[peer][0]:.2f}, "
+              f"time x{summary[mapper][1] / summary[peer][1]:.2f}")
 
 
 def known_baseline(model, truth) -> tuple[str, str]:
@@ -224,6 +233,9 @@ def main() -> None:
     ap.add_argument("--mapper-seeds", type=int, default=0,
                     help="only map the simulated flight's matches with this many mapper seeds (with --verify-px "
                          "and --consistency-px as given, else the defaults) and print the spread")
+    ap.add_argument("--mappers", default="incremental",
+                    help="with --mapper-seeds: the mappers to run, comma-separated, the first as the peer "
+                         "(e.g. incremental,global)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         demo = render_demo(args.flight_seed)
@@ -233,7 +245,7 @@ def main() -> None:
             fc = FeatureConfig(resize_long_edge=0, verify_px=args.verify_px)
             if args.consistency_px >= 0:
                 fc = dataclasses.replace(fc, consistency_px=args.consistency_px)
-            return seed_sweep(Path(tmp), demo, args.mapper_seeds, fc)
+            return seed_sweep(Path(tmp), demo, args.mapper_seeds, fc, tuple(args.mappers.split(",")))
         if args.verify_px > 0:
             simulated(Path(tmp) / "verified", demo, True, verify_px=args.verify_px)
         if args.consistency_px >= 0:

@@ -17,4 +17,6 @@
     seed: 0
     num_threads: 1
     multiple_models: false
+    mapper: auto
+    global_from_images: 400
     latched_camera_info: true

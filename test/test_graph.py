@@ -213,6 +213,36 @@ def _call_finish(timeout_s: float, alive=lambda: True):
         rclpy.try_shutdown(context=ctx)
 
 
+def _hostile_messages(stop: threading.Event, seconds: float = 60.0) -> None:
+    """What any process on the domain may send for a while: /diagnostics under the graph's own node names with
+    counts that are not numbers, status strings that are not JSON or carry nonsense fields. The launcher and the
+    nodes must take none of it down and none of it into their counts (the real nodes' diagnostics, once a second,
+    replace it in the report)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from std_msgs.msg import String
+
+    from wing_inspection.nodes.common import configure_ros_environment
+
+    configure_ros_environment()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("hostile", context=ctx)
+    diag = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+    status = node.create_publisher(String, "/poses/status", 10)
+    t0 = time.monotonic()
+    try:
+        while not stop.wait(2.0) and time.monotonic() - t0 < seconds:
+            diag.publish(DiagnosticArray(status=[
+                DiagnosticStatus(name="/pose_node: poses", values=[KeyValue(key="dropped", value="many")]),
+                DiagnosticStatus(name="/feature_node: features", values=[KeyValue(key="received", value="-5")])]))
+            status.publish(String(data='{"node": "pose_node", "text": "x", "images": "lots", "registered": [1]}'))
+            status.publish(String(data="not json"))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight, tmp_path):
     """`graph --live`: no bag player; a separate driver process publishes as camera drivers do (sensor-data QoS,
     best effort, volatile; camera_info with every image): drone1 JPEG CompressedImage, drone2 raw Image. Every
@@ -230,6 +260,9 @@ def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight
     with open(driver_log, "w") as log:
         driver = subprocess.Popen([sys.executable, "-m", "wing_inspection.sim.driver", str(bag_path_for(sim, "mcap")),
                                    "drone1:compressed,drone2:raw", "--period", "0.5"], stdout=log, stderr=subprocess.STDOUT)
+    stop = threading.Event()
+    hostile = threading.Thread(target=_hostile_messages, args=(stop,), daemon=True)
+    hostile.start()
     try:
         # once the run has ended by itself, a fleet client asks /inspection/finish: the answer waits for the final
         # report and names it
@@ -242,6 +275,8 @@ def test_live_graph_takes_drivers_best_effort_and_compressed_images(small_flight
         reader.join(timeout=10)
         stdout, stderr = "".join(lines), graph.stderr.read()
     finally:
+        stop.set()
+        hostile.join(timeout=30)
         if driver.poll() is None:
             driver.kill()
         if graph.poll() is None:

@@ -31,7 +31,7 @@ import yaml
 
 from wing_inspection.config import ConfigError, StageParams
 from wing_inspection.errors import WingInspectionError
-from wing_inspection.status import parse_status
+from wing_inspection.status import count, parse_status
 
 
 class GraphError(WingInspectionError):
@@ -435,6 +435,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
     from wing_inspection.io.bag import BagWriter
     from wing_inspection.io.kit import RclpyKit, stamp_to_ns
     from wing_inspection.nodes.common import best_effort_qos, configure_ros_environment, reliable_qos
+    from wing_inspection.nodes.inputs import guarded
 
     live = bag is None
     if live:
@@ -492,7 +493,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         for topic, typ in topics:
             # live camera_info comes from drivers (best effort, volatile): a reliable reader would not match them
             qos = best_effort_qos(200) if live and topic.endswith("/camera_info") else reliable_qos(200, topic in latched)
-            client.create_subscription(kit.cls(typ), topic, recorder(topic, typ), qos, raw=True)
+            client.create_subscription(kit.cls(typ), topic, guarded(client, topic, recorder(topic, typ)), qos, raw=True)
 
         def on_report(msg) -> None:
             state["reports"].append((time.monotonic(), stamp_to_ns(msg.header.stamp), len(msg.findings)))
@@ -507,31 +508,36 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                 st = parse_status(msg.data)
                 state["status"][topic] = st["text"]
                 if topic == "/poses/status":
-                    state["pose_images"].append((time.monotonic(), int(st.get("images", 0))))
+                    state["pose_images"].append((time.monotonic(), count(st.get("images"))))
                     del state["pose_images"][:-50]   # a long live stream: the latest are the ones that count
                 if topic == "/dense/status" and st.get("all_fused"):
                     state["dense_done_t"] = time.monotonic()
             return cb
 
-        client.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report", on_report,
+        client.create_subscription(kit.cls("wing_inspection_msgs/msg/InspectionReport"), "/inspection/report",
+                                   guarded(client, "/inspection/report", on_report),
                                    reliable_qos(5, True))
-        client.create_subscription(kit.cls("sensor_msgs/msg/PointCloud2"), "/dense_points", on_dense, reliable_qos(1, True))
+        client.create_subscription(kit.cls("sensor_msgs/msg/PointCloud2"), "/dense_points",
+                                   guarded(client, "/dense_points", on_dense), reliable_qos(1, True))
         client.create_subscription(kit.cls("geometry_msgs/msg/PoseArray"), "/poses",
-                                   lambda m: state.__setitem__("registered", len(m.poses)), reliable_qos(5, True))
+                                   guarded(client, "/poses", lambda m: state.__setitem__("registered", len(m.poses))),
+                                   reliable_qos(5, True))
         for t in ("/poses/status", "/dense/status", "/inspection/status"):
-            client.create_subscription(kit.cls("std_msgs/msg/String"), t, on_status(t), reliable_qos(20, True))
+            client.create_subscription(kit.cls("std_msgs/msg/String"), t, guarded(client, t, on_status(t)),
+                                       reliable_qos(20, True))
         request = client.create_publisher(kit.cls("std_msgs/msg/Empty"), "/inspection/request", reliable_qos(5))
 
         def on_diagnostics(msg) -> None:
             for st in msg.status:
                 values = {kv.key: kv.value for kv in st.values}
                 state["diag"][st.name] = values
-                if st.name.endswith("feature_node: features"):
-                    seen = int(values.get("received", 0))
+                if st.name == "/feature_node: features":   # the graph's own node, by its full name
+                    seen = count(values.get("received"))
                     if seen > state["images_seen"]:
                         state["images_seen"], state["last_image_t"] = seen, time.monotonic()
 
-        client.create_subscription(kit.cls("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics", on_diagnostics,
+        client.create_subscription(kit.cls("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics",
+                                   guarded(client, "/diagnostics", on_diagnostics),
                                    reliable_qos(50))
 
         # /inspection/finish is answered when the final report is written: its callback blocks until then, so it
@@ -642,7 +648,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
             # that, and a report came after the last cloud
             feats = sum(state["counts"].get(f"/{d}/camera/features", 0) for d in drones)
             # images the pose node refused beyond its max_images count as seen by it (its bound accounts for them)
-            refused = sum(int(v.get("dropped", 0)) for k, v in state["diag"].items() if k.endswith(": poses"))
+            refused = count(state["diag"].get("/pose_node: poses", {}).get("dropped"))
             pose_t = max((t for t, n in state["pose_images"] if n + refused >= target), default=0.0) if target else 0.0
             state["pose_done_t"] = pose_t or state.get("pose_done_t", 0.0)
             dense_t = state.get("last_dense_t", 0.0)

@@ -20,3 +20,13 @@ def parse_status(data: str) -> dict[str, Any]:
     except (ValueError, TypeError):
         return {"text": str(data)}
     return out if isinstance(out, dict) and "text" in out else {"text": str(data)}
+
+
+def count(value: Any) -> int:
+    """A count from a status field or a diagnostic value (a string there): anything that is not a non-negative
+    integer, as another publisher on the same topic may send, counts 0."""
+    try:
+        n = int(value)
+    except (TypeError, ValueError):
+        return 0
+    return n if n >= 0 else 0

@@ -66,6 +66,26 @@ def test_reconstruct_recovers_the_truth(tmp_path):
     assert rec.num_reg_images() == len(feats) and rec.num_cameras() == 2  # one COLMAP camera per drone
 
 
+@pytest.mark.parametrize("mapper", ["global", "auto"])
+def test_global_mapper_recovers_the_truth_too(tmp_path, mapper):
+    """GLOMAP (rotation averaging, global positioning, bundle adjustment) on the same flight: every image, the
+    truth within the incremental mapper's tolerance; ``auto`` picks it from ``global_from_images`` on."""
+    feats, matches, cams, truth, _ = synthetic_flight()
+    cfg = PoseConfig(mapper=mapper, global_from_images=len(feats))
+    assert cfg.batch_mapper(len(feats)) == "global" and cfg.batch_mapper(len(feats) - 1) == \
+        ("global" if mapper == "global" else "incremental")
+    model = reconstruct(feats, matches, cams, tmp_path / "work", cfg)
+    assert len(model.registered) == len(feats)
+    err = evaluate_poses(model.cam_from_world, truth, span_m=2.0)
+    assert err.center_median_frac < 1e-3 and err.rotation_median_deg < 0.05, err
+    assert model.mean_reproj_error_px < 0.6
+
+
+def test_unknown_mapper_is_refused():
+    with pytest.raises(ValueError, match="mapper must be one of"):
+        PoseConfig(mapper="hierarchical")
+
+
 def test_online_extension_matches_batch(tmp_path):
     from wing_inspection.core.evaluation import umeyama
     from wing_inspection.core.poses import extend

@@ -29,6 +29,9 @@ from wing_inspection.errors import WingInspectionError
 log = logging.getLogger(__name__)
 
 
+MAPPERS = ("auto", "incremental", "global")
+
+
 class PoseError(WingInspectionError):
     """Poses cannot be estimated from these inputs."""
 
@@ -45,6 +48,21 @@ class PoseConfig:
     seed: int = field(default=0, metadata={"help": "random seed of RANSAC and the mapper"})
     num_threads: int = field(default=1, metadata={"help": "threads (1: results repeat exactly)"})
     multiple_models: bool = field(default=False, metadata={"help": "keep several models when the images split"})
+    mapper: str = field(default="auto", metadata={
+        "help": "batch mapper: incremental (COLMAP), global (GLOMAP: rotation averaging and global positioning, "
+                "then bundle adjustment; cost grows more slowly with the images) or auto (global from "
+                "global_from_images on); a live model is always continued incrementally"})
+    global_from_images: int = field(default=400, metadata={"help": "auto: the global mapper from this many images on"})
+
+    def __post_init__(self) -> None:
+        if self.mapper not in MAPPERS:
+            raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+
+    def batch_mapper(self, n_images: int) -> str:
+        """The mapper a batch reconstruction of ``n_images`` uses."""
+        if self.mapper == "auto":
+            return "global" if n_images >= self.global_from_images else "incremental"
+        return self.mapper
 
 
 @dataclass
@@ -139,6 +157,22 @@ def _options(cfg: PoseConfig):
     return opts
 
 
+def _global_options(cfg: PoseConfig):
+    import pycolmap
+
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.min_num_matches = cfg.min_num_matches
+    opts.random_seed = cfg.seed
+    opts.num_threads = cfg.num_threads
+    opts.multiple_models = cfg.multiple_models
+    opts.mapper.random_seed = cfg.seed
+    opts.mapper.num_threads = cfg.num_threads
+    opts.mapper.global_positioning.use_gpu = False   # the CPU solver: results repeat, no CUDA needed
+    ba = opts.mapper.bundle_adjustment
+    ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = cfg.refine_intrinsics
+    return opts
+
+
 def write_database(db_path: Path, features: Mapping[str, Features], matches: Mapping[tuple[str, str], Matches],
                    cameras: Mapping[str, CameraModel], cfg: PoseConfig, order: list[str] | None = None) -> dict[str, int]:
     """Cameras (one per distinct model), images (in ``order``, default sorted), keypoints and raw matches;
@@ -226,14 +260,17 @@ def _read_model(rec, features: Mapping[str, Features], model_dir: Path,
                        np.array(tracks, int), np.array(errs, float), stats, model_dir)
 
 
-def _run(db_path: Path, work: Path, out: Path, cfg: PoseConfig, input_path: Path | None = None):
+def _run(db_path: Path, work: Path, out: Path, cfg: PoseConfig, input_path: Path | None = None, n_images: int = 0):
     import pycolmap
 
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    recs = pycolmap.incremental_mapping(str(db_path), str(work), str(out), _options(cfg),
-                                        input_path=str(input_path) if input_path else "")
+    if input_path is None and cfg.batch_mapper(n_images) == "global":
+        recs = pycolmap.global_mapping(str(db_path), str(work), str(out), _global_options(cfg))
+    else:
+        recs = pycolmap.incremental_mapping(str(db_path), str(work), str(out), _options(cfg),
+                                            input_path=str(input_path) if input_path else "")
     if not recs:
         return None
     best = max(recs, key=lambda k: recs[k].num_reg_images())
@@ -255,7 +292,7 @@ def reconstruct(features: Mapping[str, Features], matches: Mapping[tuple[str, st
     t0 = time.perf_counter()
     work = Path(work_dir)
     db_path = _verified_database(work, features, matches, cameras, cfg, sorted(features))
-    found = _run(db_path, work, work / "sparse", cfg)
+    found = _run(db_path, work, work / "sparse", cfg, n_images=len(features))
     if found is None:
         raise PoseError(f"no model could be initialised from {len(features)} images and {len(matches)} pairs: too few "
                         "verified matches, or only rotation between views (no baseline)")

@@ -24,7 +24,7 @@ from rclpy.node import Node
 
 from wing_inspection.nodes.common import declare_config, reliable_qos, run_node
 from wing_inspection.nodes.inputs import subscription
-from wing_inspection.status import parse_status
+from wing_inspection.status import count, parse_status
 
 
 @dataclass(frozen=True)
@@ -81,11 +81,9 @@ class InspectionServer(Node):
         with self._lock:
             self._state["status"] = st.get("text", "")
             if topic == "/poses/status" and "registered" in st:
-                self._state["registered"] = int(st["registered"])
-            if topic == "/dense/status":
-                m = re.search(r"(\d+) points", st.get("text", ""))
-                if m:
-                    self._state["points"] = int(m.group(1))
+                self._state["registered"] = count(st["registered"])
+            if topic == "/dense/status" and "points" in st:
+                self._state["points"] = count(st["points"])
 
     def _on_report(self, msg) -> None:
         with self._lock:
@@ -96,7 +94,7 @@ class InspectionServer(Node):
             if st.name.endswith("feature_node: features"):
                 values = {kv.key: kv.value for kv in st.values}
                 with self._lock:
-                    self._state["received"] = int(values.get("received", 0) or 0)
+                    self._state["received"] = count(values.get("received"))
 
     # -- goals -------------------------------------------------------------------------------------
     def _on_goal(self, goal):
