@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import psutil
 import yaml
 
 from wing_inspection.sim.flight import SimConfig, bag_path_for, simulate_to_folder
@@ -39,13 +38,15 @@ CLI = [sys.executable, "-m", "wing_inspection.cli"]
 
 
 def rss_mb(pid: int) -> float | None:
+    """Resident memory of a live process (``/proc/PID/status`` VmRSS), None once it has exited."""
     try:
-        proc = psutil.Process(pid)
-        if proc.status() == psutil.STATUS_ZOMBIE:   # exited, not yet reaped
-            return None
-        return proc.memory_info().rss / 2**20
-    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
         return None
+    if "\nState:\tZ" in text:   # exited, not yet reaped
+        return None
+    line = next((ln for ln in text.splitlines() if ln.startswith("VmRSS:")), None)
+    return int(line.split()[1]) / 1024 if line else None
 
 
 def slope_per_10min(ts: list[float], ys: list[float]) -> float:

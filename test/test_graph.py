@@ -334,8 +334,8 @@ def _truth_poses_by_index(truth_poses):
 
 
 def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
-    """`graph` (a process per node), `run` (every node on one executor) and `inspect` (core functions, no ROS)
-    on the same bag: same poses, same cloud, the same damages found."""
+    """`graph` (a process per node), `run` (every node on one executor) and `inspect` (core functions, no ROS;
+    serial and on Ray) on the same bag: same poses, same cloud, the same damages found."""
     sim, cfg = small_flight
     inproc = tmp_path / "inproc"
     proc = subprocess.run(_graph_cmd(sim, inproc, verb="run"), capture_output=True, text=True, timeout=3000)
@@ -356,14 +356,38 @@ def test_graph_in_process_and_offline_agree(small_flight, graph_run, tmp_path):
     shares = list(study["fig13_share_below_v2"].values())
     assert all(a <= b for a, b in zip(shares, shares[1:])) and shares[-1] > 0.5, study
     assert (offline / "features" / "feature_study.png").stat().st_size > 10_000
+    # the offline path with its per-image and per-pair work (features, matches, segmentation) on a local Ray of
+    # 2 worker processes: the same poses, cloud and findings as the serial path
+    on_ray = tmp_path / "offline_ray"
+    proc = subprocess.run([sys.executable, "-m", "wing_inspection.cli", "inspect", str(bag_path_for(sim, "mcap")),
+                           "--out", str(on_ray), "--reference", str(sim / "truth" / "aircraft_reference.ply"),
+                           "--board", "9x6", "--params", str(sim / "params.yaml"), "--workers", "2",
+                           "--fig17-views", "0"], capture_output=True, text=True, timeout=3000)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert json.loads((on_ray / "report.json").read_text())["sections"]["workers"] == \
+        {"backend": "ray", "address": "local", "workers": 2}
 
     runs = {"graph": (graph_run / "poses" / "poses.json", graph_run / "dense" / "dense_points.ply",
                       graph_run / "report" / "report.json"),
             "run": (inproc / "poses" / "poses.json", inproc / "dense" / "dense_points.ply",
                     inproc / "report" / "report.json"),
             "offline": (offline / "sparse" / "poses.json", offline / "dense" / "dense_points.ply",
-                        offline / "report.json")}
+                        offline / "report.json"),
+            "offline on Ray": (on_ray / "sparse" / "poses.json", on_ray / "dense" / "dense_points.ply",
+                               on_ray / "report.json")}
     _check_agreement(sim, cfg, runs)
+    # serial and Ray ran the same computations: the same poses to far below the paths' tolerance (the serial
+    # model brought into the truth frame, in metres, as the reference)
+    from wing_inspection.core.evaluation import camera_center, evaluate_poses, pose_in_frame, umeyama
+
+    serial = _poses_by_index(offline / "sparse" / "poses.json")
+    truth_poses = _truth_poses_by_index(load_truth(sim)["poses"])
+    ids = sorted(serial)
+    frame = umeyama(np.array([camera_center(serial[i]) for i in ids]),
+                    np.array([camera_center(truth_poses[i]) for i in ids]))
+    serial_m = {i: pose_in_frame(serial[i], *frame) for i in ids}
+    e = evaluate_poses(_poses_by_index(on_ray / "sparse" / "poses.json"), serial_m, cfg.aircraft.span_m)
+    assert e.registered == len(ids) and e.center_median_frac < 1e-3 and e.rotation_max_deg < 0.1, e
 
 
 def _check_agreement(sim, cfg, runs):
@@ -424,8 +448,8 @@ def _check_agreement(sim, cfg, runs):
         m = evaluate_findings(departures, truth, match_radius_m=0.02)
         found[name] = {did: departures[fi] for fi, did in m.matched}
     geometric = {d["id"] for d in truth if d["kind"] in ("dent", "bump")}
-    assert set(found["run"]) == set(found["graph"]) == set(found["offline"]) == geometric, \
-        found
+    assert set(found["run"]) == set(found["graph"]) == set(found["offline"]) == set(found["offline on Ray"]) == \
+        geometric, found
     for did in found["graph"]:
         c = [np.asarray(found[n][did]["center_m"]) for n in found]
         depth = [found[n][did]["depth_mm"] for n in found]

@@ -53,6 +53,10 @@ class PipelineConfig:
                 "dense_node, inspection_node); empty: the shipped config/*.yaml"})
     overrides: tuple[str, ...] = field(default=(), metadata={
         "help": "parameters 'node.param=value' (YAML value) over the file, e.g. feature_node.max_keypoints=1024"})
+    workers: int = field(default=0, metadata={
+        "help": "Ray actors for the per-image and per-pair work (features, matches, segmentation); 0: in this process"})
+    ray_address: str = field(default="", metadata={
+        "help": "Ray cluster to run that work on ('auto', 'ray://HOST:10001'); empty: a local Ray when workers > 0"})
 
 
 def _stage(report, name: str, fn, *args, **kw):
@@ -169,6 +173,7 @@ class _Run:
     cams: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     memory: dict[str, float] = field(default_factory=dict)
+    workers: Any = None   # RayWorkers when the per-image and per-pair work runs on Ray
 
     def done(self, stage: str, t0: float) -> None:
         """Record ``stage``'s wall time since ``t0`` and the peak memory since the last stage."""
@@ -225,7 +230,8 @@ def _poses(run: _Run, cfg: PipelineConfig):
     stream = {"flight": sorted(images, key=lambda i: (stamps[i], i))}
     model = run_sparse(images, per_image_cam, stream, run.out / "sparse", feature_cfg,
                        params.config(PoseConfig, "pose_node"),
-                       pair_cfg=PairConfig.stream(params.config(StreamPairConfig, "feature_node")))
+                       pair_cfg=PairConfig.stream(params.config(StreamPairConfig, "feature_node")),
+                       workers=run.workers)
     run.done("poses", t0)
     run.report.add_section("poses", {"registered": len(model.registered), "images": len(images),
                                      "points": int(len(model.points)),
@@ -254,9 +260,13 @@ def _segmentation(run: _Run, cfg: PipelineConfig) -> dict[str, np.ndarray]:
         seg_cfg = run.params.config(SegmentationConfig, "segmentation_node")
         if cfg.segmenter_path:
             seg_cfg = dataclasses.replace(seg_cfg, model_path=cfg.segmenter_path)
-        seg = PartSegmenter(seg_cfg)
-        for i in tqdm(sorted(images), desc="segment", unit="img"):
-            masks[i] = seg.segment(images[i]).label
+        if run.workers is not None:
+            ids = sorted(images)
+            masks = dict(zip(ids, run.workers.segment([images[i] for i in ids]), strict=True))
+        else:
+            seg = PartSegmenter(seg_cfg)
+            for i in tqdm(sorted(images), desc="segment", unit="img"):
+                masks[i] = seg.segment(images[i]).label
         (out / "masks").mkdir(exist_ok=True)
         for i in sorted(masks)[:: max(1, len(masks) // 4)][:4]:
             report.add_figure("segmentation", f"{i}: parts (Fig. 15)", overlay(images[i], masks[i]))
@@ -331,6 +341,24 @@ def _inspection(run: _Run, cfg: PipelineConfig, dense) -> dict[str, Any]:
     return res
 
 
+def _ray_workers(run: _Run, cfg: PipelineConfig):
+    """The Ray actors of modules 2 and 4 (per image and per pair), with the stages' own configs."""
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.segmentation import SegmentationConfig
+    from wing_inspection.core.workers import RayWorkers, WorkersConfig
+
+    seg_cfg = run.params.config(SegmentationConfig, "segmentation_node")
+    if cfg.segmenter_path:
+        seg_cfg = dataclasses.replace(seg_cfg, model_path=cfg.segmenter_path)
+    t0 = time.perf_counter()
+    workers = RayWorkers(WorkersConfig(cfg.workers, cfg.ray_address), run.params.config(FeatureConfig, "feature_node"),
+                         seg_cfg)
+    where = cfg.ray_address or "local"
+    print(f"[pipeline] Ray ({where}): {workers.size} workers in {time.perf_counter() - t0:.0f} s")
+    run.report.add_section("workers", {"backend": "ray", "address": where, "workers": workers.size})
+    return workers
+
+
 def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = PipelineConfig(),
                  board: tuple[int, int, float] | None = None) -> dict[str, Any]:
     """All stages on ``bag`` into ``out`` (see the module doc); returns the report paths and results."""
@@ -352,8 +380,14 @@ def run_pipeline(bag: str | Path, out: str | Path, cfg: PipelineConfig = Pipelin
     run.flight = load_flight(bag, cfg.max_images)
     run.done("read", t_all)
     _calibration(run, bag, board)
-    model = _poses(run, cfg)
-    masks = _segmentation(run, cfg)
+    try:
+        if cfg.workers > 0 or cfg.ray_address:
+            run.workers = _ray_workers(run, cfg)
+        model = _poses(run, cfg)
+        masks = _segmentation(run, cfg)
+    finally:
+        if run.workers is not None:
+            run.workers.close()
     dense = _dense(run, cfg, model, masks)
     res = _inspection(run, cfg, dense)
     run.timings["total"] = time.perf_counter() - t_all

@@ -19,7 +19,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     cfg = PipelineConfig(reference_path=args.reference or "", segmenter_path=args.segmenter or "",
                          max_images=args.max_images, dense_views=args.dense_views, fig17_views=args.fig17_views,
                          aircraft_id=args.aircraft_id, use_masks=not args.no_masks, params_file=args.params or "",
-                         overrides=tuple(over))
+                         overrides=tuple(over), workers=args.workers, ray_address=args.ray or "")
     board = (args.board[0], args.board[1], args.square_mm / 1000.0) if args.board else None
     res = run_pipeline(args.bag, Path(args.out), cfg, board=board)
     for i, f in enumerate(res["inspection"]["findings"]):
@@ -53,5 +53,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--no-masks", action="store_true",
                    help="no part segmentation; dense on whole images (scenes that are not aircraft)")
     p.add_argument("--aircraft-id", default="aircraft")
+    p.add_argument("--workers", type=int, default=0,
+                   help="run features, matches and segmentation on this many Ray workers (a local Ray, no set-up; "
+                        "0: in this process)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run that work on a Ray cluster instead ('auto' on a cluster node, or ray://HEAD:10001)")
     params_options(p)
     p.set_defaults(func=_cmd_inspect)

@@ -66,7 +66,7 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
     model = run_sparse(images, cameras, sequences, Path(args.out),
                        FeatureConfig(resize_long_edge=args.resize, max_keypoints=args.max_keypoints,
                                      refine_keypoints=not args.no_refine_keypoints),
-                       PoseConfig(refine_intrinsics=args.refine_intrinsics),
+                       PoseConfig(refine_intrinsics=args.refine_intrinsics, mapper=args.mapper),
                        PairConfig(mode=args.pairs, window=args.window, retrieval_k=args.retrieval_k),
                        pose_priors=priors, known_length=known)
     frame = ("model up to scale (no pose priors or known length)" if model.scale is None else
@@ -80,8 +80,9 @@ def _cmd_sparse(args: argparse.Namespace) -> int:
 def add_parsers(sub) -> None:
     """The ``sparse`` subcommand."""
     p = sub.add_parser("sparse", help="modules 2+3: features, matches, camera poses and sparse cloud (COLMAP)",
-                       description="ALIKED + LightGlue features and matches, two-view RANSAC and COLMAP's incremental "
-                                   "mapper with the calibrated intrinsics; writes OUT/sparse/ (readable by "
+                       description="ALIKED + LightGlue features and matches, two-view RANSAC and COLMAP's mapper "
+                                   "(incremental, or GLOMAP's global one for large sets) with the calibrated "
+                                   "intrinsics; writes OUT/sparse/ (readable by "
                                    "pycolmap.Reconstruction), poses.json, sparse_points.ply, poses.png (Fig. 14). "
                                    "Exit 3 when some images did not register.")
     src = p.add_mutually_exclusive_group(required=True)
@@ -89,6 +90,9 @@ def add_parsers(sub) -> None:
     src.add_argument("--bag", help="bag: every non-calibration image topic, camera_info beside each")
     p.add_argument("--camera-info", help="camera_info YAML (or a 3x3 K matrix file) for all images")
     p.add_argument("--refine-intrinsics", action="store_true", help="refine focal, principal point, distortion")
+    p.add_argument("--mapper", default="auto", choices=["auto", "incremental", "global"],
+                   help="incremental (COLMAP), global (GLOMAP: rotation averaging + global positioning) or auto "
+                        "(global from 400 images on)")
     p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential", "stream"],
                    help="auto: exhaustive up to 30 images, else sequential (each camera's next images plus a "
                         "retrieval over the whole set); stream: the feature node's rule over the images in order")

@@ -74,16 +74,17 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
                out: Path, feature_cfg: FeatureConfig = FeatureConfig(), pose_cfg: PoseConfig = PoseConfig(),
                pair_cfg: PairConfig = PairConfig(), masks: Mapping[str, np.ndarray] | None = None,
                progress: bool = True, pose_priors: Mapping[str, np.ndarray] | None = None,
-               known_length: tuple[str, str, float, float] | None = None) -> SparseModel:
+               known_length: tuple[str, str, float, float] | None = None, workers=None) -> SparseModel:
     """Features, matches and poses of ``images`` (id -> RGB); writes ``out/sparse/`` (COLMAP), ``out/poses.json``,
     ``out/sparse_points.ply``, ``out/poses.png`` (Fig. 14) and ``out/sparse_stats.json``.
 
     With ``pose_priors`` or a ``known_length`` (see :func:`~wing_inspection.core.poses.to_metric`) everything
-    is written in metres, the scale's uncertainty in ``poses.json``; without, the model is up to scale."""
+    is written in metres, the scale's uncertainty in ``poses.json``; without, the model is up to scale.
+    ``workers``: see :func:`matched_features`."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     features, matches, pose_cfg = matched_features(images, cameras, sequences, feature_cfg, pose_cfg, pair_cfg, masks,
-                                                   progress)
+                                                   progress, workers)
     model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
     try:
         model, frame = to_metric(model, pose_priors, known_length)
@@ -97,18 +98,28 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
 def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraModel],
                      sequences: Mapping[str, list[str]], feature_cfg: FeatureConfig = FeatureConfig(),
                      pose_cfg: PoseConfig = PoseConfig(), pair_cfg: PairConfig = PairConfig(),
-                     masks: Mapping[str, np.ndarray] | None = None, progress: bool = True):
+                     masks: Mapping[str, np.ndarray] | None = None, progress: bool = True, workers=None):
     """What :func:`run_sparse` maps: ``(features, matches, pose_cfg)``, the keypoints refined and the matches
     checked as ``feature_cfg`` says, ``pose_cfg``'s pixel threshold scaled to the resolution the network saw.
+    ``workers`` (a :class:`~wing_inspection.core.workers.RayWorkers`): extraction and matching run there.
     Fewer than 2 images: :class:`PoseError` (there is nothing to match)."""
     if len(images) < 2:
         raise PoseError(f"{len(images)} usable image{'s' if len(images) != 1 else ''}: poses need at least 2 "
                         "(check the topic, the image folder, or the frames dropped as unreadable)")
-    extractor = make_extractor(feature_cfg)
-    features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
-                for i in _progress(list(images), "features", progress)}
-    pairs = select_pairs(features, sequences, pair_cfg)
-    matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg) for p in _progress(pairs, "matches", progress)}
+    ids = list(images)
+    if workers is not None:
+        log.info("features and matches on %d Ray workers", workers.size)
+        features = dict(zip(ids, workers.extract([images[i] for i in ids],
+                                                 [None if masks is None else masks.get(i) for i in ids]), strict=True))
+        pairs = select_pairs(features, sequences, pair_cfg)
+        matches = dict(zip(pairs, workers.match([(features[a], features[b]) for a, b in pairs]), strict=True))
+    else:
+        extractor = make_extractor(feature_cfg)
+        features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
+                    for i in _progress(ids, "features", progress)}
+        pairs = select_pairs(features, sequences, pair_cfg)
+        matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg)
+                   for p in _progress(pairs, "matches", progress)}
     rcfg = RefineConfig.from_features(feature_cfg)
     if rcfg.enabled:
         # prepared (blurred grey + gradients) on demand, the recent ones kept: not the whole flight at once
