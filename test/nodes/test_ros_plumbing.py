@@ -1,10 +1,10 @@
-"""Real rclpy nodes in separate processes: custom messages, 12 MP images over both QoS."""
+"""Real rclpy nodes in separate processes: custom messages, 12 MP images over both QoS, a discovery server."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers.ros import finish, spin_until, start_helper
+from helpers.ros import HELPERS, finish, spin_until, start_helper
 
 from wing_inspection.io.convert import image_to_numpy
 from wing_inspection.io.kit import RclpyKit
@@ -56,3 +56,40 @@ def test_12mp_image_between_processes(node, tmp_path, qos_name):
     else:
         assert len(got) >= 3, f"best effort delivered {len(got)} of 5 12 MP images"
     assert all(g[0] == (3000, 4000, 3) and g[2] == expected_row1 for g in got)
+
+
+def test_processes_find_each_other_through_a_discovery_server(tmp_path):
+    """`wing-inspect discovery` (the wheels' Fast DDS Discovery Server): a publisher and a listener that know only
+    the server find each other through it; a listener on the same domain without it does not see them (discovery
+    no longer goes by multicast)."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:   # a free UDP port
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server_log = tmp_path / "server.log"
+    with open(server_log, "w") as out:
+        server = subprocess.Popen([sys.executable, "-m", "wing_inspection.cli", "discovery", "--listen", "127.0.0.1",
+                                   "--port", str(port)], stdout=out, stderr=subprocess.STDOUT)
+    env = {**os.environ, "ROS_DISCOVERY_SERVER": f"127.0.0.1:{port}"}
+    logs = {k: tmp_path / f"{k}.log" for k in ("pub", "client", "outsider")}
+
+    def helper(script, *args, log, env):
+        return subprocess.Popen([sys.executable, str(HELPERS / script), *args], stdout=open(log, "w"),  # noqa: SIM115
+                                stderr=subprocess.STDOUT, env=env)
+
+    try:
+        listen = helper("listener.py", "/ds_test/features", "20", log=logs["client"], env=env)
+        outsider = helper("listener.py", "/ds_test/features", "20", log=logs["outsider"], env=dict(os.environ))
+        pub = helper("publisher.py", "features", "/ds_test/features", "5", log=logs["pub"], env=env)
+        assert finish(pub, logs["pub"], 60) == 0, logs["pub"].read_text()
+        assert finish(listen, logs["client"], 60) == 0 and finish(outsider, logs["outsider"], 60) == 0
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert "Server is running" in server_log.read_text(), server_log.read_text()
+    assert "received 5" in logs["client"].read_text(), logs["client"].read_text()
+    assert "received 0" in logs["outsider"].read_text(), logs["outsider"].read_text()

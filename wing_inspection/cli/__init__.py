@@ -25,7 +25,7 @@ Start here:
 
 # the modules of wing_inspection.cli, one per subcommand (graph holds run too), in --help order
 COMMANDS = ("info", "play", "simulate", "calibrate", "study_features", "sparse", "train_segmenter", "segment", "inspect",
-            "graph", "pack", "demo")
+            "graph", "discovery", "pack", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

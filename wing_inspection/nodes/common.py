@@ -19,11 +19,13 @@ def configure_ros_environment() -> None:
     """Point Fast DDS at our big-segment profile unless the user chose one; call before ``rclpy.init``.
 
     Without it best-effort images above ~512 KiB are silently dropped (shared/design/ROS_WHEELS.md).
-    Discovery stays on this machine unless the user set a range.
+    Discovery stays on this machine unless the user set a range or a discovery server (``ROS_DISCOVERY_SERVER``,
+    ``wing-inspect discovery``: a graph over several hosts).
     """
     if not os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"):
         os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(config_file("fastdds.xml"))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if not os.environ.get("ROS_DISCOVERY_SERVER"):
+        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
 def declare_config(node: Any, cls: type[C]) -> C:
