@@ -55,6 +55,30 @@ def slope_per_10min(ts: list[float], ys: list[float]) -> float:
     return float(np.polyfit(np.asarray(ts) / 600.0, np.asarray(ys), 1)[0])
 
 
+def summarize(samples: list[tuple[float, str, float]], warm_s: float, end_s: float) -> bool:
+    """Per process, RSS from the warm-up to the end of the stream: at the warm-up, halfway, at the end, the
+    least-squares slope, and the growth over the second half (a one-off step, e.g. a node's first report, is not
+    growth); flat when every second-half growth is under 2 % of the process (or 20 MB). Returns flat."""
+    mid_s = (warm_s + end_s) / 2
+    print(f"\nRSS (MB) from the warm-up ({warm_s / 60:.0f} min) to the end of the stream ({end_s / 60:.0f} min):")
+    print(f"{'process':32s} {'at warm-up':>10s} {'halfway':>8s} {'at end':>8s} {'max':>7s} {'slope/10min':>12s} "
+          f"{'2nd-half growth':>16s}")
+    flat = True
+    for name in sorted({n for _, n, _ in samples}):
+        pts = [(t, v) for t, n, v in samples if n == name and warm_s <= t <= end_s]
+        if len(pts) < 3:
+            continue
+        ts, vs = [p[0] for p in pts], [p[1] for p in pts]
+        half = [v for t, v in pts if t >= mid_s]
+        at_mid = half[0] if half else vs[-1]
+        growth = max(half or vs[-1:]) - at_mid
+        flat &= growth < max(20.0, 0.02 * at_mid)
+        print(f"{name:32s} {vs[0]:10.0f} {at_mid:8.0f} {vs[-1]:8.0f} {max(vs):7.0f} {slope_per_10min(ts, vs):12.1f} "
+              f"{growth:16.1f}")
+    print(f"flat after warm-up (second-half growth of every process < 2 % or 20 MB): {flat}")
+    return flat
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=30.0, help="how long the drivers loop the flight")
@@ -127,19 +151,7 @@ def main() -> int:
         w = csv.writer(f)
         w.writerow(["seconds", "process", "rss_mb"])
         w.writerows((round(t, 1), n, round(v, 1)) for t, n, v in samples)
-    warm = args.warmup * 60
-    print(f"\nRSS after the warm-up ({args.warmup:.0f} min) to the end of the stream ({args.minutes:.0f} min):")
-    print(f"{'process':32s} {'at warm-up':>10s} {'at end':>8s} {'min':>7s} {'max':>7s} {'slope MB/10min':>15s}")
-    flat = True
-    for name in sorted({n for _, n, _ in samples}):
-        pts = [(t, v) for t, n, v in samples if n == name and warm <= t <= args.minutes * 60]
-        if not pts:
-            continue
-        ts, vs = [p[0] for p in pts], [p[1] for p in pts]
-        s = slope_per_10min(ts, vs)
-        flat &= not (s > 0.02 * max(vs))   # less than 2 % of its size per 10 min
-        print(f"{name:32s} {vs[0]:10.0f} {vs[-1]:8.0f} {min(vs):7.0f} {max(vs):7.0f} {s:15.1f}")
-    print(f"flat after warm-up (every slope < 2 % of the process per 10 min): {flat}")
+    summarize(samples, args.warmup * 60, args.minutes * 60)
 
     sent = 0
     for word in (args.out / "driver.log").read_text().split("sent ")[1:]:
