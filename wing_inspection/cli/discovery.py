@@ -36,6 +36,18 @@ def server_command(server_id: int, listen: str, port: int) -> tuple[list[str], d
     return [*args, "-l", listen, "-p", str(port)], env
 
 
+def _in_range(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value} is outside {lo}-{hi}")
+        return value
+    return parse
+
+
 def _cmd_discovery(args: argparse.Namespace) -> int:
     cmd, env = server_command(args.server_id, args.listen, args.port)
     print(f"Fast DDS Discovery Server {args.server_id} on {args.listen}:{args.port}; in every process of the graph: "
@@ -50,6 +62,6 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("discovery", help="run a Fast DDS Discovery Server (graphs over several hosts)",
                        description=__doc__.split("\n\n", 1)[1].replace("``", "`"))
     p.add_argument("--listen", default="0.0.0.0", help="address to listen on (default every interface)")
-    p.add_argument("--port", type=int, default=11811, help="UDP port (default 11811, Fast DDS's)")
-    p.add_argument("--server-id", type=int, default=0, help="server id 0-255 (several servers for redundancy)")
+    p.add_argument("--port", type=_in_range(1, 65535), default=11811, help="UDP port (default 11811, Fast DDS's)")
+    p.add_argument("--server-id", type=_in_range(0, 255), default=0, help="server id 0-255 (several servers for redundancy)")
     p.set_defaults(func=_cmd_discovery)
