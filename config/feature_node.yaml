@@ -6,6 +6,9 @@
     image_id_prefix: ''
     output_dir: ''
     cameras: []
+    shard_count: 1
+    shard_index: 0
+    shard_wait_s: 30.0
     extractor: aliked
     matcher: lightglue
     max_keypoints: 2048

@@ -95,6 +95,39 @@ def test_graph_overrides_take_the_parameters_types(tmp_path):
         plan_graph(bag, tmp_path / "run2", GraphConfig(overrides=("settle_s=15",)))
 
 
+def test_graph_plans_feature_node_instances_that_share_the_flight(tmp_path):
+    """``graph --feature-nodes 3``: three feature nodes by their own names, each told its share, one output folder;
+    the launch file gets the same names."""
+    import numpy as np
+    import yaml
+
+    from wing_inspection.graph import GraphConfig, GraphError, launch_plan, plan_graph
+    from wing_inspection.io.bag import BagWriter
+    from wing_inspection.io.convert import numpy_to_image
+
+    bag = tmp_path / "flight"
+    with BagWriter(bag) as w:
+        w.write("/drone1/camera/image_raw", "sensor_msgs/msg/Image",
+                numpy_to_image(np.zeros((8, 8, 3), np.uint8), "rgb8", w.kit, stamp_ns=1, frame_id="drone1"), 1)
+    procs, _ = plan_graph(bag, tmp_path / "run", GraphConfig(feature_nodes=3))
+    feats = [p for p in procs if p.executable == "feature_node"]
+    assert [p.name for p in feats] == ["feature_node", "feature_node_1", "feature_node_2"]
+    for k, p in enumerate(feats):
+        values = yaml.safe_load(Path(p.params_file).read_text())["/**"]["ros__parameters"]
+        assert (values["shard_index"], values["shard_count"]) == (k, 3)
+        assert values["output_dir"] == str(tmp_path / "run" / "features")
+    assert "__node:=feature_node_2" in feats[2].argv
+    names = [n.get("name", n["executable"]) for n in launch_plan(bag, tmp_path / "run_l", GraphConfig(feature_nodes=2))
+             if n["executable"] == "feature_node"]
+    assert names == ["feature_node", "feature_node_1"]
+    one, _ = plan_graph(bag, tmp_path / "run1", GraphConfig())
+    values = yaml.safe_load(Path(next(p for p in one if p.executable == "feature_node").params_file).read_text())
+    assert "shard_count" not in values["/**"]["ros__parameters"] or \
+        values["/**"]["ros__parameters"]["shard_count"] == 1
+    with pytest.raises(GraphError, match="feature_nodes 0"):
+        plan_graph(bag, tmp_path / "run0", GraphConfig(feature_nodes=0))
+
+
 def test_graph_refuses_an_earlier_runs_folder_unless_told_to_replace_it(tmp_path):
     """A second run into a folder an earlier one wrote would list the first run's overlays and files in its
     report: it is refused (exit code 2) with what to do; ``--overwrite`` removes exactly the run's own outputs."""

@@ -68,6 +68,9 @@ class GraphConfig:
         "help": "extra parameters 'node.param=value' (YAML value), e.g. dense_node.max_image_size=640"})
     params_file: str = field(default="", metadata={
         "help": "ROS 2 parameter YAML with a section per node over the shipped config/*.yaml (as inspect reads it)"})
+    feature_nodes: int = field(default=1, metadata={
+        "help": "feature_node instances sharing the flight (each computes its share of the images, "
+                "feature_node.shard_index/shard_count); >= 1"})
     overwrite: bool = field(default=False, metadata={
         "help": "replace what an earlier run left in the output folder (else a folder holding one is refused)"})
 
@@ -230,8 +233,14 @@ def plan_graph(bag: Path | None, out: Path, cfg: GraphConfig, in_process: bool =
     # one feature node for all drones: one time-ordered stream, so interleaved drones are matched to each other
     # live without calibration: camera_info comes only from the drivers (best effort), no latched subscription
     info = {"latched_camera_info": False} if bag is None and not cfg.calibrate else {}
-    add("feature_node", "feature_node", {"cameras": cams, "queue_size": 2000, "output_dir": str(out / "features"),
-                                         **info})
+    if cfg.feature_nodes < 1:
+        raise GraphError(f"feature_nodes {cfg.feature_nodes}: need at least 1", 2)
+    for k in range(cfg.feature_nodes):   # several: each computes its share of the images (nodes/feature_node.py)
+        name = "feature_node" if k == 0 else f"feature_node_{k}"
+        add(name, "feature_node", {"cameras": cams, "queue_size": 2000, "output_dir": str(out / "features"), **info,
+                                   **({"shard_index": k, "shard_count": cfg.feature_nodes}
+                                      if cfg.feature_nodes > 1 else {})},
+            remaps=(f"__node:={name}",) if k else ())
     add("pose_node", "pose_node", {"cameras": cams, "output_dir": str(out / "poses"), **info})
     add("dense_node", "dense_node", {"cameras": cams, "output_dir": str(out / "dense"), **info})
     # the report gathers what the upstream nodes wrote (Fig. 10, 14, 15), as the offline pipeline's does
@@ -262,7 +271,10 @@ def launch_plan(bag: str | Path | None, out: str | Path, cfg: GraphConfig,
     for p in procs:
         node = {"package": "wing_inspection", "executable": p.executable,
                 "namespace": p.namespace, "parameters": [p.params_file],
-                "remappings": [tuple(r.split(":=", 1)) for r in p.remaps], "output": "screen"}
+                "remappings": [tuple(r.split(":=", 1)) for r in p.remaps if not r.startswith("__node:=")],
+                "output": "screen"}
+        if _node_name(p) != p.executable:
+            node["name"] = _node_name(p)
         if enclaves:
             node["ros_arguments"] = ["--enclave", f"/{enclaves.strip('/')}{p.namespace.rstrip('/')}/{p.executable}"]
         nodes.append(node)
@@ -582,7 +594,7 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
         if in_process:
             backend.start(nodes)
             log(f"{tag} {len(nodes)} nodes for {', '.join(drones)} in this process, one executor")
-        expected = {(p.argv[p.argv.index("-r") + 1].split(":=")[1].rstrip("/") + "/" + _exe_name(p)).replace("//", "/")
+        expected = {(p.argv[p.argv.index("-r") + 1].split(":=")[1].rstrip("/") + "/" + _node_name(p)).replace("//", "/")
                     for p in nodes}
         deadline = time.monotonic() + cfg.startup_timeout_s
         while True:
@@ -596,8 +608,8 @@ def run_graph(bag: str | Path | None, out: str | Path, cfg: GraphConfig = GraphC
                                  f"{', '.join(sorted(expected - have))}")
         # a node's name shows before its subscriptions exist (models load first): wait for every consumer of
         # the played topics, or a bag played at full speed is gone before the last one listens
-        consumers = {(f"/{d}/camera/image_raw" if live else _camera_topic(d, counts)): 3   # segmentation, features,
-                     for d in drones}                                                       # dense
+        consumers = {(f"/{d}/camera/image_raw" if live else _camera_topic(d, counts)):   # segmentation, dense and
+                     2 + cfg.feature_nodes for d in drones}                                   # each feature node
         consumers.update({f"/{d}/calibration/image_raw": 1 for d in drones
                           if any(p.name == f"calibration_node_{d}" for p in nodes)})
         while True:
@@ -732,6 +744,11 @@ def offered_qos(node: Any, topic: str) -> list[Any]:
 
 def _exe_name(p: NodeProc) -> str:
     return Path(p.argv[0]).name
+
+
+def _node_name(p: NodeProc) -> str:
+    """The node's ROS name: its executable's unless a ``__node:=`` remapping renames it."""
+    return next((r.split(":=", 1)[1] for r in p.remaps if r.startswith("__node:=")), _exe_name(p))
 
 
 def _stop_all(procs: list[NodeProc], timeout_s: float = 90.0, log=None) -> dict[str, int | None]:

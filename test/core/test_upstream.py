@@ -65,3 +65,20 @@ def test_upstream_folders_fill_the_module_sections_and_bad_files_become_errors(t
     assert any("calibration.json" in e["message"] for e in report.errors)
     assert any("poses.png" in e["message"] and "decode" in e["message"] for e in report.errors)
     assert "calibration" not in report.sections and report.sections["poses"]["registered"] == 30
+
+
+def test_feature_stats_of_instances_sharing_a_stream_are_one_summary(tmp_path):
+    """Feature nodes sharing a flight write feature_stats.<k>.json each: the report counts their images together."""
+    def share(k, images):
+        (tmp_path / f"feature_stats.{k}.json").write_text(json.dumps({
+            "extractor": "aliked", "matcher": "lightglue", "window": 2, "retrieval_k": 1, "shard": [k, 2],
+            "images": images}))
+
+    share(0, {"a/1": {"keypoints": 500, "seconds": 1.0, "matches": {}},
+              "a/3": {"keypoints": 400, "seconds": 1.0, "matches": {"a/2": 90, "a/1": 30}}})
+    share(1, {"a/2": {"keypoints": 600, "seconds": 3.0, "matches": {"a/1": 120}}})
+    report = Report("t")
+    add_upstream(report, [tmp_path])
+    got = report.sections["features"]
+    assert (got["images"], got["pairs"], got["keypoints_mean"], got["keypoints_min"]) == (3, 3, 500.0, 400)
+    assert got["instances"] == 2 and got["matches_per_pair_median"] == 90.0

@@ -21,6 +21,16 @@ def parse_size(text: str) -> tuple[int, int]:
     return pair(text, "expected WxH, e.g. 2832x2128")
 
 
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: need a whole number >= 1")
+    return value
+
+
 def parse_board(text: str) -> tuple[int, int]:
     return pair(text, "board must look like 9x6 (inner corners)")
 
@@ -94,6 +104,8 @@ def graph_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=1800.0)
     p.add_argument("--no-record", action="store_true", help="do not record outputs.mcap")
     p.add_argument("--aircraft-id", default="aircraft")
+    p.add_argument("--feature-nodes", type=positive_int, default=1, metavar="N",
+                   help="feature_node instances sharing the flight, each computing its share of the images")
     params_options(p)
     p.add_argument("--overwrite", action="store_true",
                    help="replace what an earlier run left in --out (else such a folder is refused, exit 2)")

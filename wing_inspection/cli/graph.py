@@ -17,7 +17,7 @@ def _cmd_graph(args: argparse.Namespace, in_process: bool = False) -> int:
                       settle_s=args.settle, timeout_s=args.timeout, calibrate=not args.no_calibrate,
                       board=tuple(args.board) if args.board else (9, 6), square_m=args.square_mm / 1000.0,
                       record=not args.no_record, aircraft_id=args.aircraft_id, overrides=tuple(args.set or ()),
-                      params_file=args.params or "",
+                      params_file=args.params or "", feature_nodes=args.feature_nodes,
                       overwrite=args.overwrite)
     try:
         res = run_graph(None if live else args.bag, Path(args.out), cfg, in_process=in_process)

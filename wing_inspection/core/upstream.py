@@ -110,9 +110,15 @@ def add_upstream(report: Report, dirs: list[str | Path] | tuple[str | Path, ...]
             for png in ("per_view_errors.png", "board_poses.png"):
                 if (d / png).is_file():
                     _figure(report, "calibration", f"{name}: {png[:-4].replace('_', ' ')} (Fig. 10)", d / png)
-        fstats = d / "feature_stats.json"
-        if fstats.is_file() and (doc := _json(report, "features", fstats)) is not None:
-            report.add_section("features", _feature_summary(doc))
+        # one feature node writes feature_stats.json; instances sharing a stream feature_stats.<k>.json each
+        shares = [doc for f in sorted(d.glob("feature_stats*.json")) if f.is_file()
+                  and (doc := _json(report, "features", f)) is not None]
+        if shares:
+            doc = {**shares[0], "images": {i: v for s in shares for i, v in (s.get("images") or {}).items()}}
+            summary = _feature_summary(doc)
+            if len(shares) > 1:
+                summary["instances"] = len(shares)
+            report.add_section("features", summary)
             got.append("features")
         stats = d / "sparse_stats.json"
         if stats.is_file() and (doc := _json(report, "poses", stats)) is not None:

@@ -112,6 +112,10 @@ def run_node(factory: Callable[[], Any], args: list[str] | None = None,
     code = 0
     try:
         node = factory()
+        # a library the node loaded may have taken SIGTERM over (pycolmap's glog failure handler aborts the
+        # process on it: no shutdown, no last outputs written): ours again
+        for sig in previous:
+            signal.signal(sig, on_signal)
         ensure_diagnostics(node)   # before the refusal: creating its publisher declares QoS parameters
         refuse_parameter_changes(node)
         # callbacks only store messages and wake each node's worker thread, so one executor thread is enough;

@@ -16,9 +16,12 @@ check, and without one it runs on the raw pixels.
 
 from __future__ import annotations
 
+import bisect
 import collections
+import dataclasses
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,7 +33,7 @@ from wing_inspection.core.keypoint_refine import RefineConfig, RefineImage, Refi
 from wing_inspection.core.matching import match_features, verified
 from wing_inspection.core.pairs import StreamPairConfig, image_signature, stream_partners
 from wing_inspection.io.convert import MessageConversionError, camera_info_to_model, image_msg_to_rgb8, image_to_numpy
-from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg
+from wing_inspection.io.feature_msgs import features_to_msg, matches_to_msg, msg_to_features
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
 from wing_inspection.nodes.common import BacklogConfig, Diagnostics, declare_config, reliable_qos, ros_backlog, run_node
 from wing_inspection.nodes.inputs import (
@@ -60,21 +63,48 @@ class FeatureNodeConfig:
     cameras: tuple[str, ...] = field(default=(), metadata={
         "help": "serve these namespaces from one node as one time-ordered stream, so drones flying together get "
                 "cross-drone pairs (e.g. ['drone1/camera','drone2/camera']); empty: this node's own image_raw"})
+    shard_count: int = field(default=1, metadata={
+        "help": "instances sharing the stream (1: this node does every image); >= 1"})
+    shard_index: int = field(default=0, metadata={
+        "help": "this instance's share: the images whose crc32(image id) % shard_count is this; 0..shard_count-1"})
+    shard_wait_s: float = field(default=30.0, metadata={
+        "help": "shared stream: how long an image waits for an earlier image's features from another instance (s)"})
+
+    def __post_init__(self) -> None:
+        if self.shard_count < 1 or not 0 <= self.shard_index < self.shard_count:
+            raise FeatureError(f"shard_index {self.shard_index} of shard_count {self.shard_count}: need "
+                               "shard_count >= 1 and 0 <= shard_index < shard_count")
+        if self.shard_wait_s < 0:
+            raise FeatureError(f"shard_wait_s {self.shard_wait_s} must be >= 0")
+
+
+def shard_of(image_id: str, shard_count: int) -> int:
+    """The instance (0..shard_count-1) that computes image ``image_id``'s features: the same on every host."""
+    return zlib.crc32(image_id.encode()) % max(shard_count, 1)
 
 
 @dataclass
 class _Cached:
     """One earlier image: its (refined) features, retrieval signature, the detector's keypoints and the grey
-    image at the network's working size (uint8, for the keypoint refinement)."""
+    image at the network's working size (uint8, for the keypoint refinement). On a shared stream another
+    instance's image is held with its features still to come (``features`` None)."""
 
     image_id: str
     stamp: int
-    features: Features
-    descriptor: np.ndarray
-    detected: np.ndarray
+    features: Features | None
+    descriptor: np.ndarray | None
+    detected: np.ndarray | None
     gray: np.ndarray | None
     scale: float
     camera: object = None   # CameraModel of its stream's camera_info when there was one
+    since: float = 0.0      # when this instance met the image (monotonic s): its features are awaited from then
+
+    @property
+    def complete(self) -> bool:
+        return self.features is not None and self.detected is not None
+
+    def key(self) -> tuple[int, str]:
+        return self.stamp, self.image_id
 
 
 class FeatureNode(Node):
@@ -119,6 +149,21 @@ class FeatureNode(Node):
             if self.node_cfg.use_mask:
                 subscription(self, image_cls, rel("parts/mask"), lambda m, ns=ns: self._on_mask(m, ns),
                              reliable_qos(50))
+        self.shards = self.node_cfg.shard_count
+        self._lock = threading.Lock()   # the cache and the other instances' features (shared stream)
+        self._peer: collections.OrderedDict[str, dict] = collections.OrderedDict()   # id -> features / detected
+        self.peer_images = 0     # images whose features came from another instance
+        self.peer_missing = 0    # images given up on after shard_wait_s
+        self.pub_detected: dict[str, object] = {}
+        if self.shards > 1:
+            feats_cls = self.kit.cls("wing_inspection_msgs/msg/Features")
+            for ns in streams:
+                rel = (lambda name, ns=ns: f"{ns}/{name}" if ns else name)
+                self.pub_detected[ns] = publisher(self, feats_cls, rel("features/detected"), reliable_qos(depth=50))
+                subscription(self, feats_cls, rel("features"), lambda m: self._on_peer(m, "features"),
+                             reliable_qos(200))
+                subscription(self, feats_cls, rel("features/detected"), lambda m: self._on_peer(m, "detected"),
+                             reliable_qos(200))
         self.cache: collections.deque = collections.deque(maxlen=self.pairs.cache_size)
         self.stats: dict[str, dict] = {}   # image id -> keypoints, seconds, matches per partner (output_dir)
         self._stats_dirty, self._stats_written = False, 0.0
@@ -128,7 +173,81 @@ class FeatureNode(Node):
         self._worker = threading.Thread(target=self._work, name="features", daemon=True)
         self._worker.start()
         self.get_logger().info(f"{self.cfg.extractor} + {self.cfg.matcher}, window {self.pairs.window}, "
-                               f"retrieval {self.pairs.retrieval_k}")
+                               f"retrieval {self.pairs.retrieval_k}"
+                               + (f"; share {self.node_cfg.shard_index} of {self.shards}" if self.shards > 1 else ""))
+
+    def owns(self, image_id: str) -> bool:
+        return self.shards == 1 or shard_of(image_id, self.shards) == self.node_cfg.shard_index
+
+    def _on_peer(self, msg, kind: str) -> None:
+        """Another instance's features (``features``) or detector keypoints (``features/detected``)."""
+        try:
+            image_id, _, feats = msg_to_features(msg)
+        except MessageConversionError as err:
+            self.get_logger().warning(f"bad shared {kind}: {err}")
+            return
+        if self.owns(image_id):
+            return   # this instance's own, heard back
+        with self._lock:
+            slot = next((c for c in self.cache if c.image_id == image_id), None)
+            if slot is not None:
+                self._fill(slot, kind, feats)
+                return
+            self._peer.setdefault(image_id, {})[kind] = feats
+            while len(self._peer) > 4 * max(self.pairs.cache_size, 1):
+                self._peer.popitem(last=False)
+
+    @staticmethod
+    def _fill(slot: _Cached, kind: str, feats: Features) -> None:
+        if kind == "features":
+            slot.features, slot.descriptor = feats, image_signature(feats)
+        else:
+            slot.detected = feats.keypoints
+
+    def _insert(self, slot: _Cached) -> None:
+        """Into the cache: processing order for one instance; stamp order on a shared stream (every instance
+        then sees the same stream, whatever order the images reached it in). Caller holds the lock."""
+        if self.shards == 1:
+            self.cache.append(slot)
+            return
+        items = list(self.cache)
+        items.insert(bisect.bisect([c.key() for c in items], slot.key()), slot)
+        self.cache = collections.deque(items[-self.pairs.cache_size:] if self.pairs.cache_size > 0 else [],
+                                       maxlen=self.pairs.cache_size)
+
+    def _hold_peer_image(self, msg, ns: str) -> None:
+        """Another instance's image: held in the cache, its features to come from that instance."""
+        stamp = stamp_to_ns(msg.header.stamp)
+        image_id = f"{self.prefix[ns]}/{stamp}"
+        gray, scale = None, 1.0
+        if self.refine.enabled:
+            gray, scale = RefineImage.working_gray(image_msg_to_rgb8(msg), self.cfg.resize_long_edge)
+        camera = self._camera(ns) if self.cfg.verify_px > 0 else None
+        slot = _Cached(image_id, stamp, None, None, None, gray, scale, camera, since=time.monotonic())
+        with self._lock:
+            for kind, feats in self._peer.pop(image_id, {}).items():
+                self._fill(slot, kind, feats)
+            self._insert(slot)
+
+    def _earlier(self, stamp: int, image_id: str) -> list[_Cached]:
+        """The cached images before this one: all of them for one instance; on a shared stream the earlier ones
+        (by stamp) once their features have come, waiting ``shard_wait_s`` at most for each."""
+        if self.shards == 1:
+            return list(self.cache)
+        key = (stamp, image_id)
+        while True:
+            with self._lock:
+                before = [c for c in self.cache if c.key() < key]
+                waiting = [c for c in before if not c.complete]
+                late = [c for c in waiting if time.monotonic() - c.since > self.node_cfg.shard_wait_s]
+                for c in late:
+                    self.cache.remove(c)
+                    self.peer_missing += 1
+                    self.get_logger().warning(f"no features of {c.image_id} from the instance that owns it after "
+                                              f"{self.node_cfg.shard_wait_s:.0f} s: {image_id} goes on without it")
+                if len(waiting) == len(late) or self._stop.is_set():
+                    return [c for c in before if c.complete]
+            time.sleep(0.01)
 
     def _on_image(self, msg, ns: str = "") -> None:
         self.received += 1
@@ -139,8 +258,11 @@ class FeatureNode(Node):
 
     def _health(self) -> tuple[int, str, dict]:
         st = self.queue.stats()
-        return (1 if st["dropped"] else 0), f"{self.processed}/{self.received} images with features, " \
-            f"{st['waiting']} waiting", {"received": self.received, "processed": self.processed, **st}
+        shared = {"shard": f"{self.node_cfg.shard_index}/{self.shards}", "peer_images": self.peer_images,
+                  "peer_missing": self.peer_missing} if self.shards > 1 else {}
+        return (1 if st["dropped"] or self.peer_missing else 0), f"{self.processed}/{self.received} images with " \
+            f"features, {st['waiting']} waiting", {"received": self.received, "processed": self.processed, **st,
+                                                   **shared}
 
     def _on_camera_info(self, msg, ns: str = "") -> None:
         try:
@@ -177,7 +299,11 @@ class FeatureNode(Node):
                     break
                 ns, msg = item
                 try:
-                    self._process(msg, ns)
+                    if self.owns(f"{self.prefix[ns]}/{stamp_to_ns(msg.header.stamp)}"):
+                        self._process(msg, ns)
+                    else:
+                        self._hold_peer_image(msg, ns)
+                        self.peer_images += 1
                 except (MessageConversionError, FeatureError) as err:
                     self.diagnostics.error(f"image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
                     self.get_logger().warning(f"skipping image at {stamp_to_ns(msg.header.stamp)} ns: {err}")
@@ -202,7 +328,8 @@ class FeatureNode(Node):
         frame = msg.header.frame_id
         # nearest in the stream first: the previous `window` images (latest first), then the retrieved ones
         signature = image_signature(feats)
-        partners = [self.cache[k] for k in stream_partners([c.descriptor for c in self.cache], signature, self.pairs)]
+        earlier = self._earlier(stamp, image_id)
+        partners = [earlier[k] for k in stream_partners([c.descriptor for c in earlier], signature, self.pairs)]
         matches = [(other, match_features(other.features, feats, self.cfg)) for other in partners]
         # the grey image is kept only when the refinement will use it (memory of the cache)
         gray, scale = RefineImage.working_gray(rgb, self.cfg.resize_long_edge) if self.refine.enabled else (None, 1.0)
@@ -217,12 +344,17 @@ class FeatureNode(Node):
         camera = self._camera(ns) if self.cfg.verify_px > 0 else None
         matches = [(o, verified(o.features, feats, consistent(o.features, feats, m, self.cfg), self.cfg, o.camera,
                                 camera)) for o, m in matches]
+        if self.shards > 1:   # the other instances refine against this image's detector keypoints too
+            self.pub_detected[ns].publish(features_to_msg(dataclasses.replace(
+                feats, keypoints=detected, descriptors=np.zeros((len(detected), 0), np.float32)), self.kit,
+                image_id=image_id, stamp_ns=stamp, frame_id=frame))
         self.pub_features[ns].publish(features_to_msg(feats, self.kit, image_id=image_id, stamp_ns=stamp, frame_id=frame))
         for other, m in matches:
             self.pub_matches[ns].publish(matches_to_msg(m, self.kit, image_id0=other.image_id, image_id1=image_id,
                                                     stamp0_ns=other.stamp, stamp1_ns=stamp, matcher=self.cfg.matcher,
                                                     frame_id=frame))
-        self.cache.append(_Cached(image_id, stamp, feats, signature, detected, gray, scale, camera))
+        with self._lock:
+            self._insert(_Cached(image_id, stamp, feats, signature, detected, gray, scale, camera))
         self.processed += 1
         if self.node_cfg.output_dir:
             self.stats[image_id] = {"keypoints": int(len(feats)), "seconds": round(time.perf_counter() - t0, 3),
@@ -245,10 +377,12 @@ class FeatureNode(Node):
         out = Path(self.node_cfg.output_dir)
         try:
             out.mkdir(parents=True, exist_ok=True)
-            with written_whole(out / "feature_stats.json") as tmp:
+            name = "feature_stats.json" if self.shards == 1 else f"feature_stats.{self.node_cfg.shard_index}.json"
+            with written_whole(out / name) as tmp:
                 tmp.write_text(json.dumps({"extractor": self.cfg.extractor, "matcher": self.cfg.matcher,
                                            "window": self.pairs.window, "retrieval_k": self.pairs.retrieval_k,
-                                           "images": dict(self.stats), "images_left_out": self._stats_left_out}))
+                                           "images": dict(self.stats), "images_left_out": self._stats_left_out,
+                                           "shard": [self.node_cfg.shard_index, self.shards]}))
         except OSError as err:
             self.get_logger().warning(f"cannot write feature_stats.json into {out}: {err}")
 
