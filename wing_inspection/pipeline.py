@@ -236,7 +236,9 @@ def _poses(run: _Run, cfg: PipelineConfig):
     run.report.add_section("poses", {"registered": len(model.registered), "images": len(images),
                                      "points": int(len(model.points)),
                                      "mean_reprojection_px": round(model.mean_reproj_error_px, 3),
-                                     "seconds": round(run.timings["poses"], 1)})
+                                     "seconds": round(run.timings["poses"], 1),
+                                     **{("pairs" if k == "pairs" else f"seconds_{k}"): round(v, 1)
+                                        for k, v in model.timings.items()}})
     run.report.add_figure("poses", "camera poses around the sparse cloud (Fig. 14)", run.out / "sparse" / "poses.png")
     print(f"  registered {len(model.registered)}/{len(images)}, {len(model.points)} points")
     return model

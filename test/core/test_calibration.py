@@ -14,11 +14,10 @@ from wing_inspection.core.calibration import (
     CalibrationError,
     CalibrationQualityError,
     calibrate_from_chessboard,
-    camera_info_yaml,
     check_quality,
     max_distortion_difference_px,
-    read_camera_info_yaml,
 )
+from wing_inspection.core.calibration_output import camera_info_yaml, read_camera_info_yaml
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.sim.chessboard import Board, board_poses, render_board
 

@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 from helpers.ros import spin_until, stop_node
 
-from wing_inspection.core.calibration import camera_info_yaml, read_camera_info_yaml
+from wing_inspection.core.calibration_output import camera_info_yaml, read_camera_info_yaml
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.convert import numpy_to_image
 from wing_inspection.io.kit import RclpyKit

@@ -71,7 +71,7 @@ def read_camera(path: str, width: int, height: int):
     """A camera_info YAML, or a bare 3x3 K matrix (openMVG's K.txt: no distortion, refine it)."""
     import numpy as np
 
-    from wing_inspection.core.calibration import read_camera_info_yaml
+    from wing_inspection.core.calibration_output import read_camera_info_yaml
     from wing_inspection.core.camera import CameraModel
 
     p = Path(path)

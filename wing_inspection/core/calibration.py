@@ -290,30 +290,7 @@ def calibrate_from_chessboard(images: Sequence[tuple[str, np.ndarray | str | Pat
     if not images:
         raise CalibrationError("no images given; expected chessboard photos of the camera to calibrate")
     cols, rows = config.board_cols, config.board_rows
-    bad_files: list[str] = []
-
-    def load(item):
-        name, src = item
-        if isinstance(src, np.ndarray):
-            if src.size == 0:
-                raise CalibrationError(f"{name}: empty image")
-            return src if src.ndim == 2 else cv2.cvtColor(src, cv2.COLOR_RGB2GRAY)
-        return load_gray(src)
-
-    grays: list[np.ndarray | None] = []
-    for item in images:
-        try:
-            grays.append(load(item))
-        except CalibrationError as err:
-            bad_files.append(str(err))
-            grays.append(None)
-    sizes = {g.shape for g in grays if g is not None}
-    if not sizes:
-        raise CalibrationError("no readable image: " + "; ".join(bad_files))
-    if len(sizes) > 1:
-        raise CalibrationError(f"images differ in size ({', '.join(f'{w}x{h}' for h, w in sorted(sizes))}): "
-                               "one calibration is for one camera at one resolution")
-    height, width = next(iter(sizes))
+    grays, bad_files, (width, height) = _load_grays(images)
 
     def detect(g):
         return (None, "") if g is None else detect_corners(g, cols, rows, config.detector)
@@ -339,12 +316,57 @@ def calibrate_from_chessboard(images: Sequence[tuple[str, np.ndarray | str | Pat
             f"only {len(usable)} of {len(views)} images show a {cols}x{rows} inner-corner chessboard "
             f"(at least {config.min_views} needed); no board in: {', '.join(missing)}{hint}"
             + (f"; unreadable: {'; '.join(bad_files)}" if bad_files else ""))
+    rms, K, D, std = _calibrate_rejecting_outliers(views, (width, height), config)
+    names = _dist_names(config.model)
+    std_map: dict[str, float] = {}
+    if std is not None:
+        for key, val in zip(["fx", "fy", "cx", "cy"] + names, std):
+            std_map[key] = float(val)
+    cam = CameraModel(width, height, K, D, config.model, name=config.camera_name)
+    coverage = image_coverage([v.corners for v in views if v.used], width, height)
+    result = CalibrationResult(cam, float(rms), views, std_map, coverage, config, time.perf_counter() - t0)
+    log.info("calibrated %s from %d/%d views: RMS %.3f px, coverage %.0f %%", config.camera_name,
+             len(result.used_views), len(views), rms, 100 * coverage.fraction)
+    return result
 
+
+def _load_grays(images: Sequence[tuple[str, np.ndarray | str | Path]]
+                ) -> tuple[list[np.ndarray | None], list[str], tuple[int, int]]:
+    """Each view as grey (None where unreadable), the reasons of the unreadable ones, and the one size (w, h)."""
+    def load(item):
+        name, src = item
+        if isinstance(src, np.ndarray):
+            if src.size == 0:
+                raise CalibrationError(f"{name}: empty image")
+            return src if src.ndim == 2 else cv2.cvtColor(src, cv2.COLOR_RGB2GRAY)
+        return load_gray(src)
+
+    grays: list[np.ndarray | None] = []
+    bad_files: list[str] = []
+    for item in images:
+        try:
+            grays.append(load(item))
+        except CalibrationError as err:
+            bad_files.append(str(err))
+            grays.append(None)
+    sizes = {g.shape for g in grays if g is not None}
+    if not sizes:
+        raise CalibrationError("no readable image: " + "; ".join(bad_files))
+    if len(sizes) > 1:
+        raise CalibrationError(f"images differ in size ({', '.join(f'{w}x{h}' for h, w in sorted(sizes))}): "
+                               "one calibration is for one camera at one resolution")
+    height, width = next(iter(sizes))
+    return grays, bad_files, (width, height)
+
+
+def _calibrate_rejecting_outliers(views: list[ViewResult], size: tuple[int, int], config: CalibrationConfig):
+    """Calibrate on the used views, dropping the worst view while its RMS exceeds ``outlier_factor`` x the median
+    (and more than ``min_views`` remain); sets each used view's RMS and board pose. ``(rms, K, D, std)``."""
     obj = config.object_points()
     while True:
         used = [v for v in views if v.used]
         rms, K, D, rvecs, tvecs, std, per_view = _calibrate([obj] * len(used), [v.corners for v in used],
-                                                            (width, height), config.model)
+                                                            size, config.model)
         for v, e, rv, tv in zip(used, per_view, rvecs, tvecs):
             v.rms_px = float(e)
             v.cam_from_board = _pose(rv, tv)
@@ -358,18 +380,7 @@ def calibrate_from_chessboard(images: Sequence[tuple[str, np.ndarray | str | Pat
                         f"the median {median:.3f} px (blurred, moving, or a misdetected corner)")
             log.info("rejected view %s: %s", v.name, v.reason)
             continue
-        break
-    names = _dist_names(config.model)
-    std_map: dict[str, float] = {}
-    if std is not None:
-        for key, val in zip(["fx", "fy", "cx", "cy"] + names, std):
-            std_map[key] = float(val)
-    cam = CameraModel(width, height, K, D, config.model, name=config.camera_name)
-    coverage = image_coverage([v.corners for v in views if v.used], width, height)
-    result = CalibrationResult(cam, float(rms), views, std_map, coverage, config, time.perf_counter() - t0)
-    log.info("calibrated %s from %d/%d views: RMS %.3f px, coverage %.0f %%", config.camera_name,
-             len(result.used_views), len(views), rms, 100 * coverage.fraction)
-    return result
+        return rms, K, D, std
 
 
 def check_quality(result: CalibrationResult, force: bool = False) -> list[str]:
@@ -420,47 +431,6 @@ def max_distortion_difference_px(est: CameraModel, truth: CameraModel, step_px: 
 # ------------------------------------------------------------------------------- camera_info YAML
 
 
-def camera_info_yaml(cam: CameraModel, alpha: float = 0.0) -> str:
-    """camera_info YAML with the keys camera_calibration writes (P from the optimal new camera matrix)."""
-    if cam.distortion_model == "equidistant":
-        P = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(cam.K, cam.dist[:4], (cam.width, cam.height),
-                                                                   np.eye(3), balance=alpha)
-    else:
-        P, _ = cv2.getOptimalNewCameraMatrix(cam.K, cam.dist, (cam.width, cam.height), alpha)
-    P = np.hstack([P, np.zeros((3, 1))])
-
-    def mat(name: str, m: np.ndarray) -> str:
-        m = np.atleast_2d(m)
-        data = ", ".join(f"{x:.8g}" for x in m.ravel())
-        return f"{name}:\n  rows: {m.shape[0]}\n  cols: {m.shape[1]}\n  data: [{data}]\n"
-
-    return (f"image_width: {cam.width}\nimage_height: {cam.height}\ncamera_name: {cam.name}\n"
-            + mat("camera_matrix", cam.K) + f"distortion_model: {cam.distortion_model}\n"
-            + mat("distortion_coefficients", cam.dist.reshape(1, -1)) + mat("rectification_matrix", np.eye(3))
-            + mat("projection_matrix", P))
-
-
-def read_camera_info_yaml(path: str | Path) -> CameraModel:
-    """CameraModel of a camera_info YAML (camera_calibration's format; ``file://`` URLs accepted)."""
-    import yaml
-
-    text_path = str(path)
-    if text_path.startswith("file://"):
-        text_path = text_path[len("file://"):]
-    p = Path(text_path).expanduser()
-    if not p.is_file():
-        raise CalibrationError(f"camera_info file not found: {p}")
-    try:
-        doc = yaml.safe_load(p.read_text())
-        K = np.array(doc["camera_matrix"]["data"], float).reshape(3, 3)
-        D = np.array(doc["distortion_coefficients"]["data"], float)
-        return CameraModel(int(doc["image_width"]), int(doc["image_height"]), K, D,
-                           doc.get("distortion_model", "plumb_bob"), name=doc.get("camera_name", "camera"))
-    except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
-        raise CalibrationError(f"{p} is not a camera_info YAML (needs image_width, image_height, camera_matrix, "
-                               f"distortion_coefficients): {err}") from err
-
-
 def view_diversity(corners: np.ndarray, width: int, height: int) -> np.ndarray:
     """camera_calibration's view descriptor: board centre x, y, size and skew, each in [0, 1]."""
     c = np.asarray(corners).reshape(-1, 2)
@@ -494,5 +464,5 @@ def select_views(frames: Iterable[tuple[str, np.ndarray]], config: CalibrationCo
 
 
 __all__ = ["select_views", "CalibrationConfig", "CalibrationError", "CalibrationQualityError", "CalibrationResult",
-           "calibrate_from_chessboard", "check_quality", "camera_info_yaml", "read_camera_info_yaml",
+           "calibrate_from_chessboard", "check_quality",
            "detect_corners", "image_coverage", "max_distortion_difference_px", "view_diversity", "asdict"]

@@ -11,11 +11,54 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from wing_inspection.core.calibration import CalibrationResult, camera_info_yaml
+from wing_inspection.core.calibration import CalibrationError, CalibrationResult
+from wing_inspection.core.camera import CameraModel
 
 FILES = ("camera_info.yaml", "calibration.json", "per_view_errors.png", "board_poses.png")
+
+
+def camera_info_yaml(cam: CameraModel, alpha: float = 0.0) -> str:
+    """camera_info YAML with the keys camera_calibration writes (P from the optimal new camera matrix)."""
+    if cam.distortion_model == "equidistant":
+        P = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(cam.K, cam.dist[:4], (cam.width, cam.height),
+                                                                   np.eye(3), balance=alpha)
+    else:
+        P, _ = cv2.getOptimalNewCameraMatrix(cam.K, cam.dist, (cam.width, cam.height), alpha)
+    P = np.hstack([P, np.zeros((3, 1))])
+
+    def mat(name: str, m: np.ndarray) -> str:
+        m = np.atleast_2d(m)
+        data = ", ".join(f"{x:.8g}" for x in m.ravel())
+        return f"{name}:\n  rows: {m.shape[0]}\n  cols: {m.shape[1]}\n  data: [{data}]\n"
+
+    return (f"image_width: {cam.width}\nimage_height: {cam.height}\ncamera_name: {cam.name}\n"
+            + mat("camera_matrix", cam.K) + f"distortion_model: {cam.distortion_model}\n"
+            + mat("distortion_coefficients", cam.dist.reshape(1, -1)) + mat("rectification_matrix", np.eye(3))
+            + mat("projection_matrix", P))
+
+
+def read_camera_info_yaml(path: str | Path) -> CameraModel:
+    """CameraModel of a camera_info YAML (camera_calibration's format; ``file://`` URLs accepted)."""
+    import yaml
+
+    text_path = str(path)
+    if text_path.startswith("file://"):
+        text_path = text_path[len("file://"):]
+    p = Path(text_path).expanduser()
+    if not p.is_file():
+        raise CalibrationError(f"camera_info file not found: {p}")
+    try:
+        doc = yaml.safe_load(p.read_text())
+        K = np.array(doc["camera_matrix"]["data"], float).reshape(3, 3)
+        D = np.array(doc["distortion_coefficients"]["data"], float)
+        return CameraModel(int(doc["image_width"]), int(doc["image_height"]), K, D,
+                           doc.get("distortion_model", "plumb_bob"), name=doc.get("camera_name", "camera"))
+    except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
+        raise CalibrationError(f"{p} is not a camera_info YAML (needs image_width, image_height, camera_matrix, "
+                               f"distortion_coefficients): {err}") from err
 
 
 def plot_per_view_errors(result: CalibrationResult, path: Path) -> None:

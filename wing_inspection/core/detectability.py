@@ -98,43 +98,63 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
                       cfg: DetectabilityConfig = DetectabilityConfig()) -> DetectabilityMap:
     """The map (module doc) of ``deviation_m`` on the ``aligned`` mesh (reference frame); ``tol_m`` the finder's
     tolerance, one value or one per aligned vertex."""
-    from scipy.spatial import cKDTree
-
     from wing_inspection.core.deviation import vertex_areas
 
     have = np.isfinite(deviation_m)
+    quiet = have.copy()
     if damage_vertices is not None and len(damage_vertices):
-        quiet = have.copy()
         quiet[damage_vertices] = False
-    else:
-        quiet = have
+    tol_all = np.broadcast_to(np.asarray(tol_m, float), (len(aligned.vertices),))
+    ref_dev, ref_quiet, ref_tol = _on_reference(reference, aligned, deviation_m, quiet, tol_all, cfg)
+    cell = _cells(reference, cfg.cell_mm / 1000.0)
+    areas = vertex_areas(reference)
+    rows, mdd = _cell_rows(reference, cell, areas, ref_dev, ref_quiet, ref_tol, sigma_m, min_area_mm2, cfg)
+    for r in mdd:   # within an assessed cell, a vertex without a measurement is still not assessed
+        mdd[r][~np.isfinite(ref_dev)] = np.nan
+    return DetectabilityMap(cell, mdd, rows, _part_summary(reference, areas, mdd, cfg))
+
+
+def _on_reference(reference: LabelledMesh, aligned: LabelledMesh, deviation_m: np.ndarray, quiet: np.ndarray,
+                  tol_all: np.ndarray, cfg: DetectabilityConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per reference vertex: the deviation, quietness (no finding there) and tolerance of the nearest aligned
+    vertex along the skin that faces the same way, within ``reach_mm``; NaN / False / the median where none."""
+    from scipy.spatial import cKDTree
+
     Vr = reference.vertices
     ref_dev = np.full(len(Vr), np.nan)
     ref_quiet = np.zeros(len(Vr), bool)
-    tol_all = np.broadcast_to(np.asarray(tol_m, float), (len(aligned.vertices),))
     ref_tol = np.full(len(Vr), float(np.median(tol_all)) if len(tol_all) else 0.0)
-    if have.any():
-        idx = np.flatnonzero(have)
-        k = min(16, len(idx))
-        reach = cfg.reach_mm / 1000.0
-        # candidates within the reach along the skin plus the depth of a deep dent (the mesh lies in it)
-        d, nn = cKDTree(aligned.vertices[idx]).query(Vr, k=k, distance_upper_bound=reach + 0.012)
-        d, nn = d.reshape(len(Vr), k), nn.reshape(len(Vr), k)
-        cand = idx[np.minimum(nn, len(idx) - 1)]
-        rn = reference.vertex_normals()
-        off = aligned.vertices[cand] - Vr[:, None]
-        tangential = np.linalg.norm(off - np.einsum("nkd,nd->nk", off, rn)[..., None] * rn[:, None], axis=2)
-        # facing the same way (a thin wing's upper skin says nothing of its lower one), near along the skin
-        ok = np.isfinite(d) & (np.einsum("nkd,nd->nk", aligned.vertex_normals()[cand], rn) > 0.5) & (tangential <= reach)
-        tangential = np.where(ok, tangential, np.inf)
-        first = np.argmin(tangential, axis=1)
-        hit = ok[np.arange(len(Vr)), first]
-        pick = cand[np.arange(len(Vr)), first][hit]
-        ref_dev[hit] = deviation_m[pick]
-        ref_quiet[hit] = quiet[pick]
-        ref_tol[hit] = tol_all[pick]
-    cell = _cells(reference, cfg.cell_mm / 1000.0)
-    areas = vertex_areas(reference)
+    have = np.isfinite(deviation_m)
+    if not have.any():
+        return ref_dev, ref_quiet, ref_tol
+    idx = np.flatnonzero(have)
+    k = min(16, len(idx))
+    reach = cfg.reach_mm / 1000.0
+    # candidates within the reach along the skin plus the depth of a deep dent (the mesh lies in it)
+    d, nn = cKDTree(aligned.vertices[idx]).query(Vr, k=k, distance_upper_bound=reach + 0.012)
+    d, nn = d.reshape(len(Vr), k), nn.reshape(len(Vr), k)
+    cand = idx[np.minimum(nn, len(idx) - 1)]
+    rn = reference.vertex_normals()
+    off = aligned.vertices[cand] - Vr[:, None]
+    tangential = np.linalg.norm(off - np.einsum("nkd,nd->nk", off, rn)[..., None] * rn[:, None], axis=2)
+    # facing the same way (a thin wing's upper skin says nothing of its lower one), near along the skin
+    ok = np.isfinite(d) & (np.einsum("nkd,nd->nk", aligned.vertex_normals()[cand], rn) > 0.5) & (tangential <= reach)
+    tangential = np.where(ok, tangential, np.inf)
+    first = np.argmin(tangential, axis=1)
+    hit = ok[np.arange(len(Vr)), first]
+    pick = cand[np.arange(len(Vr)), first][hit]
+    ref_dev[hit] = deviation_m[pick]
+    ref_quiet[hit] = quiet[pick]
+    ref_tol[hit] = tol_all[pick]
+    return ref_dev, ref_quiet, ref_tol
+
+
+def _cell_rows(reference: LabelledMesh, cell: np.ndarray, areas: np.ndarray, ref_dev: np.ndarray,
+               ref_quiet: np.ndarray, ref_tol: np.ndarray, sigma_m: float, min_area_mm2: float,
+               cfg: DetectabilityConfig) -> tuple[list[dict], dict[float, np.ndarray]]:
+    """One row per cell (part, centre, area, assessed share, tolerance, noise, shallowest dent per radius) and
+    the per-vertex shallowest dent per radius."""
+    Vr = reference.vertices
     n_cells = int(cell.max()) + 1 if len(cell) else 0
     area_c = np.bincount(cell, areas, n_cells)
     assessed_c = np.bincount(cell, areas * np.isfinite(ref_dev), n_cells)
@@ -157,7 +177,7 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
             row["noise_mm"] = round(max(1.4826 * float(np.median(np.abs(vals - np.median(vals)))), floor_mm), 3)
         rows.append((row, members, part, share_c[c] >= cfg.min_assessed_share))
     # a cell that a finding covers keeps too few quiet vertices: its part's median noise stands in
-    part_noise = {}
+    part_noise: dict[Part, list[float]] = {}
     for row, _, part, _ in rows:
         if row["noise_mm"] is not None:
             part_noise.setdefault(part, []).append(row["noise_mm"])
@@ -173,16 +193,19 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
                 mdd[float(r)][members] = need
             row["mdd_mm"][f"{r:g}"] = round(need, 2) if need is not None and np.isfinite(need) else None
         out_rows.append(row)
-    rows = out_rows
-    for r in mdd:   # within an assessed cell, a vertex without a measurement is still not assessed
-        mdd[r][~np.isfinite(ref_dev)] = np.nan
+    return out_rows, mdd
+
+
+def _part_summary(reference: LabelledMesh, areas: np.ndarray, mdd: dict[float, np.ndarray],
+                  cfg: DetectabilityConfig) -> dict[str, dict]:
+    """Per part: its area, and per radius the share assessed to each level, the share not assessed, the median."""
     summary = {}
     for part in AIRCRAFT_PARTS:
         sel = reference.vertex_part == int(part)
         total = float(areas[sel].sum())
         if total <= 0:
             continue
-        entry = {"area_m2": round(total, 4)}
+        entry: dict = {"area_m2": round(total, 4)}
         for r in cfg.radii_mm:
             m = mdd[float(r)][sel]
             a = areas[sel]
@@ -191,7 +214,7 @@ def detectability_map(reference: LabelledMesh, aligned: LabelledMesh, deviation_
                                   "not_assessed": round(float(a[~np.isfinite(m)].sum() / total), 3),
                                   "median_mm": round(float(np.nanmedian(m)), 2) if np.isfinite(m).any() else None}
         summary[part.label] = entry
-    return DetectabilityMap(cell, mdd, rows, summary)
+    return summary
 
 
 def mdd_colors(mdd_mm: np.ndarray, limit_mm: float = 6.0) -> np.ndarray:

@@ -90,6 +90,7 @@ class SparseModel:
     scale: ScaleEstimate | None = None
     seconds: float = 0.0
     image_order: list[str] = field(default_factory=list)  # database order (kept stable by ``extend``)
+    timings: dict[str, float] = field(default_factory=dict)   # seconds per step when run_sparse made it
 
     @property
     def registered(self) -> list[str]:

@@ -345,6 +345,42 @@ def _train_epoch(model, opt, sched, params, ordered: list, cfg: TrainConfig, rng
     return step
 
 
+def _resumed(ckpt_path: Path, cfg: TrainConfig, log) -> tuple[list[dict], dict[str, Any], int, int, Any]:
+    """Where training left off in ``ckpt_path``: (history, best, run, epoch, state); a fresh start without one."""
+    import torch
+
+    if not ckpt_path.is_file():
+        return [], {"mean_iou": -1.0}, 0, 0, None
+    state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    if state.get("config") != json.loads(json.dumps(asdict(cfg))):
+        raise SegmentationError(f"{ckpt_path} was written with another training config; remove it or "
+                                "train with the same options")
+    start_run, start_epoch = int(state["run"]), int(state["epoch"])
+    log(f"resuming run {start_run + 1} at epoch {start_epoch + 1}")
+    return json.loads(state["history"]), json.loads(state["best"]), start_run, start_epoch, state
+
+
+def _optimiser(model, cfg: TrainConfig, total_steps: int):
+    """AdamW over the trainable parameters, linear warm-up then cosine decay: (params, optimiser, scheduler)."""
+    import torch
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    warm = min(100, max(1, total_steps // 10))
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k, warm=warm: min(1.0, (k + 1) / warm) * 0.5
+        * (1 + math.cos(math.pi * min(k, total_steps) / total_steps)))
+    return params, opt, sched
+
+
+def _checkpoint(path: Path, cfg: TrainConfig, run: int, epoch: int, history: list[dict], best: dict, **states) -> None:
+    """The checkpoint ``resume`` continues from (model, optimiser and scheduler states when given)."""
+    import torch
+
+    torch.save({"config": json.loads(json.dumps(asdict(cfg))), "run": run, "epoch": epoch, **states,
+                "history": json.dumps(history), "best": json.dumps(best)}, path)
+
+
 def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_dir: str | Path,
                     cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
                     log=print) -> dict[str, Any]:
@@ -367,17 +403,8 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
     log(f"{len(train)} training / {len(val)} validation images; {cfg.arch} "
         f"{'from ' + pretrained if pretrained else 'from scratch'}; {cfg.runs} run(s) x {cfg.epochs} epochs on {device}")
     ckpt_path = out / "checkpoint.pt"
-    history: list[dict] = []
-    best: dict[str, Any] = {"mean_iou": -1.0}
-    start_run, start_epoch, state = 0, 0, None
-    if resume and ckpt_path.is_file():
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        if state.get("config") != json.loads(json.dumps(asdict(cfg))):
-            raise SegmentationError(f"{ckpt_path} was written with another training config; remove it or "
-                                    "train with the same options")
-        history, best = json.loads(state["history"]), json.loads(state["best"])
-        start_run, start_epoch = int(state["run"]), int(state["epoch"])
-        log(f"resuming run {start_run + 1} at epoch {start_epoch + 1}")
+    history, best, start_run, start_epoch, state = _resumed(ckpt_path, cfg, log) if resume else \
+        ([], {"mean_iou": -1.0}, 0, 0, None)
     steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
     total_steps = cfg.epochs * steps_per_epoch if cfg.max_steps <= 0 else min(cfg.max_steps,
                                                                             cfg.epochs * steps_per_epoch)
@@ -391,12 +418,7 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
     for run in range(start_run, cfg.runs):
         torch.manual_seed(cfg.seed * 1000 + run)
         model = build_model(spec, pretrained).to(device)
-        params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        warm = min(100, max(1, total_steps // 10))
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda k, warm=warm: min(1.0, (k + 1) / warm) * 0.5
-            * (1 + math.cos(math.pi * min(k, total_steps) / total_steps)))
+        params, opt, sched = _optimiser(model, cfg, total_steps)
         if run not in {h["run"] for h in history}:
             history.append({"run": run, "steps": [], "loss": [], "val": []})
         hist = next(h for h in history if h["run"] == run)
@@ -432,14 +454,11 @@ def train_segmenter(coco_json: str | Path, images_dir: str | Path | None, out_di
                     save_model(model, spec, out / "segmenter.pt",
                                {"trained_on": str(coco_json), "train_images": len(train), "val_images": len(val),
                                 "validation": best, "config": asdict(cfg)})
-            torch.save({"config": json.loads(json.dumps(asdict(cfg))), "run": run, "epoch": epoch + 1,
-                        "model": model.state_dict(), "optimizer": opt.state_dict(),
-                        "scheduler": sched.state_dict(), "history": json.dumps(history), "best": json.dumps(best)},
-                       ckpt_path)
+            _checkpoint(ckpt_path, cfg, run, epoch + 1, history, best, model=model.state_dict(),
+                        optimizer=opt.state_dict(), scheduler=sched.state_dict())
         state = None
         if run + 1 < cfg.runs:  # a resume after this point starts the next run from scratch
-            torch.save({"config": json.loads(json.dumps(asdict(cfg))), "run": run + 1, "epoch": 0,
-                        "history": json.dumps(history), "best": json.dumps(best)}, ckpt_path)
+            _checkpoint(ckpt_path, cfg, run + 1, 0, history, best)
     if bar:
         bar.close()
     wall = time.perf_counter() - t0

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import logging
 import shutil
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,9 +84,11 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
     ``workers``: see :func:`matched_features`."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
     features, matches, pose_cfg = matched_features(images, cameras, sequences, feature_cfg, pose_cfg, pair_cfg, masks,
-                                                   progress, workers)
+                                                   progress, workers, timings)
     model = reconstruct(features, matches, cameras, out / "colmap", pose_cfg, images=images)
+    model.timings = {**timings, "mapping": model.seconds}
     try:
         model, frame = to_metric(model, pose_priors, known_length)
     except PoseError as e:  # keep the work: the model up to scale, then the reason
@@ -98,28 +101,36 @@ def run_sparse(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraMod
 def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, CameraModel],
                      sequences: Mapping[str, list[str]], feature_cfg: FeatureConfig = FeatureConfig(),
                      pose_cfg: PoseConfig = PoseConfig(), pair_cfg: PairConfig = PairConfig(),
-                     masks: Mapping[str, np.ndarray] | None = None, progress: bool = True, workers=None):
+                     masks: Mapping[str, np.ndarray] | None = None, progress: bool = True, workers=None,
+                     timings: dict[str, float] | None = None):
     """What :func:`run_sparse` maps: ``(features, matches, pose_cfg)``, the keypoints refined and the matches
     checked as ``feature_cfg`` says, ``pose_cfg``'s pixel threshold scaled to the resolution the network saw.
     ``workers`` (a :class:`~wing_inspection.core.workers.RayWorkers`): extraction and matching run there.
+    ``timings``: filled with the seconds of ``features``, ``matching`` and ``refinement`` (and ``pairs``).
     Fewer than 2 images: :class:`PoseError` (there is nothing to match)."""
     if len(images) < 2:
         raise PoseError(f"{len(images)} usable image{'s' if len(images) != 1 else ''}: poses need at least 2 "
                         "(check the topic, the image folder, or the frames dropped as unreadable)")
     ids = list(images)
+    timings = {} if timings is None else timings
+    t0 = time.perf_counter()
     if workers is not None:
         log.info("features and matches on %d Ray workers", workers.size)
         features = dict(zip(ids, workers.extract([images[i] for i in ids],
                                                  [None if masks is None else masks.get(i) for i in ids]), strict=True))
+        timings["features"], t0 = time.perf_counter() - t0, time.perf_counter()
         pairs = select_pairs(features, sequences, pair_cfg)
         matches = dict(zip(pairs, workers.match([(features[a], features[b]) for a, b in pairs]), strict=True))
     else:
         extractor = make_extractor(feature_cfg)
         features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
                     for i in _progress(ids, "features", progress)}
+        timings["features"], t0 = time.perf_counter() - t0, time.perf_counter()
         pairs = select_pairs(features, sequences, pair_cfg)
         matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg)
                    for p in _progress(pairs, "matches", progress)}
+    timings["matching"], t0 = time.perf_counter() - t0, time.perf_counter()
+    timings["pairs"] = len(pairs)
     rcfg = RefineConfig.from_features(feature_cfg)
     if rcfg.enabled:
         # prepared (blurred grey + gradients) on demand, the recent ones kept: not the whole flight at once
@@ -136,6 +147,7 @@ def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, Cam
         matches = {p: verified(features[p[0]], features[p[1]], m, feature_cfg, cameras.get(p[0]), cameras.get(p[1]))
                    for p, m in matches.items()}
         log.info("two-view verification: %d of %d matches kept", sum(len(m) for m in matches.values()), n0)
+    timings["refinement"] = time.perf_counter() - t0
     # keypoints are only as precise as the resolution the network saw: scale the pixel thresholds with it
     long_edge = max(max(im.shape[:2]) for im in images.values())
     if feature_cfg.resize_long_edge and long_edge > feature_cfg.resize_long_edge:

@@ -27,9 +27,9 @@ from wing_inspection.core.calibration import (
     calibrate_from_chessboard,
     check_quality,
     detect_corners,
-    read_camera_info_yaml,
     view_diversity,
 )
+from wing_inspection.core.calibration_output import read_camera_info_yaml
 from wing_inspection.core.camera import CameraModel
 from wing_inspection.io.convert import MessageConversionError, image_msg_to_rgb8, model_to_camera_info
 from wing_inspection.io.kit import RclpyKit, stamp_to_ns
