@@ -9,6 +9,8 @@ Both run with the keypoint refinement (core/keypoint_refine.py) and without it, 
 3. The fast setting, 1024 keypoints with the sequential pair plan (window 2 + 2 retrieved;
    ``wing-inspect sparse --max-keypoints 1024 --pairs sequential --window 2 --retrieval-k 2``), on both, and its
    accuracy peer: the COLMAP CLI on the simulated flight with the calibrated cameras given and fixed.
+4. ``--sparse-default``: ``wing-inspect sparse`` as shipped (auto pairs: sequential + retrieval, then more pairs
+   and keypoints for the images held weakly) against the COLMAP CLI: Sceaux's wall time, the flight's accuracy.
 Usage: .venv/bin/python bench/bench_poses.py [--skip-colmap] [--fast-only] [--verify-px PX] [--flight-seed S]
                                             [--consistency-px PX] [--mapper-seeds N [--mappers A,B]]
   --mapper-seeds the simulated flight's features and matches once, mapped N times with the mapper's and RANSAC's
@@ -218,6 +220,37 @@ def sceaux(tmp: Path, run_colmap: bool, refine: bool = True) -> float | None:
     return t_colmap
 
 
+def sparse_default(tmp: Path, demo, run_colmap: bool) -> None:
+    """``wing-inspect sparse`` as shipped (auto pairs: 1024 keypoints first, 2048 where an image needs them)
+    against the COLMAP CLI in the same run: wall time on Sceaux, camera-centre error on the simulated flight."""
+    fc = FeatureConfig()
+    images, cams = load_sceaux()
+    peer = colmap_sparse(DATA, tmp / "colmap_default") if run_colmap else None
+    t0 = time.perf_counter()
+    model = run_sparse(images, cams, {"c": sorted(images)}, tmp / "default", fc, PoseConfig(), PairConfig(),
+                       progress=False)
+    t = time.perf_counter() - t0
+    line = (f"sceaux, sparse as shipped: {t:6.1f} s, {len(model.registered)}/11 registered, {len(model.points)} "
+            f"points, {model.mean_reproj_error_px:.3f} px, {model.timings.get('pairs')} pairs")
+    if peer:
+        line += (f"; COLMAP CLI {peer[0]:6.1f} s, {peer[1].num_reg_images()}/11, "
+                 f"{peer[1].compute_mean_reprojection_error():.3f} px; wall-time ratio ours/COLMAP "
+                 f"{t / peer[0]:.2f} (target <= 0.33)")
+    print(line, flush=True)
+    cfg, dimages, dcams, truth = demo
+    seqs: dict[str, list[str]] = {}
+    for i in dimages:
+        seqs.setdefault(i.split("/")[0], []).append(i)
+    t0 = time.perf_counter()
+    model = run_sparse(dimages, dcams, seqs, tmp / "default_sim", fc, PoseConfig(), PairConfig(), progress=False)
+    e = evaluate_poses(model.cam_from_world, truth, span_m=cfg.aircraft.span_m)
+    print(f"simulated flight, sparse as shipped: {e.registered}/{e.total} registered in {time.perf_counter() - t0:.0f}"
+          f" s, {model.timings.get('pairs')} pairs; centre error median {100 * e.center_median_frac:.3f} % of span, "
+          f"rotation median {e.rotation_median_deg:.3f} deg", flush=True)
+    if run_colmap:
+        colmap_simulated(tmp, demo)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--skip-colmap", action="store_true")
@@ -236,9 +269,14 @@ def main() -> None:
     ap.add_argument("--mappers", default="incremental",
                     help="with --mapper-seeds: the mappers to run, comma-separated, the first as the peer "
                          "(e.g. incremental,global)")
+    ap.add_argument("--sparse-default", action="store_true",
+                    help="only `wing-inspect sparse` as shipped against the COLMAP CLI (Sceaux's wall time, the "
+                         "simulated flight's accuracy)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         demo = render_demo(args.flight_seed)
+        if args.sparse_default:
+            return sparse_default(Path(tmp), demo, not args.skip_colmap)
         if args.flight_seed:
             print(f"simulated flight seed {args.flight_seed}")
         if args.mapper_seeds > 0:

@@ -75,3 +75,36 @@ def test_segment_refuses_images_that_would_share_a_mask_file(tmp_path):
                            "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "a.jpg, a.png -> a.png" in proc.stderr, proc.stderr
     assert not (tmp_path / "out").exists()   # nothing half written
+
+
+def test_auto_pairs_find_the_partners_a_shuffled_photo_order_hides(shared_data, tmp_path):
+    """``auto`` pairs over photos whose order says nothing of their overlap: the sequential window pairs strangers,
+    and the weakly held photos get their similar ones matched (and more keypoints) until every photo registers,
+    with fewer pairs than all of them."""
+    import cv2
+
+    from wing_inspection.core.camera import CameraModel
+    from wing_inspection.core.features import FeatureConfig
+    from wing_inspection.core.poses import PoseConfig
+    from wing_inspection.core.sparse_pipeline import PairConfig, matched_features
+
+    folder = shared_data / "sceaux_castle"
+    names = sorted(p.name for p in folder.glob("*.JPG"))
+    images = {n: cv2.cvtColor(cv2.imread(str(folder / n)), cv2.COLOR_BGR2RGB) for n in names}
+    K = np.loadtxt(folder / "K.txt")
+    cams = {n: CameraModel(2832, 2128, K, np.zeros(5)) for n in names}
+    order = [names[k] for k in (0, 6, 3, 9, 1, 7, 4, 10, 2, 8, 5)]   # neighbours in the list are 3-6 photos apart
+    cfg = PairConfig(window=1, retrieval_k=1, strong_matches=250)   # a demanding bar: the second look runs
+    fc = FeatureConfig(max_keypoints=1024)
+    timings: dict = {}
+    features, matches, _ = matched_features(images, cams, {"c": order}, fc, PoseConfig(), cfg, progress=False,
+                                            timings=timings)
+    first = {(a, b) for a, b in zip(order, order[1:])}
+    assert first <= {tuple(p) for p in matches} and len(matches) < 55
+    assert len(matches) > len(first) + 2          # pairs added for the weakly held photos
+    assert timings["pairs"] == len(matches)
+    assert max(len(f) for f in features.values()) > 512   # some photos were extracted again with all keypoints
+    from wing_inspection.core.poses import reconstruct
+
+    model = reconstruct(features, matches, cams, tmp_path / "sfm", PoseConfig())
+    assert len(model.registered) == 11

@@ -94,14 +94,16 @@ def add_parsers(sub) -> None:
                    help="incremental (COLMAP), global (GLOMAP: rotation averaging + global positioning) or auto "
                         "(global from 400 images on)")
     p.add_argument("--pairs", default="auto", choices=["auto", "exhaustive", "sequential", "stream"],
-                   help="auto: exhaustive up to 30 images, else sequential (each camera's next images plus a "
-                        "retrieval over the whole set); stream: the feature node's rule over the images in order")
-    p.add_argument("--window", type=int, default=4, help="sequential: next images of the same camera matched")
-    p.add_argument("--retrieval-k", type=int, default=4,
-                   help="sequential: plus the k most similar images (loops, other drones)")
+                   help="auto: exhaustive up to 8 images, else sequential with half of --max-keypoints, then the "
+                        "next similar images and all the keypoints for the images held by fewer than 2 pairs of "
+                        "100 matches; sequential: "
+                        "each camera's next images plus a retrieval over the whole set; stream: the feature "
+                        "node's rule over the images in order")
+    p.add_argument("--window", type=int, default=2, help="sequential, auto: next images of the same camera matched")
+    p.add_argument("--retrieval-k", type=int, default=2,
+                   help="sequential, auto: plus the k most similar images (loops, other drones)")
     p.add_argument("--max-keypoints", type=int, default=2048,
-                   help="keypoints per image; 1024 with --pairs sequential --window 2 --retrieval-k 2 is the fast "
-                        "setting (bench/bench_poses.py)")
+                   help="keypoints per image at most (auto pairs start with half of them)")
     p.add_argument("--resize", type=int, default=1024, help="long edge the feature network sees")
     p.add_argument("--pose-priors", help="camera centres in metres (RTK-GNSS): JSON {image: [x, y, z]} or CSV "
                                          "image,x,y,z; the model is written in their frame")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from wing_inspection.core.camera import CameraModel
-from wing_inspection.core.features import FeatureConfig, Features, make_extractor
+from wing_inspection.core.features import FeatureConfig, Features, Matches, make_extractor
 from wing_inspection.core.keypoint_refine import LazyRefineImages, RefineConfig, consistent, refine_stream
 from wing_inspection.core.matching import match_features, verified
 from wing_inspection.core.pairs import (
@@ -36,12 +37,21 @@ class PairConfig:
     """Which image pairs are matched (:mod:`wing_inspection.core.pairs`)."""
 
     mode: str = field(default="auto", metadata={
-        "help": "auto (exhaustive up to 30 images, else sequential), exhaustive, sequential (each sequence's next "
-                "images plus a VLAD retrieval over the whole set), or stream (the feature node's rule over one "
-                "time-ordered stream)"})
-    window: int = field(default=4, metadata={"help": "sequential, stream: next images of the same sequence"})
-    retrieval_k: int = field(default=4, metadata={"help": "sequential, stream: plus the k most similar images"})
+        "help": "auto (exhaustive up to exhaustive_up_to images; else sequential, then more pairs and keypoints "
+                "for the images that need them), exhaustive, sequential (each sequence's next images plus a VLAD "
+                "retrieval over the whole set), or stream (the feature node's rule over one time-ordered stream)"})
+    window: int = field(default=2, metadata={"help": "sequential, stream, auto: next images of the same sequence"})
+    retrieval_k: int = field(default=2, metadata={
+        "help": "sequential, stream, auto: plus the k most similar images"})
     cache_size: int = field(default=40, metadata={"help": "stream: earlier images a new one may be matched with"})
+    exhaustive_up_to: int = field(default=8, metadata={"help": "auto: every pair for this many images or fewer"})
+    strong_matches: int = field(default=100, metadata={
+        "help": "auto: a pair with this many matches holds its images (matches at the feature network's size)"})
+    min_strong_pairs: int = field(default=2, metadata={
+        "help": "auto: an image held by fewer strong pairs gets its next retrieval_k similar images matched, then "
+                "all of max_keypoints"})
+    first_keypoints: float = field(default=0.5, metadata={
+        "help": "auto: the first pass extracts this share of max_keypoints (0-1; 1: all of them from the start)"})
 
     @classmethod
     def stream(cls, cfg: StreamPairConfig) -> PairConfig:
@@ -55,12 +65,57 @@ def select_pairs(features: Mapping[str, Features], sequences: Mapping[str, list[
         cfg_s = StreamPairConfig(cfg.window, cfg.retrieval_k, cfg.cache_size)
         signatures = {i: image_signature(features[i]) for i in ids}
         return [p for seq in sequences.values() for p in stream_pairs(seq, signatures, cfg_s)]
-    if cfg.mode == "exhaustive" or (cfg.mode == "auto" and len(ids) <= 30):
+    if cfg.mode == "exhaustive" or (cfg.mode == "auto" and len(ids) <= cfg.exhaustive_up_to):
         return exhaustive_pairs(ids)
     pairs = sequential_pairs(dict(sequences), cfg.window)
     if cfg.retrieval_k > 0:
         pairs += retrieval_pairs(global_descriptors(dict(features)), cfg.retrieval_k, exclude=set(pairs))
     return pairs
+
+
+def weak_images(ids, matches: Mapping[tuple[str, str], Matches], cfg: PairConfig) -> list[str]:
+    """The images held by fewer than ``min_strong_pairs`` pairs of ``strong_matches`` matches or more."""
+    strong = collections.Counter()
+    for (a, b), m in matches.items():
+        if len(m) >= cfg.strong_matches:
+            strong[a] += 1
+            strong[b] += 1
+    return [i for i in ids if strong[i] < cfg.min_strong_pairs]
+
+
+def _strengthen(features: dict[str, Features], matches: dict[tuple[str, str], Matches], images, masks,
+                feature_cfg: FeatureConfig, pair_cfg: PairConfig, match) -> None:
+    """``auto``'s second look (in place): the images the first plan holds weakly get their next ``retrieval_k``
+    most similar images matched; those still weak are extracted again with all of ``feature_cfg.max_keypoints``
+    (the first pass took ``first_keypoints`` of them) and matched anew with all their partners.
+    ``match(pairs)`` -> {pair: Matches}."""
+    weak = weak_images(list(features), matches, pair_cfg)
+    if not weak:
+        return
+    desc = global_descriptors(features)
+    ranked = {i: [j for j in sorted(desc, key=lambda j: -float(desc[i] @ desc[j])) if j != i]
+              for i in weak if i in desc}
+    have = {frozenset(q) for q in matches}
+    extra = []
+    for i in weak:
+        for j in [j for j in ranked.get(i, []) if frozenset((i, j)) not in have][: pair_cfg.retrieval_k]:
+            have.add(frozenset((i, j)))
+            extra.append((i, j) if i < j else (j, i))
+    matches.update(match(extra))
+    still = weak_images(weak, matches, pair_cfg)
+    log.info("pairs for weakly held images: %d weak, %d pairs added, %d still weak", len(weak), len(extra), len(still))
+    if not still:
+        return
+    more = feature_cfg
+    if all(len(features[i]) >= more.max_keypoints for i in still):
+        return   # they have every keypoint already: more would not come
+    extractor = make_extractor(more)
+    for i in still:
+        features[i] = extractor.extract(images[i], None if masks is None else masks.get(i))
+    again = [q for q in matches if q[0] in still or q[1] in still]
+    matches.update(match(again))
+    log.info("%d images extracted again with %d keypoints, %d pairs matched anew; %d still weak", len(still),
+             more.max_keypoints, len(again), len(weak_images(still, matches, pair_cfg)))
 
 
 def _progress(items, desc: str, enabled: bool):
@@ -107,6 +162,8 @@ def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, Cam
     checked as ``feature_cfg`` says, ``pose_cfg``'s pixel threshold scaled to the resolution the network saw.
     ``workers`` (a :class:`~wing_inspection.core.workers.RayWorkers`): extraction and matching run there.
     ``timings``: filled with the seconds of ``features``, ``matching`` and ``refinement`` (and ``pairs``).
+    ``pair_cfg.mode`` auto over more than ``exhaustive_up_to`` images: the first pass extracts ``first_keypoints``
+    of ``max_keypoints`` (on ``workers``: all of them), then the weakly held images get more pairs and keypoints.
     Fewer than 2 images: :class:`PoseError` (there is nothing to match)."""
     if len(images) < 2:
         raise PoseError(f"{len(images)} usable image{'s' if len(images) != 1 else ''}: poses need at least 2 "
@@ -122,15 +179,27 @@ def matched_features(images: Mapping[str, np.ndarray], cameras: Mapping[str, Cam
         pairs = select_pairs(features, sequences, pair_cfg)
         matches = dict(zip(pairs, workers.match([(features[a], features[b]) for a, b in pairs]), strict=True))
     else:
-        extractor = make_extractor(feature_cfg)
+        first = feature_cfg
+        if pair_cfg.mode == "auto" and len(ids) > pair_cfg.exhaustive_up_to and pair_cfg.first_keypoints < 1:
+            first = dataclasses.replace(feature_cfg, max_keypoints=max(
+                64, int(round(pair_cfg.first_keypoints * feature_cfg.max_keypoints))))
+        extractor = make_extractor(first)
         features = {i: extractor.extract(images[i], None if masks is None else masks.get(i))
                     for i in _progress(ids, "features", progress)}
         timings["features"], t0 = time.perf_counter() - t0, time.perf_counter()
         pairs = select_pairs(features, sequences, pair_cfg)
         matches = {p: match_features(features[p[0]], features[p[1]], feature_cfg)
                    for p in _progress(pairs, "matches", progress)}
+    if pair_cfg.mode == "auto" and len(ids) > pair_cfg.exhaustive_up_to:
+        def match(new_pairs):
+            if workers is not None:
+                return dict(zip(new_pairs, workers.match([(features[a], features[b]) for a, b in new_pairs]),
+                                strict=True))
+            return {q: match_features(features[q[0]], features[q[1]], feature_cfg) for q in new_pairs}
+
+        _strengthen(features, matches, images, masks, feature_cfg, pair_cfg, match)
     timings["matching"], t0 = time.perf_counter() - t0, time.perf_counter()
-    timings["pairs"] = len(pairs)
+    timings["pairs"] = len(matches)
     rcfg = RefineConfig.from_features(feature_cfg)
     if rcfg.enabled:
         # prepared (blurred grey + gradients) on demand, the recent ones kept: not the whole flight at once
