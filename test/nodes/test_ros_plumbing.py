@@ -93,3 +93,18 @@ def test_processes_find_each_other_through_a_discovery_server(tmp_path):
     assert "Server is running" in server_log.read_text(), server_log.read_text()
     assert "received 5" in logs["client"].read_text(), logs["client"].read_text()
     assert "received 0" in logs["outsider"].read_text(), logs["outsider"].read_text()
+
+
+def test_the_wheels_fast_dds_is_built_without_its_security_plugins():
+    """The evidence behind README's "Secured fleet networks": the Fast DDS library the ros-jazzy wheels install
+    says security is disabled and holds none of the builtin plugins (PKI-DH authentication, AES-GCM-GMAC
+    cryptography, Access-Permissions), so DDS security needs a system ROS 2. Should a wheel ever ship them, this
+    fails, and the graph can get its own keystore."""
+    import sys
+    from pathlib import Path
+
+    libs = sorted(Path(sys.prefix, "lib").glob("libfastrtps.so*"))
+    assert libs, f"no libfastrtps in {Path(sys.prefix, 'lib')}"
+    data = libs[0].read_bytes()
+    assert b"security is disabled" in data
+    assert not any(name in data for name in (b"PKI-DH", b"AES-GCM-GMAC", b"Access-Permissions"))
