@@ -328,7 +328,9 @@ class FeatureNode(Node):
         frame = msg.header.frame_id
         # nearest in the stream first: the previous `window` images (latest first), then the retrieved ones
         signature = image_signature(feats)
+        t_wait = time.perf_counter()
         earlier = self._earlier(stamp, image_id)
+        t0 += time.perf_counter() - t_wait   # the counts' seconds are this node's work, not the wait for another
         partners = [earlier[k] for k in stream_partners([c.descriptor for c in earlier], signature, self.pairs)]
         matches = [(other, match_features(other.features, feats, self.cfg)) for other in partners]
         # the grey image is kept only when the refinement will use it (memory of the cache)
