@@ -176,3 +176,18 @@ def test_calibrate_from_simulated_bag(tmp_path):
     truth = camera_from_json(load_truth(tmp_path / "sim")["poses"]["cameras"]["drone1"])
     est = read_camera_info_yaml(out / "camera_info.yaml")
     assert abs(est.fx / truth.fx - 1) < 0.003 and abs(est.cx - truth.cx) < 1.0
+
+
+@pytest.mark.parametrize("k,problem", [
+    ([0, 0, 0, 0, 0, 0, 0, 0, 1], "uncalibrated"), ([float("nan"), 0, 320, 0, 500, 240, 0, 0, 1], "NaN"),
+    ([-500, 0, 320, 0, 500, 240, 0, 0, 1], "positive"), ([500, 0, 5000, 0, 500, 240, 0, 0, 1], "outside")])
+def test_camera_files_with_unusable_intrinsics_are_refused(tmp_path, k, problem):
+    """A camera_info YAML whose K is uncalibrated, NaN, has a negative focal length or a principal point off the
+    image is refused when read, naming the file and the fault (not a failed reconstruction later)."""
+    cam = CameraModel(640, 480, np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.zeros(5))
+    text = camera_info_yaml(cam)
+    good = "data: [" + ", ".join(f"{x:.8g}" for x in cam.K.ravel()) + "]"
+    assert good in text
+    (tmp_path / "c.yaml").write_text(text.replace(good, "data: [" + ", ".join(str(x) for x in k) + "]", 1))
+    with pytest.raises(CalibrationError, match=f"c.yaml: .*{problem}"):
+        read_camera_info_yaml(tmp_path / "c.yaml")

@@ -72,14 +72,20 @@ def read_camera(path: str, width: int, height: int):
     import numpy as np
 
     from wing_inspection.core.calibration_output import read_camera_info_yaml
-    from wing_inspection.core.camera import CameraModel
+    from wing_inspection.core.camera import CameraModel, intrinsics_problem
 
     p = Path(path)
     if p.suffix.lower() in (".yaml", ".yml"):
         return read_camera_info_yaml(p)
-    K = np.loadtxt(p)
+    try:
+        K = np.loadtxt(p)
+    except (OSError, ValueError) as err:
+        raise WingInspectionError(f"{p}: expected a camera_info YAML or a 3x3 matrix: {err}") from err
     if K.shape != (3, 3):
         raise WingInspectionError(f"{p}: expected a camera_info YAML or a 3x3 matrix, got shape {K.shape}")
+    problem = intrinsics_problem(K, np.zeros(5), width, height)
+    if problem:
+        raise WingInspectionError(f"{p}: {problem}")
     return CameraModel(width, height, K, np.zeros(5))
 
 

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from wing_inspection.core.calibration import CalibrationError, CalibrationResult
-from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.camera import CameraModel, intrinsics_problem
 
 FILES = ("camera_info.yaml", "calibration.json", "per_view_errors.png", "board_poses.png")
 
@@ -54,11 +54,15 @@ def read_camera_info_yaml(path: str | Path) -> CameraModel:
         doc = yaml.safe_load(p.read_text())
         K = np.array(doc["camera_matrix"]["data"], float).reshape(3, 3)
         D = np.array(doc["distortion_coefficients"]["data"], float)
-        return CameraModel(int(doc["image_width"]), int(doc["image_height"]), K, D,
-                           doc.get("distortion_model", "plumb_bob"), name=doc.get("camera_name", "camera"))
-    except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
+        width, height = int(doc["image_width"]), int(doc["image_height"])
+        model, name = doc.get("distortion_model", "plumb_bob"), doc.get("camera_name", "camera")
+    except (KeyError, TypeError, ValueError, AttributeError, yaml.YAMLError) as err:
         raise CalibrationError(f"{p} is not a camera_info YAML (needs image_width, image_height, camera_matrix, "
                                f"distortion_coefficients): {err}") from err
+    problem = intrinsics_problem(K, D, width, height)
+    if problem:
+        raise CalibrationError(f"{p}: {problem}")
+    return CameraModel(width, height, K, D, model, name=name)
 
 
 def plot_per_view_errors(result: CalibrationResult, path: Path) -> None:

@@ -81,6 +81,25 @@ class CameraModel:
         return out.reshape(-1, 2)
 
 
+def intrinsics_problem(K, dist, width: int, height: int) -> str | None:
+    """What makes these intrinsics unusable (a sentence), or None: K all zero (uncalibrated), NaN or infinite
+    values, focal lengths not positive, no image size, the principal point outside the image."""
+    K = np.asarray(K, np.float64).reshape(-1)
+    dist = np.asarray(dist, np.float64).reshape(-1)
+    if K.size != 9 or K[0] == 0:
+        return "no intrinsic matrix K (all zero: uncalibrated)"
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist))):
+        return "NaN or infinite values in K or D"
+    fx, fy, cx, cy = K[0], K[4], K[2], K[5]
+    if fx <= 0 or fy <= 0:
+        return f"focal lengths must be positive, got fx={fx:g} fy={fy:g}"
+    if width <= 0 or height <= 0:
+        return f"image size must be positive, got {width}x{height}"
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        return f"principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image"
+    return None
+
+
 def distort_normalized(
     x: np.ndarray, y: np.ndarray, dist: np.ndarray, model: str = "plumb_bob"
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from wing_inspection.core.camera import CameraModel
+from wing_inspection.core.camera import CameraModel, intrinsics_problem
 from wing_inspection.errors import WingInspectionError
 from wing_inspection.io.kit import MessageKit, as_bytes_view, get_field, header_dict
 
@@ -186,20 +186,11 @@ def numpy_to_compressed(rgb_or_mono: np.ndarray, kit: MessageKit, *, fmt: str = 
 def camera_info_to_model(msg: Any, name: str = "camera") -> CameraModel:
     """CameraModel from a sensor_msgs/CameraInfo (ROS 1 or ROS 2 spelling)."""
     K = np.asarray(get_field(msg, "k"), dtype=np.float64)
-    if K.size != 9 or K[0] == 0:
-        raise MessageConversionError("camera_info has no intrinsic matrix K (all zero: uncalibrated)")
     dist = np.asarray(get_field(msg, "d"), dtype=np.float64)
-    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist))):
-        raise MessageConversionError("camera_info has NaN or infinite values in K or D")
-    fx, fy, cx, cy = K[0], K[4], K[2], K[5]
-    if fx <= 0 or fy <= 0:
-        raise MessageConversionError(f"camera_info focal lengths must be positive, got fx={fx:g} fy={fy:g}")
     width, height = int(msg.width), int(msg.height)
-    if width <= 0 or height <= 0:
-        raise MessageConversionError(f"camera_info image size must be positive, got {width}x{height}")
-    if not (0 <= cx <= width and 0 <= cy <= height):
-        raise MessageConversionError(f"camera_info principal point ({cx:g}, {cy:g}) lies outside the "
-                                     f"{width}x{height} image")
+    problem = intrinsics_problem(K, dist, width, height)
+    if problem:
+        raise MessageConversionError(f"camera_info: {problem}")
     return CameraModel(width=width, height=height, K=K.reshape(3, 3), dist=dist,
                        distortion_model=str(msg.distortion_model) or "plumb_bob", name=name)
 
