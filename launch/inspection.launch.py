@@ -24,6 +24,7 @@ ARGUMENTS = {
     "bag": ("", "play this bag with our bag player instead of listening to live topics"),
     "params": ("", "a ROS 2 parameter YAML over the shipped config/*.yaml (sections per node or /**)"),
     "aircraft_id": ("aircraft", "name in the report"),
+    "feature_nodes": ("1", "feature_node instances sharing the flight, each computing its share of the images"),
     "enclaves": ("", "DDS security: run each node in the SROS2 enclave <enclaves><namespace>/<executable> of the "
                      "keystore in ROS_SECURITY_KEYSTORE (e.g. /wing_inspection); empty: none"),
 }
@@ -36,8 +37,19 @@ def plan(values: dict) -> list[dict]:
     drones = tuple(d.strip() for d in values["drones"].split(",") if d.strip())
     cfg = GraphConfig(live=drones, reference_path=values["reference"],
                       calibrate=values["calibrate"].lower() in ("true", "1", "yes"),
-                      params_file=values["params"], aircraft_id=values["aircraft_id"])
+                      params_file=values["params"], aircraft_id=values["aircraft_id"],
+                      feature_nodes=_count(values["feature_nodes"], "feature_nodes"))
     return launch_plan(values["bag"] or None, values["out"], cfg, enclaves=values["enclaves"])
+
+
+def _count(text: str, name: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"{name}:={text!r}: need a whole number >= 1")
+    return n
 
 
 def _nodes(context, *args, **kwargs):

@@ -89,6 +89,11 @@ def test_launch_file_starts_the_graphs_nodes_with_its_parameters(tmp_path):
     secured = [n.kwargs for n in opaque.kwargs["function"]({**context, "enclaves": "/wing_inspection"})]
     assert ["--enclave", "/wing_inspection/d1/camera/segmentation_node"] in [n["ros_arguments"] for n in secured]
     assert all(n["ros_arguments"][1].endswith("/" + n["executable"]) for n in secured)
+    shared = [n.kwargs for n in opaque.kwargs["function"]({**context, "feature_nodes": "2"})]
+    assert [n.get("name", n["executable"]) for n in shared if n["executable"] == "feature_node"] == \
+        ["feature_node", "feature_node_1"]
+    with pytest.raises(ValueError, match="feature_nodes"):
+        opaque.kwargs["function"]({**context, "feature_nodes": "0"})
     inspection = next(n for n in nodes if n["executable"] == "inspection_node")
     assert yaml.safe_load(Path(inspection["parameters"][0]).read_text())["/**"]["ros__parameters"][
         "reference_path"] == "/ref.ply"
