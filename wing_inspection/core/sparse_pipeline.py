@@ -106,16 +106,15 @@ def _strengthen(features: dict[str, Features], matches: dict[tuple[str, str], Ma
     log.info("pairs for weakly held images: %d weak, %d pairs added, %d still weak", len(weak), len(extra), len(still))
     if not still:
         return
-    more = feature_cfg
-    if all(len(features[i]) >= more.max_keypoints for i in still):
+    if all(len(features[i]) >= feature_cfg.max_keypoints for i in still):
         return   # they have every keypoint already: more would not come
-    extractor = make_extractor(more)
+    extractor = make_extractor(feature_cfg)
     for i in still:
         features[i] = extractor.extract(images[i], None if masks is None else masks.get(i))
     again = [q for q in matches if q[0] in still or q[1] in still]
     matches.update(match(again))
     log.info("%d images extracted again with %d keypoints, %d pairs matched anew; %d still weak", len(still),
-             more.max_keypoints, len(again), len(weak_images(still, matches, pair_cfg)))
+             feature_cfg.max_keypoints, len(again), len(weak_images(still, matches, pair_cfg)))
 
 
 def _progress(items, desc: str, enabled: bool):

@@ -176,6 +176,9 @@ class FeatureNode(Node):
                                f"retrieval {self.pairs.retrieval_k}"
                                + (f"; share {self.node_cfg.shard_index} of {self.shards}" if self.shards > 1 else ""))
 
+    def _image_id(self, msg, ns: str) -> str:
+        return f"{self.prefix[ns]}/{stamp_to_ns(msg.header.stamp)}"
+
     def owns(self, image_id: str) -> bool:
         return self.shards == 1 or shard_of(image_id, self.shards) == self.node_cfg.shard_index
 
@@ -217,8 +220,7 @@ class FeatureNode(Node):
 
     def _hold_peer_image(self, msg, ns: str) -> None:
         """Another instance's image: held in the cache, its features to come from that instance."""
-        stamp = stamp_to_ns(msg.header.stamp)
-        image_id = f"{self.prefix[ns]}/{stamp}"
+        stamp, image_id = stamp_to_ns(msg.header.stamp), self._image_id(msg, ns)
         gray, scale = None, 1.0
         if self.refine.enabled:
             gray, scale = RefineImage.working_gray(image_msg_to_rgb8(msg), self.cfg.resize_long_edge)
@@ -299,7 +301,7 @@ class FeatureNode(Node):
                     break
                 ns, msg = item
                 try:
-                    if self.owns(f"{self.prefix[ns]}/{stamp_to_ns(msg.header.stamp)}"):
+                    if self.owns(self._image_id(msg, ns)):
                         self._process(msg, ns)
                     else:
                         self._hold_peer_image(msg, ns)
@@ -324,7 +326,7 @@ class FeatureNode(Node):
                 time.sleep(0.01)
             mask = self.masks.get((ns, stamp))
         feats = self.extractor.extract(rgb, mask)
-        image_id = f"{self.prefix[ns]}/{stamp}"
+        image_id = self._image_id(msg, ns)
         frame = msg.header.frame_id
         # nearest in the stream first: the previous `window` images (latest first), then the retrieved ones
         signature = image_signature(feats)
