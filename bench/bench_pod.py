@@ -9,9 +9,10 @@ at its place and whether a finding matched it. Prints the table, the POD curve a
 depth / map value, the map's median on plain panels, and writes OUT/pod.json and OUT/pod.png.
 
     python bench/bench_pod.py --out /tmp/pod --lit 301,302,303 --unlit 301 --undamaged 401,402,403,404,405
-    (add e.g. --set inspection_node.local_noise_radius_mm=80 to measure an option)
+    (add e.g. --set inspection_node.local_noise_radius_mm=0 to measure an option)
 
-Flights and runs are cached under OUT (delete a folder to run it again).
+Flights and runs are cached under OUT (delete a folder to run it again); ``--reinspect`` runs module 6 again on the
+cached runs' dense clouds, with the code and ``--set`` of now.
 """
 
 from __future__ import annotations
@@ -91,6 +92,29 @@ def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, over
     t_run = time.perf_counter() - t0
     return grade_flight(sim_dir, cfg, result["inspection"], name, light) | {"sim_s": round(t_sim, 1),
                                                                            "run_s": round(t_run, 1)}
+
+
+def reinspect_flight(out: Path, name: str, seed: int, light: bool, overrides: tuple[str, ...]) -> dict:
+    """Module 6 again (mesh, deviation, findings, map) on a cached run's dense cloud with the code and ``overrides``
+    of now: a finder option measured without running modules 1-5 again."""
+    from wing_inspection.config import StageParams
+    from wing_inspection.core.cloud import read_cloud_ply
+    from wing_inspection.core.detectability import DetectabilityConfig
+    from wing_inspection.core.deviation import DeviationConfig
+    from wing_inspection.core.inspection import InspectionConfig, inspect_cloud, load_reference
+    from wing_inspection.core.report import Report
+    from wing_inspection.core.surface import MeshConfig
+
+    sim_dir, run_dir = out / "flights" / name, out / "runs" / name
+    p = StageParams(None, overrides)
+    p.check()
+    cloud = read_cloud_ply(run_dir / "dense" / "dense_points.ply")
+    reference = load_reference(sim_dir / "truth" / "aircraft_reference.ply")
+    res = inspect_cloud(cloud, out / "reinspect" / name, Report(name), reference,
+                        p.config(InspectionConfig, "inspection_node"), p.config(MeshConfig, "inspection_node"),
+                        p.config(DeviationConfig, "inspection_node"), p.config(DetectabilityConfig, "inspection_node"))
+    cfg = SimConfig.from_preset("demo", seed=seed, drone_light=light)
+    return grade_flight(sim_dir, cfg, res, name, light) | {"sim_s": 0.0, "run_s": 0.0}
 
 
 def grade_flight(sim_dir: Path, cfg: SimConfig, inspection: dict, name: str, light: bool) -> dict:
@@ -203,6 +227,8 @@ def main(argv=None) -> int:
     ap.add_argument("--radius-mm", type=float, nargs=2, default=(15.0, 50.0))
     ap.add_argument("--set", action="append", default=[], metavar="NODE.PARAM=VALUE",
                     help="parameter overrides for every run (as inspect --set), e.g. feature_node.max_keypoints=1024")
+    ap.add_argument("--reinspect", action="store_true",
+                    help="module 6 only, again, on the cached runs' dense clouds (with --set): measures a finder option")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -216,6 +242,13 @@ def main(argv=None) -> int:
     flights = []
     for name, seed, light, damaged in plan:
         cache = out / "results" / f"{name}.json"
+        if args.reinspect:
+            if (out / "runs" / name / "dense" / "dense_points.ply").exists():
+                f = reinspect_flight(out, name, seed, light, tuple(args.set))
+                flights.append(f)
+                print(f"[pod] {name} (module 6 again): {sum(r['found'] for r in f['rows'])}/{f['damages']} found, "
+                      f"{len(f['false'])} false", flush=True)
+            continue
         if cache.exists():
             flights.append(json.loads(cache.read_text()))
             continue
@@ -228,8 +261,9 @@ def main(argv=None) -> int:
         print(f"[pod] {name}: {sum(r['found'] for r in f['rows'])}/{f['damages']} found, {len(f['false'])} false, "
               f"{f['sim_s'] + f['run_s']:.0f} s", flush=True)
     summary = summarise(flights, out)
-    (out / "pod.json").write_text(json.dumps({"flights": flights, "summary": summary}, indent=1, default=float))
-    print(f"\nwrote {out / 'pod.json'} and {out / 'pod.png'}")
+    stem = "pod_reinspect" if args.reinspect else "pod"
+    (out / f"{stem}.json").write_text(json.dumps({"flights": flights, "summary": summary}, indent=1, default=float))
+    print(f"\nwrote {out / f'{stem}.json'} and {out / 'pod.png'}")
     return 0
 
 

@@ -75,6 +75,8 @@
     photometric_stereo_weight: 0.1
     photometric_fill_weight: 0.01
     photometric_confidence: 0.6
+    photometric_min_coverage: 0.85
+    photometric_coverage_radius: 9.0
     # camera inputs (nodes/inputs.py)
     image_transport: auto
     input_depth: 50

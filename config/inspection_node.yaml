@@ -27,7 +27,8 @@
     edge_margin_mm: 10.0
     baseline_radius_mm: 80.0
     baseline_passes: 1
-    local_noise_radius_mm: 0.0
+    local_noise_radius_mm: 80.0
+    local_noise_rings: 4
     support_radius_mm: 5.0
     min_support: 4
     measured_confidence: 0.3

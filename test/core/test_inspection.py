@@ -328,8 +328,8 @@ def test_skin_measured_worse_than_the_rest_needs_a_deeper_departure(aircraft):
         dent = [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - centre) < 0.02]
         return rough, dent, res
 
-    rough_whole, dent, _ = split(DeviationConfig())
-    rough, dent_local, res = split(DeviationConfig(local_noise_radius_mm=80))
+    rough_whole, dent, _ = split(DeviationConfig(local_noise_radius_mm=0))
+    rough, dent_local, res = split(DeviationConfig(local_noise_radius_mm=80, local_noise_rings=0))
     assert len(rough_whole) >= 3 and len(dent) == 1, rough_whole      # the roughness reads as damage
     assert len(rough) <= len(rough_whole) // 3, rough                   # most of it no longer does
     assert len(dent_local) == 1 and abs(dent_local[0]["depth_mm"] + 3.0) < 0.6, dent_local
@@ -344,3 +344,48 @@ def test_the_same_cloud_gives_the_same_mesh_every_time(aircraft):
     meshes = [poisson_mesh(cloud)[0] for _ in range(3)]
     for m in meshes[1:]:
         assert np.array_equal(m.vertices, meshes[0].vertices) and np.array_equal(m.faces, meshes[0].faces)
+
+
+def test_point_to_point_noise_raises_the_tolerance_where_it_is_and_a_wide_dent_is_still_found(aircraft):
+    """A patch of skin measured badly from point to point (a marking, a tip: a jumble of +-2.5 mm bumps of 6 mm
+    over 140 mm of the right wing, on skin whose error everywhere is ~0.25 mm of waves 10-25 mm long) makes
+    findings under the whole field's tolerance; with the local noise measured
+    on what varies from ring to ring (``local_noise_rings``) the tolerance rises there, while a wide smooth dent
+    (6 mm, radius 60 mm: as wide as the noise ball, which the deviation's own spread would take for noise) and a
+    3 mm dent of radius 30 mm on quiet skin are found at their depths."""
+    ref, _, _ = aircraft
+    cloud = _cloud(ref, 200_000, 0.0003, 23)
+    # stereo's error is not white: 24 random waves of 10-25 mm over the whole skin, ~0.25 mm sigma
+    rng = np.random.default_rng(4)
+    k = rng.normal(size=(24, 3))
+    k *= (2 * np.pi / rng.uniform(0.010, 0.025, 24) / np.linalg.norm(k, axis=1))[:, None]
+    waves = 0.0001 * np.sin(cloud.points @ k.T + rng.uniform(0, 2 * np.pi, 24)).sum(1)
+    cloud.points[:] += waves[:, None] * cloud.normals
+    wide = _press_dent(cloud, 0.13, 0.06, 0.006)
+    small = _press_dent(cloud, 0.25, 0.03, 0.003)
+    p, n = cloud.points, cloud.normals
+    top = np.nonzero((cloud.parts == 2) & (n[:, 2] > 0.9))[0]
+    rough_c = p[top[np.argmin(np.abs(p[top, 1] + 0.40) + np.abs(p[top, 0] - np.median(p[top, 0])))]]
+    patch = np.flatnonzero((cloud.parts == 2) & (n[:, 2] > 0.5) & (np.linalg.norm(p - rough_c, axis=1) < 0.07))
+    bumps = p[rng.choice(patch, 300, replace=False)]
+    heights = rng.normal(0, 0.0025, len(bumps))
+    field_ = np.zeros(len(patch))
+    for b, h in zip(bumps, heights, strict=True):
+        r = np.linalg.norm(p[patch] - b, axis=1) / 0.006
+        field_ += np.where(r < 1, h * (1 - r ** 2) ** 2, 0.0)
+    p[patch] += field_[:, None] * n[patch]
+    mesh, _ = poisson_mesh(cloud)
+
+    def split(cfg):
+        res = compare_to_reference(mesh, ref, cfg, cloud)
+        near = lambda c, d: [f for f in res.findings if np.linalg.norm(np.array(f["center_m"]) - c) < d]  # noqa: E731
+        return near(rough_c, 0.09), near(wide, 0.03), near(small, 0.02), res
+
+    rough_whole, wide_whole, small_whole, _ = split(DeviationConfig(local_noise_radius_mm=0))
+    rough, wide_f, small_f, res = split(DeviationConfig(local_noise_radius_mm=80, local_noise_rings=4))
+    print(len(rough_whole), rough, wide_f, small_f, res.stats["noise_sigma_mm"], res.stats["local_tolerance_median_mm"])
+    assert len(rough_whole) >= 3 and len(wide_whole) == 1 and len(small_whole) == 1, rough_whole
+    assert len(rough) <= len(rough_whole) // 3, rough
+    assert len(wide_f) == 1 and abs(wide_f[0]["depth_mm"] + 6.0) < 1.0, wide_f
+    assert len(small_f) == 1 and abs(small_f[0]["depth_mm"] + 3.0) < 0.6, small_f
+    assert 0.2 < res.stats["noise_sigma_mm"] < 0.5 and res.stats["local_tolerance_median_mm"] < 1.5, res.stats

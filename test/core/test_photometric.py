@@ -159,3 +159,18 @@ def test_the_lamp_brings_back_a_dent_on_plain_skin_in_a_rendered_flight():
     assert np.median(after[core]) < np.median(before[core]) - 0.2 * d.depth_m         # deeper than stereo had it
     assert (lit.confidence[core] >= 0.3).mean() > 0.8                                   # and counted as measured
     assert np.median(np.abs(after[ring])) < np.median(np.abs(before[ring])) + 0.0002    # the skin around stays put
+
+
+def test_shaded_samples_beside_a_gap_of_the_fit_are_not_counted_as_measured():
+    """Heights from the shading are integrated, so they rest on what surrounds them: samples within the coverage
+    radius of a patch that neither the shading nor stereo measured (a 30 mm gap) get a low share, those on a
+    fully covered panel 1."""
+    from wing_inspection.core.dense.photometric import coverage_share
+
+    pts, _ = _dented_patch(n=61, half=0.09)                # 3 mm spacing
+    gap = np.hypot(pts[:, 0] - 0.04, pts[:, 1]) < 0.015
+    share = coverage_share(pts, ~gap, radius=0.02)
+    d = np.hypot(pts[:, 0] - 0.04, pts[:, 1])
+    assert share[(d > 0.015) & (d < 0.02)].max() < 0.85          # at the gap's rim
+    assert np.all(share[d > 0.04] == 1.0)                        # clear of it
+    assert np.all(coverage_share(pts, np.zeros(len(pts), bool), 0.02) == 0.0)

@@ -55,11 +55,15 @@ class DeviationConfig:
     baseline_passes: int = field(default=1, metadata={
         "help": "passes of the local baseline (>= 1): later passes leave candidate damage out of the median, for "
                 "damage wider than half the baseline radius"})
-    local_noise_radius_mm: float = field(default=0.0, metadata={
-        "help": "a vertex is a candidate only beyond noise_factor robust standard deviations of the deviation "
-                "within this radius (mm) of it (departures beyond twice the tolerance left out), as well as beyond "
-                "the whole field's: skin measured worse than the rest (a nose cone, a marking) needs a deeper "
-                "departure (0: the whole field's only)"})
+    local_noise_radius_mm: float = field(default=80.0, metadata={
+        "help": "the noise is measured within this radius (mm) of each vertex and a candidate must clear a tolerance "
+                "raised by it (local_noise_rings), as well as the whole field's: skin measured worse than the rest (a "
+                "marking, a wing tip, a nose cone) needs a deeper departure (0: the whole field's tolerance only)"})
+    local_noise_rings: int = field(default=4, metadata={
+        "help": "the local noise is the spread of the deviation less its average over this many rings of mesh "
+                "neighbours (what varies from point to point; a dent's smooth shape does not); a candidate clears "
+                "noise_factor times the field's noise sigma scaled by that noise over its median across the field "
+                "(0: noise_factor times the deviation's own spread, departures beyond twice the tolerance left out)"})
     support_radius_mm: float = field(default=5.0, metadata={
         "help": "a vertex's deviation is the median signed distance of the dense points within this radius"})
     min_support: int = field(default=4, metadata={
@@ -206,6 +210,18 @@ def _tolerance(dev: np.ndarray, cfg: DeviationConfig) -> tuple[float, float]:
     fin = dev[np.isfinite(dev)]
     sigma = 1.4826 * float(np.median(np.abs(fin - np.median(fin)))) if len(fin) else 0.0
     return sigma, max(cfg.tolerance_mm / 1000.0, cfg.noise_factor * sigma)
+
+
+def _relative_noise(mesh: LabelledMesh, dev: np.ndarray, adj, cfg: DeviationConfig) -> np.ndarray:
+    """Per vertex (>= 1): the point-to-point noise of ``dev`` within ``local_noise_radius_mm`` (1.4826 MAD of the
+    deviation less its average over ``local_noise_rings`` rings of neighbours) over the median of that noise
+    across the field. A dent is smooth on the scale of a few rings, so it barely raises its own noise."""
+    rough = dev - _smooth_field(dev, adj, cfg.local_noise_rings)
+    local = local_baseline(mesh, rough, cfg.local_noise_radius_mm / 1000.0, spread=True)
+    typical = np.nanmedian(local) if np.isfinite(local).any() else np.nan
+    if not np.isfinite(typical) or typical <= 0:
+        return np.ones(len(dev))
+    return np.maximum(np.nan_to_num(local / typical, nan=1.0), 1.0)
 
 
 def _robust_baseline(mesh: LabelledMesh, dev: np.ndarray, cfg: DeviationConfig) -> np.ndarray:
@@ -388,7 +404,9 @@ def compare_to_reference(mesh: LabelledMesh, reference: LabelledMesh, cfg: Devia
         dev = np.where(have, dev - np.where(have, base, 0.0), dev)
     sigma, tol = _tolerance(dev, cfg)
     tol_v = np.full(len(V), tol)
-    if cfg.local_noise_radius_mm > 0:
+    if cfg.local_noise_radius_mm > 0 and cfg.local_noise_rings > 0:
+        tol_v = np.maximum(tol_v, cfg.noise_factor * sigma * _relative_noise(aligned, dev, adj, cfg))
+    elif cfg.local_noise_radius_mm > 0:
         # the noise around a vertex, departures beyond twice the tolerance left out (damage is not noise)
         quiet = np.where(np.abs(np.nan_to_num(dev, nan=np.inf)) <= 2 * tol, dev, np.nan)
         local = local_baseline(aligned, quiet, cfg.local_noise_radius_mm / 1000.0, spread=True)

@@ -15,7 +15,9 @@ the step to each neighbour is perpendicular to the mean of their photometric nor
 problem per part, solved sparse), held near stereo by a weight that is strong where stereo measured texture and
 weak on fills, so a dent that stereo carried over from the panel lines comes back, and slow bias of the shading
 model does not bend the part. Samples that the fit measured count as measured points (confidence
-``photometric_confidence``); the rest of the cloud is unchanged. Flights without a lamp skip this stage
+``photometric_confidence``) where their neighbourhood is measured too (``photometric_min_coverage``: a shaded
+patch amid unfitted samples gets its heights from the fills around it, such as a hole fill cutting under a nose
+cone's curve); the rest of the cloud is unchanged. Flights without a lamp skip this stage
 (``photometric`` off).
 """
 
@@ -58,6 +60,12 @@ class PhotometricConfig:
         "help": "the same on stereo's fills of textureless skin: lower lets the shading shape wider dents"})
     photometric_confidence: float = field(default=0.6, metadata={
         "help": "confidence given to the points the shading measured (0..1)"})
+    photometric_min_coverage: float = field(default=0.85, metadata={
+        "help": "a shaded sample counts as measured only where this share of the samples within "
+                "photometric_coverage_radius is measured (by the shading or by stereo): heights integrated over a "
+                "patch with gaps rest on the fills in the gaps (0: off)"})
+    photometric_coverage_radius: float = field(default=9.0, metadata={
+        "help": "radius of the coverage share above, in photometric samples (spacing)"})
 
 
 _CHUNK = 20000   # samples fitted at a time (memory ~ views x chunk x 40 bytes)
@@ -237,6 +245,34 @@ def integrate_normals(points: np.ndarray, stereo_normals: np.ndarray, photo_norm
     return np.asarray(spsolve(M, A.T @ rhs))
 
 
+def _fit_samples(points: np.ndarray, normals: np.ndarray, views, depth_maps: dict, cfg: PhotometricConfig,
+                 spacing: float, greys: dict) -> PhotometricFit:
+    """:func:`sample_shading` and :func:`fit_shading` of ``points`` in chunks of ``_CHUNK``."""
+    fits = []
+    for c0 in range(0, len(points), _CHUNK):
+        sl = slice(c0, c0 + _CHUNK)
+        I, Ldir, E, Vdir = sample_shading(points[sl], normals[sl], views, depth_maps, np.asarray(cfg.lamp_offset, float),
+                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg,
+                                          greys)
+        fits.append(fit_shading(I, Ldir, E, Vdir, normals[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
+                                cfg.photometric_max_residual, min_spread=cfg.photometric_min_spread,
+                                max_tilt_deg=cfg.photometric_max_tilt_deg))
+    return PhotometricFit(*[np.concatenate([getattr(f, k) for f in fits]) for k in PhotometricFit.__dataclass_fields__])
+
+
+def coverage_share(points: np.ndarray, covered: np.ndarray, radius: float) -> np.ndarray:
+    """Per point: the share of the points within ``radius`` (itself included) that are ``covered``."""
+    from scipy.spatial import cKDTree
+
+    if not covered.any():
+        return np.zeros(len(points))
+    if radius <= 0:
+        return covered.astype(float)
+    everyone = cKDTree(points).query_ball_point(points, radius, return_length=True, workers=-1)
+    mine = cKDTree(points[covered]).query_ball_point(points, radius, return_length=True, workers=-1)
+    return mine / np.maximum(everyone, 1)
+
+
 def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: PhotometricConfig, voxel: float,
                      min_ncc: float = 0.5, log=print) -> tuple[LabelledCloud, dict]:
     """The photometric step on a fused ``cloud`` (see the module doc); points of confidence ``min_ncc`` or more
@@ -257,42 +293,35 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: Photome
     if cloud.confidence is not None:
         np.maximum.at(conf, inv, cloud.confidence[skin].astype(float))
     m = _pca_normals(centres, orient)
-    fits = []
     greys = linear_greys(views, cfg.photometric_gamma)   # once, not once per chunk
-    for c0 in range(0, len(centres), _CHUNK):
-        sl = slice(c0, c0 + _CHUNK)
-        I, Ldir, E, Vdir = sample_shading(centres[sl], m[sl], views, depth_maps, np.asarray(cfg.lamp_offset, float),
-                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg,
-                                          greys)
-        fits.append(fit_shading(I, Ldir, E, Vdir, m[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
-                                cfg.photometric_max_residual, min_spread=cfg.photometric_min_spread,
-                                max_tilt_deg=cfg.photometric_max_tilt_deg))
-    fit = PhotometricFit(*[np.concatenate([getattr(f, k) for f in fits]) for k in PhotometricFit.__dataclass_fields__])
     measured = conf >= min_ncc
-    h = np.zeros(len(centres))
     # the anchor: strong where stereo measured texture, weak on fills; in units of one edge's weight
-    anchor = np.where(measured, cfg.photometric_stereo_weight, cfg.photometric_fill_weight)
-    anchor = np.where(fit.ok, anchor, np.maximum(anchor, cfg.photometric_stereo_weight))
+    anchor0 = np.where(measured, cfg.photometric_stereo_weight, cfg.photometric_fill_weight)
+    fit = _fit_samples(centres, m, views, depth_maps, cfg, spacing, greys)
+    anchor = np.where(fit.ok, anchor0, np.maximum(anchor0, cfg.photometric_stereo_weight))
+    h = np.zeros(len(centres))
     for part in np.unique(part_of):
         sel = np.flatnonzero(part_of == part)
         if len(sel) < 10:
             continue
         h[sel] = integrate_normals(centres[sel], m[sel], fit.normal[sel], fit.ok[sel], anchor[sel],
                                    max_edge=3.0 * spacing)
+    # integrated heights rest on what surrounds them: a shaded sample beside gaps of the fit sits on the fills
+    good_sample = fit.ok & (coverage_share(centres, fit.ok | measured, cfg.photometric_coverage_radius * spacing)
+                            >= cfg.photometric_min_coverage)
     # each skin point moves with its own sample
     pts = cloud.points.copy()
     pts[skin] += h[inv, None] * m[inv]
+    good = good_sample[inv]
     normals = None if cloud.normals is None else cloud.normals.copy()
     if normals is not None:
-        good = fit.ok[inv]
         normals[skin[good]] = fit.normal[inv[good]].astype(normals.dtype)
     confidence = None if cloud.confidence is None else cloud.confidence.copy()
     if confidence is not None:
-        good = fit.ok[inv]
         confidence[skin[good]] = np.maximum(confidence[skin[good]], cfg.photometric_confidence).astype(confidence.dtype)
     out = LabelledCloud(pts, cloud.colors, normals, cloud.parts, cloud.views, confidence, dict(cloud.extra))
-    stats = {"samples": int(len(centres)), "measured": int(fit.ok.sum()),
-             "measured_share": round(float(fit.ok.mean()), 3),
+    stats = {"samples": int(len(centres)), "measured": int(good_sample.sum()), "fitted": int(fit.ok.sum()),
+             "measured_share": round(float(good_sample.mean()), 3),
              "median_views": float(np.median(fit.views[fit.ok])) if fit.ok.any() else 0.0,
              "median_shift_voxels": round(float(np.median(np.abs(h[fit.ok]))) / voxel, 3) if fit.ok.any() else 0.0,
              "p99_shift_voxels": round(float(np.percentile(np.abs(h), 99)) / voxel, 3)}
