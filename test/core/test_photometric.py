@@ -159,6 +159,12 @@ def test_the_lamp_brings_back_a_dent_on_plain_skin_in_a_rendered_flight():
     assert np.median(after[core]) < np.median(before[core]) - 0.2 * d.depth_m         # deeper than stereo had it
     assert (lit.confidence[core] >= 0.3).mean() > 0.8                                   # and counted as measured
     assert np.median(np.abs(after[ring])) < np.median(np.abs(before[ring])) + 0.0002    # the skin around stays put
+    # the masks' visual hull lies outside the skin: shading sampled on it agrees with where it was sampled, and
+    # its points stay fills
+    from wing_inspection.core.dense.hull import HULL_CONFIDENCE
+
+    hull = np.isclose(res.cloud.confidence, HULL_CONFIDENCE * DenseConfig().min_ncc)
+    assert hull.sum() > 50 and np.all(lit.confidence[hull] < 0.3)
 
 
 def test_shaded_samples_beside_a_gap_of_the_fit_are_not_counted_as_measured():

@@ -10,6 +10,8 @@ import numpy as np
 
 from wing_inspection.core.dense.views import DenseView, normals_from_depth
 
+HULL_CONFIDENCE = 0.1   # the confidence of a hull fill, as a share of min_ncc (below any other fill's)
+
 
 def hole_components(holes: np.ndarray, known: np.ndarray, label: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Connected holes of one part each (>= 30 px; 0: none) and their rims (the part's ``known`` pixels within
@@ -121,7 +123,7 @@ class HullFilling:
         near = cv2.dilate(full.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         dm.normal = dm.normal.copy()
         dm.normal[near] = normals_from_depth(part, v)[near]
-        dm.confidence = np.where(full, 0.1 * self.cfg.min_ncc, dm.confidence).astype(np.float32)
+        dm.confidence = np.where(full, HULL_CONFIDENCE * self.cfg.min_ncc, dm.confidence).astype(np.float32)
 
 
 def _hull_on_holes(take: np.ndarray, prior: np.ndarray, hull_at, rim_rel: float):

@@ -306,13 +306,21 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: Photome
             continue
         h[sel] = integrate_normals(centres[sel], m[sel], fit.normal[sel], fit.ok[sel], anchor[sel],
                                    max_edge=3.0 * spacing)
-    # integrated heights rest on what surrounds them: a shaded sample beside gaps of the fit sits on the fills
-    good_sample = fit.ok & (coverage_share(centres, fit.ok | measured, cfg.photometric_coverage_radius * spacing)
+    # integrated heights rest on what surrounds them: a shaded sample beside gaps of the fit sits on the fills;
+    # on the masks' visual hull (which lies outside the skin) the shading is sampled off the skin and agrees
+    # with where it was sampled, so it measures nothing there
+    from wing_inspection.core.dense.hull import HULL_CONFIDENCE
+
+    on_hull = 1.02 * HULL_CONFIDENCE * min_ncc
+    shaded = fit.ok & (conf > on_hull)
+    good_sample = shaded & (coverage_share(centres, shaded | measured, cfg.photometric_coverage_radius * spacing)
                             >= cfg.photometric_min_coverage)
     # each skin point moves with its own sample
     pts = cloud.points.copy()
     pts[skin] += h[inv, None] * m[inv]
     good = good_sample[inv]
+    if cloud.confidence is not None:
+        good &= cloud.confidence[skin] > on_hull
     normals = None if cloud.normals is None else cloud.normals.copy()
     if normals is not None:
         normals[skin[good]] = fit.normal[inv[good]].astype(normals.dtype)
