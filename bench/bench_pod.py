@@ -12,7 +12,8 @@ depth / map value, the map's median on plain panels, and writes OUT/pod.json and
     (add e.g. --set inspection_node.local_noise_radius_mm=0 to measure an option)
 
 Flights and runs are cached under OUT (delete a folder to run it again); ``--reinspect`` runs module 6 again on the
-cached runs' dense clouds, with the code and ``--set`` of now.
+cached runs' dense clouds, with the code and ``--set`` of now; runs made with ``--keep-shading-inputs`` keep what
+the photometric step was given, and ``--reshade`` runs that step and module 6 again on it.
 """
 
 from __future__ import annotations
@@ -75,7 +76,62 @@ def crosses_line(reference, damage: dict) -> bool:
     return bool(near.any() and not plain_panel(reference)[near].all())
 
 
-def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, overrides: tuple[str, ...] = ()) -> dict:
+SHADING_INPUT = "shading_input.pkl"   # per run, with --keep-shading-inputs: what the photometric step was given
+
+
+def _keeping_shading_input(run_dir: Path):
+    """A context in which the dense stage's photometric step also pickles its inputs (fused cloud, views, depth
+    maps, config) to ``run_dir / SHADING_INPUT`` (~0.6 GB for a demo flight), for ``--reshade``."""
+    import contextlib
+    import pickle
+
+    from wing_inspection.core.dense import photometric
+
+    @contextlib.contextmanager
+    def ctx():
+        original = photometric.refine_with_lamp
+
+        def keep(cloud, views, depth_maps, cfg, voxel, min_ncc=0.5, log=print):
+            run_dir.mkdir(parents=True, exist_ok=True)
+            with open(run_dir / SHADING_INPUT, "wb") as fh:
+                pickle.dump({"cloud": cloud, "views": views, "maps": depth_maps, "cfg": cfg, "voxel": voxel,
+                             "min_ncc": min_ncc}, fh, protocol=5)
+            return original(cloud, views, depth_maps, cfg, voxel, min_ncc, log)
+
+        photometric.refine_with_lamp = keep
+        try:
+            yield
+        finally:
+            photometric.refine_with_lamp = original
+    return ctx()
+
+
+def reshade_flight(out: Path, name: str, overrides: tuple[str, ...]) -> Path:
+    """The photometric step again on a run's kept inputs, with the code and ``overrides`` of now (dense_node's
+    photometric parameters); writes the refined cloud to ``out / "reshade" / name`` and returns its path."""
+    import dataclasses
+    import pickle
+
+    from wing_inspection.config import StageParams
+    from wing_inspection.core.cloud import write_cloud_ply
+    from wing_inspection.core.dense import PhotometricConfig
+    from wing_inspection.core.dense.photometric import refine_with_lamp
+
+    with open(out / "runs" / name / SHADING_INPUT, "rb") as fh:
+        kept = pickle.load(fh)
+    p = StageParams(None, overrides)
+    p.check()
+    cfg = p.config(PhotometricConfig, "dense_node")
+    cfg = dataclasses.replace(cfg, photometric=True, lamp_offset=tuple(kept["cfg"].lamp_offset))
+    cloud, _ = refine_with_lamp(kept["cloud"], kept["views"], kept["maps"], cfg, kept["voxel"], kept["min_ncc"])
+    path = out / "reshade" / name / "dense_points.ply"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_cloud_ply(path, cloud)
+    return path
+
+
+def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, overrides: tuple[str, ...] = (),
+               keep_shading: bool = False) -> dict:
     sim_dir = out / "flights" / name
     cfg = SimConfig.from_preset("demo", seed=seed, damage=damage, drone_light=light, seg_images=0)
     bag = bag_path_for(sim_dir, cfg.bag_format)
@@ -88,15 +144,19 @@ def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, over
     pcfg = PipelineConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), aircraft_id=name,
                           dense_views=36, fig17_views=0, feature_study_images=0, overrides=lamp_overrides(cfg) + overrides)
     t0 = time.perf_counter()
-    result = run_pipeline(bag, run_dir, pcfg, board=(board["cols"], board["rows"], board["square_m"]))
+    import contextlib
+
+    with _keeping_shading_input(run_dir) if keep_shading and light else contextlib.nullcontext():
+        result = run_pipeline(bag, run_dir, pcfg, board=(board["cols"], board["rows"], board["square_m"]))
     t_run = time.perf_counter() - t0
     return grade_flight(sim_dir, cfg, result["inspection"], name, light) | {"sim_s": round(t_sim, 1),
                                                                            "run_s": round(t_run, 1)}
 
 
-def reinspect_flight(out: Path, name: str, seed: int, light: bool, overrides: tuple[str, ...]) -> dict:
-    """Module 6 again (mesh, deviation, findings, map) on a cached run's dense cloud with the code and ``overrides``
-    of now: a finder option measured without running modules 1-5 again."""
+def reinspect_flight(out: Path, name: str, seed: int, light: bool, overrides: tuple[str, ...],
+                     cloud_path: Path | None = None) -> dict:
+    """Module 6 again (mesh, deviation, findings, map) on a cached run's dense cloud (or ``cloud_path``) with the
+    code and ``overrides`` of now: a finder option measured without running modules 1-5 again."""
     from wing_inspection.config import StageParams
     from wing_inspection.core.cloud import read_cloud_ply
     from wing_inspection.core.detectability import DetectabilityConfig
@@ -108,7 +168,7 @@ def reinspect_flight(out: Path, name: str, seed: int, light: bool, overrides: tu
     sim_dir, run_dir = out / "flights" / name, out / "runs" / name
     p = StageParams(None, overrides)
     p.check()
-    cloud = read_cloud_ply(run_dir / "dense" / "dense_points.ply")
+    cloud = read_cloud_ply(cloud_path or run_dir / "dense" / "dense_points.ply")
     reference = load_reference(sim_dir / "truth" / "aircraft_reference.ply")
     res = inspect_cloud(cloud, out / "reinspect" / name, Report(name), reference,
                         p.config(InspectionConfig, "inspection_node"), p.config(MeshConfig, "inspection_node"),
@@ -229,6 +289,11 @@ def main(argv=None) -> int:
                     help="parameter overrides for every run (as inspect --set), e.g. feature_node.max_keypoints=1024")
     ap.add_argument("--reinspect", action="store_true",
                     help="module 6 only, again, on the cached runs' dense clouds (with --set): measures a finder option")
+    ap.add_argument("--keep-shading-inputs", action="store_true",
+                    help=f"lamp flights keep what the photometric step was given (runs/NAME/{SHADING_INPUT}, ~0.6 GB)")
+    ap.add_argument("--reshade", action="store_true",
+                    help="the photometric step (where its inputs were kept) and module 6 again, with --set: measures "
+                         "a photometric option")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -242,11 +307,17 @@ def main(argv=None) -> int:
     flights = []
     for name, seed, light, damaged in plan:
         cache = out / "results" / f"{name}.json"
-        if args.reinspect:
+        if args.reinspect or args.reshade:
+            kept = out / "runs" / name / SHADING_INPUT
+            if args.reshade and light and not kept.exists():
+                print(f"[pod] {name}: no {kept} (run with --keep-shading-inputs first); skipped", flush=True)
+                continue
             if (out / "runs" / name / "dense" / "dense_points.ply").exists():
-                f = reinspect_flight(out, name, seed, light, tuple(args.set))
+                shaded = reshade_flight(out, name, tuple(args.set)) if args.reshade and light else None
+                f = reinspect_flight(out, name, seed, light, tuple(args.set), shaded)
                 flights.append(f)
-                print(f"[pod] {name} (module 6 again): {sum(r['found'] for r in f['rows'])}/{f['damages']} found, "
+                again = "photometric step and module 6" if shaded else "module 6"
+                print(f"[pod] {name} ({again} again): {sum(r['found'] for r in f['rows'])}/{f['damages']} found, "
                       f"{len(f['false'])} false", flush=True)
             continue
         if cache.exists():
@@ -254,14 +325,14 @@ def main(argv=None) -> int:
             continue
         damage = draw_damage(seed, args.damages, tuple(args.depth_mm), tuple(args.radius_mm)) if damaged else ()
         print(f"[pod] {name}: seed {seed}, lamp {'on' if light else 'off'}, {len(damage)} damages", flush=True)
-        f = run_flight(out, name, seed, light, damage, tuple(args.set))
+        f = run_flight(out, name, seed, light, damage, tuple(args.set), args.keep_shading_inputs)
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps(f, default=float))
         flights.append(f)
         print(f"[pod] {name}: {sum(r['found'] for r in f['rows'])}/{f['damages']} found, {len(f['false'])} false, "
               f"{f['sim_s'] + f['run_s']:.0f} s", flush=True)
     summary = summarise(flights, out)
-    stem = "pod_reinspect" if args.reinspect else "pod"
+    stem = "pod_reshade" if args.reshade else "pod_reinspect" if args.reinspect else "pod"
     (out / f"{stem}.json").write_text(json.dumps({"flights": flights, "summary": summary}, indent=1, default=float))
     print(f"\nwrote {out / f'{stem}.json'} and {out / 'pod.png'}")
     return 0
