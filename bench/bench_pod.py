@@ -19,7 +19,10 @@ the photometric step was given, and ``--reshade`` runs that step and module 6 ag
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -79,39 +82,31 @@ def crosses_line(reference, damage: dict) -> bool:
 SHADING_INPUT = "shading_input.pkl"   # per run, with --keep-shading-inputs: what the photometric step was given
 
 
+@contextlib.contextmanager
 def _keeping_shading_input(run_dir: Path):
-    """A context in which the dense stage's photometric step also pickles its inputs (fused cloud, views, depth
-    maps, config) to ``run_dir / SHADING_INPUT`` (~0.6 GB for a demo flight), for ``--reshade``."""
-    import contextlib
-    import pickle
-
+    """While open, the dense stage's photometric step also pickles its inputs (fused cloud, views, depth maps,
+    config) to ``run_dir / SHADING_INPUT`` (~0.6 GB for a demo flight), for ``--reshade``."""
     from wing_inspection.core.dense import photometric
 
-    @contextlib.contextmanager
-    def ctx():
-        original = photometric.refine_with_lamp
+    original = photometric.refine_with_lamp
 
-        def keep(cloud, views, depth_maps, cfg, voxel, min_ncc=0.5, log=print):
-            run_dir.mkdir(parents=True, exist_ok=True)
-            with open(run_dir / SHADING_INPUT, "wb") as fh:
-                pickle.dump({"cloud": cloud, "views": views, "maps": depth_maps, "cfg": cfg, "voxel": voxel,
-                             "min_ncc": min_ncc}, fh, protocol=5)
-            return original(cloud, views, depth_maps, cfg, voxel, min_ncc, log)
+    def keep(cloud, views, depth_maps, cfg, voxel, min_ncc=0.5, log=print):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with open(run_dir / SHADING_INPUT, "wb") as fh:
+            pickle.dump({"cloud": cloud, "views": views, "maps": depth_maps, "cfg": cfg, "voxel": voxel,
+                         "min_ncc": min_ncc}, fh, protocol=5)
+        return original(cloud, views, depth_maps, cfg, voxel, min_ncc, log)
 
-        photometric.refine_with_lamp = keep
-        try:
-            yield
-        finally:
-            photometric.refine_with_lamp = original
-    return ctx()
+    photometric.refine_with_lamp = keep
+    try:
+        yield
+    finally:
+        photometric.refine_with_lamp = original
 
 
 def reshade_flight(out: Path, name: str, overrides: tuple[str, ...]) -> Path:
     """The photometric step again on a run's kept inputs, with the code and ``overrides`` of now (dense_node's
     photometric parameters); writes the refined cloud to ``out / "reshade" / name`` and returns its path."""
-    import dataclasses
-    import pickle
-
     from wing_inspection.config import StageParams
     from wing_inspection.core.cloud import write_cloud_ply
     from wing_inspection.core.dense import PhotometricConfig
@@ -144,8 +139,6 @@ def run_flight(out: Path, name: str, seed: int, light: bool, damage: tuple, over
     pcfg = PipelineConfig(reference_path=str(sim_dir / "truth" / "aircraft_reference.ply"), aircraft_id=name,
                           dense_views=36, fig17_views=0, feature_study_images=0, overrides=lamp_overrides(cfg) + overrides)
     t0 = time.perf_counter()
-    import contextlib
-
     with _keeping_shading_input(run_dir) if keep_shading and light else contextlib.nullcontext():
         result = run_pipeline(bag, run_dir, pcfg, board=(board["cols"], board["rows"], board["square_m"]))
     t_run = time.perf_counter() - t0

@@ -17,7 +17,8 @@ weak on fills, so a dent that stereo carried over from the panel lines comes bac
 model does not bend the part. Samples that the fit measured count as measured points (confidence
 ``photometric_confidence``) where their neighbourhood is measured too (``photometric_min_coverage``: a shaded
 patch amid unfitted samples gets its heights from the fills around it, such as a hole fill cutting under a nose
-cone's curve); the rest of the cloud is unchanged. Flights without a lamp skip this stage
+cone's curve) and not on the masks' visual hull alone (it lies outside the skin, and shading sampled there
+agrees with it); the rest of the cloud is unchanged. Flights without a lamp skip this stage
 (``photometric`` off).
 """
 
@@ -29,6 +30,7 @@ import cv2
 import numpy as np
 
 from wing_inspection.core.cloud import LabelledCloud
+from wing_inspection.core.dense.hull import HULL_CONFIDENCE
 
 
 @dataclass(frozen=True)
@@ -245,21 +247,6 @@ def integrate_normals(points: np.ndarray, stereo_normals: np.ndarray, photo_norm
     return np.asarray(spsolve(M, A.T @ rhs))
 
 
-def _fit_samples(points: np.ndarray, normals: np.ndarray, views, depth_maps: dict, cfg: PhotometricConfig,
-                 spacing: float, greys: dict) -> PhotometricFit:
-    """:func:`sample_shading` and :func:`fit_shading` of ``points`` in chunks of ``_CHUNK``."""
-    fits = []
-    for c0 in range(0, len(points), _CHUNK):
-        sl = slice(c0, c0 + _CHUNK)
-        I, Ldir, E, Vdir = sample_shading(points[sl], normals[sl], views, depth_maps, np.asarray(cfg.lamp_offset, float),
-                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg,
-                                          greys)
-        fits.append(fit_shading(I, Ldir, E, Vdir, normals[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
-                                cfg.photometric_max_residual, min_spread=cfg.photometric_min_spread,
-                                max_tilt_deg=cfg.photometric_max_tilt_deg))
-    return PhotometricFit(*[np.concatenate([getattr(f, k) for f in fits]) for k in PhotometricFit.__dataclass_fields__])
-
-
 def coverage_share(points: np.ndarray, covered: np.ndarray, radius: float) -> np.ndarray:
     """Per point: the share of the points within ``radius`` (itself included) that are ``covered``."""
     from scipy.spatial import cKDTree
@@ -293,13 +280,22 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: Photome
     if cloud.confidence is not None:
         np.maximum.at(conf, inv, cloud.confidence[skin].astype(float))
     m = _pca_normals(centres, orient)
+    fits = []
     greys = linear_greys(views, cfg.photometric_gamma)   # once, not once per chunk
+    for c0 in range(0, len(centres), _CHUNK):
+        sl = slice(c0, c0 + _CHUNK)
+        I, Ldir, E, Vdir = sample_shading(centres[sl], m[sl], views, depth_maps, np.asarray(cfg.lamp_offset, float),
+                                          cfg.photometric_gamma, 3.0 * spacing, cfg.photometric_max_incidence_deg,
+                                          greys)
+        fits.append(fit_shading(I, Ldir, E, Vdir, m[sl], cfg.photometric_min_views, cfg.photometric_highlight_deg,
+                                cfg.photometric_max_residual, min_spread=cfg.photometric_min_spread,
+                                max_tilt_deg=cfg.photometric_max_tilt_deg))
+    fit = PhotometricFit(*[np.concatenate([getattr(f, k) for f in fits]) for k in PhotometricFit.__dataclass_fields__])
     measured = conf >= min_ncc
-    # the anchor: strong where stereo measured texture, weak on fills; in units of one edge's weight
-    anchor0 = np.where(measured, cfg.photometric_stereo_weight, cfg.photometric_fill_weight)
-    fit = _fit_samples(centres, m, views, depth_maps, cfg, spacing, greys)
-    anchor = np.where(fit.ok, anchor0, np.maximum(anchor0, cfg.photometric_stereo_weight))
     h = np.zeros(len(centres))
+    # the anchor: strong where stereo measured texture, weak on fills; in units of one edge's weight
+    anchor = np.where(measured, cfg.photometric_stereo_weight, cfg.photometric_fill_weight)
+    anchor = np.where(fit.ok, anchor, np.maximum(anchor, cfg.photometric_stereo_weight))
     for part in np.unique(part_of):
         sel = np.flatnonzero(part_of == part)
         if len(sel) < 10:
@@ -309,8 +305,6 @@ def refine_with_lamp(cloud: LabelledCloud, views, depth_maps: dict, cfg: Photome
     # integrated heights rest on what surrounds them: a shaded sample beside gaps of the fit sits on the fills;
     # on the masks' visual hull (which lies outside the skin) the shading is sampled off the skin and agrees
     # with where it was sampled, so it measures nothing there
-    from wing_inspection.core.dense.hull import HULL_CONFIDENCE
-
     on_hull = 1.02 * HULL_CONFIDENCE * min_ncc
     shaded = fit.ok & (conf > on_hull)
     good_sample = shaded & (coverage_share(centres, shaded | measured, cfg.photometric_coverage_radius * spacing)
